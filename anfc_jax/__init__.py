@@ -1,0 +1,72 @@
+"""anfc-jax: differentiable, batched simulation of an adaptive neuro-fuzzy hybrid
+position/force controller for a 3-DoF arm on a surface of unknown stiffness and friction.
+
+The flat public API; see README.md and docs/ARCHITECTURE.md.
+"""
+
+from anfc_jax.arm import (
+    ArmParams,
+    bias_forces,
+    cartesian_bias,
+    cartesian_mass_matrix,
+    coriolis_matrix,
+    forward_kinematics,
+    gravity,
+    inverse_kinematics,
+    jacobian,
+    joint_friction,
+    kinetic_energy,
+    mass_matrix,
+    potential_energy,
+)
+from anfc_jax.controllers import (
+    ANFC,
+    CTM,
+    Controller,
+    CtmGains,
+    Gains,
+    Memberships,
+    StiffnessEstimator,
+)
+from anfc_jax.metrics import METRIC_NAMES
+from anfc_jax.scenario import PAPER_CASES, Scenario, paper_scenario, stack_scenarios
+from anfc_jax.sim import Trajectory, rollout, simulate, simulate_batch
+from anfc_jax.surface import SurfaceParams, normal_force, stiffness_estimate, stribeck_friction
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ANFC",
+    "CTM",
+    "METRIC_NAMES",
+    "PAPER_CASES",
+    "ArmParams",
+    "Controller",
+    "CtmGains",
+    "Gains",
+    "Memberships",
+    "Scenario",
+    "StiffnessEstimator",
+    "SurfaceParams",
+    "Trajectory",
+    "bias_forces",
+    "cartesian_bias",
+    "cartesian_mass_matrix",
+    "coriolis_matrix",
+    "forward_kinematics",
+    "gravity",
+    "inverse_kinematics",
+    "jacobian",
+    "joint_friction",
+    "kinetic_energy",
+    "mass_matrix",
+    "normal_force",
+    "paper_scenario",
+    "potential_energy",
+    "rollout",
+    "simulate",
+    "simulate_batch",
+    "stack_scenarios",
+    "stiffness_estimate",
+    "stribeck_friction",
+]

@@ -1,0 +1,60 @@
+"""The controller interface: a pair of pure functions, like an optax GradientTransformation."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+
+Array = jax.Array
+Vec3 = tuple[Array, Array, Array]
+
+
+class Measurement(NamedTuple):
+    """What the sensors report at one step (possibly noisy).
+
+    q: joint angles (rad); qd: joint rates (rad/s); f_e: normal force on the surface (N).
+    """
+
+    q: Vec3
+    qd: Vec3
+    f_e: Array
+
+
+class Reference(NamedTuple):
+    """The desired motion and force at one step.
+
+    x_d, xd_d, xdd_d: desired tip position (m), velocity (m/s), acceleration (m/s^2) in the
+    x1-x2 plane; f_d: desired normal force (N).
+    """
+
+    x_d: tuple[Array, Array]
+    xd_d: tuple[Array, Array]
+    xdd_d: tuple[Array, Array]
+    f_d: Array
+
+
+class Command(NamedTuple):
+    """The controller's output: joint torques (N m) and diagnostics for the record.
+
+    s: sliding vector in hybrid coordinates (eq. 14), m/s; k_hat: stiffness estimate (N/m);
+    f_s_hat: estimated surface friction along x1, x2 (N).
+    """
+
+    tau: Vec3
+    s: Vec3
+    k_hat: Array
+    f_s_hat: tuple[Array, Array]
+
+
+class Controller(NamedTuple):
+    """A controller: `init(model, gains) -> state`, `step(state, meas, ref, gains, dt)`.
+
+    `model` is the nominal arm (`ArmParams`) the controller may know: the ANFC uses only its
+    link lengths (the Jacobian from measured angles, as in the paper); computed torque uses all
+    of it. `step` returns `(Command, new_state)`.
+    """
+
+    init: Callable[[Any, Any], Any]
+    step: Callable[[Any, Measurement, Reference, Any, Array], tuple[Command, Any]]

@@ -1,0 +1,90 @@
+"""Computed-torque baseline (paper sec. 6, ref. [11]): dynamics-dependent and non-adaptive.
+
+Built on the *nominal* model (the arm as it is before any change at `change_time`): it cancels
+the nominal M, C, G and joint friction D, cancels the measured normal force, and imposes
+linear error dynamics in Cartesian space. It has no surface-friction compensation.
+
+Position channels: a_i = xdd_di + Kd_i (xd_di - xdot_i) + Kp_i (x_di - x_i).
+Force channel, in the same hybrid error as the ANFC with the nominal stiffness k_nominal:
+e3 = -(f_d - f_e) / k_nominal (the x3 offset that would give f_d), a_3 = Kp_3 e3 - Kd_3 xdot_3.
+Then qdd_ref = J^{-1}(a - Jdot qd) and tau = M qdd_ref + C qd + G + D - J^T [0, 0, f_e].
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
+from anfc_jax.arm import (
+    ArmParams,
+    coriolis_vector,
+    gravity_terms,
+    jacobian_dot_qd,
+    jacobian_inverse_apply,
+    jacobian_transpose_apply,
+    joint_friction_terms,
+    kinematics,
+    mass_entries,
+    tip_position,
+    tip_velocity,
+)
+from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+
+Array = jax.Array
+
+
+@pytree_dataclass
+class CtmGains:
+    """Computed-torque gains: natural frequency 20 rad/s, critically damped, on every channel.
+
+    Attributes:
+      Kp: proportional gains (1/s^2), Kd: derivative gains (1/s), per Cartesian channel.
+      k_nominal: the surface stiffness the baseline assumes (N/m).
+    """
+
+    Kp: Array = (400.0, 400.0, 400.0)
+    Kd: Array = (40.0, 40.0, 40.0)
+    k_nominal: Array = 1.0e4
+
+    def __post_init__(self) -> None:
+        as_array_fields(self)
+        check_range("CtmGains", "Kp", self.Kp, 0.0, 1e9)
+        check_range("CtmGains", "Kd", self.Kd, 0.0, 1e9)
+        check_range("CtmGains", "k_nominal", self.k_nominal, 0.0, 1e9, lo_open=True)
+
+
+def init(model: ArmParams, gains: CtmGains) -> ArmParams:
+    """The computed-torque state is its nominal model; it never changes."""
+    return model
+
+
+def step(
+    model: ArmParams, meas: Measurement, ref: Reference, gains: CtmGains, dt: Array
+) -> tuple[Command, ArmParams]:
+    """Computed torque on the nominal model, with the measured contact force cancelled."""
+    kin = kinematics(model, *meas.q)
+    x1, x2, _ = tip_position(kin)
+    v1, v2, v3 = tip_velocity(model, kin, *meas.qd)
+    kp, kd = gains.Kp, gains.Kd
+    e3 = -(ref.f_d - meas.f_e) / gains.k_nominal
+    a = (
+        ref.xdd_d[0] + kd[0] * (ref.xd_d[0] - v1) + kp[0] * (ref.x_d[0] - x1),
+        ref.xdd_d[1] + kd[1] * (ref.xd_d[1] - v2) + kp[1] * (ref.x_d[1] - x2),
+        kp[2] * e3 - kd[2] * v3,
+    )
+    jdqd = jacobian_dot_qd(model, kin, *meas.qd)
+    qdd = jacobian_inverse_apply(model, kin, *(a[i] - jdqd[i] for i in range(3)))
+    m = mass_entries(model, kin)
+    inertial = (m.m11 * qdd[0], m.m22 * qdd[1] + m.m23 * qdd[2], m.m23 * qdd[1] + m.m33 * qdd[2])
+    cq = coriolis_vector(model, kin, *meas.qd)
+    gq = gravity_terms(model, kin)
+    dq = joint_friction_terms(model, *meas.qd)
+    zero = jnp.zeros_like(meas.f_e)
+    contact = jacobian_transpose_apply(model, kin, zero, zero, -meas.f_e)
+    tau = tuple(inertial[i] + cq[i] + gq[i] + dq[i] + contact[i] for i in range(3))
+    s = (ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3)
+    return Command(tau=tau, s=s, k_hat=jnp.asarray(gains.k_nominal), f_s_hat=(zero, zero)), model
+
+
+CTM = Controller(init=init, step=step)

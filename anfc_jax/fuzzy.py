@@ -1,0 +1,45 @@
+"""Fuzzy inference layer: Gaussian memberships, product rule grids, centre-average defuzzifier.
+
+Implements eqs (24)-(29). With singleton fuzzification, product inference and the centre-average
+defuzzifier, a rule base's output is `weights . firing`, where `firing` are the normalised firing
+strengths (eqs 25, 27, 29). Normalisation is done in log space (a softmax of log-memberships),
+so it stays finite when every Gaussian underflows (NOTES.md): far from all centres, the nearest
+set takes the whole weight instead of 0/0.
+
+On a full rule grid, product inference is separable: the normalised firing strength of rule
+(j1, j2) is the product of each input's normalised memberships, so the grid never needs the
+product of un-normalised memberships.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+
+def gaussian_log_membership(x: Array, centres: Array, widths: Array) -> Array:
+    """log mu_j(x) = -(x - c_j)^2 / (2 sigma_j^2) for each set j (last axis)."""
+    u = (jnp.asarray(x)[..., None] - centres) / widths
+    return -0.5 * u * u
+
+
+def normalised_memberships(x: Array, centres: Array, widths: Array) -> Array:
+    """mu_j(x) / sum_k mu_k(x) for Gaussian sets, computed as a softmax of log-memberships."""
+    return jax.nn.softmax(gaussian_log_membership(x, centres, widths), axis=-1)
+
+
+def grid_firing_strengths(outer_sets: Array, inner_sets: Array) -> Array:
+    """Normalised firing strengths of a two-input full rule grid, flattened row-major.
+
+    Rule index is `j_outer * n_inner + j_inner`. Because the product is separable, the
+    normalised strength is the product of each input's normalised memberships (eq. 25).
+    """
+    grid = outer_sets[..., :, None] * inner_sets[..., None, :]
+    return grid.reshape(grid.shape[:-2] + (-1,))
+
+
+def defuzzify(weights: Array, firing: Array) -> Array:
+    """Centre-average defuzzifier: sum_j ybar_j * firing_j (eqs 25, 27)."""
+    return jnp.sum(weights * firing, axis=-1)

@@ -1,0 +1,423 @@
+"""The closed loop: sensing -> control -> contact -> integration, as one `lax.scan`.
+
+Each step: read the (noisy) sensors at the current state, let the controller produce torques
+(held over the step), integrate the arm with the surface's normal and friction forces
+(semi-implicit Euler or RK4; contact is re-evaluated at every RK4 stage), update the in-scan
+metrics and, optionally, record the time series. Everything is written on scalars so that under
+`vmap` the step is elementwise over the batch.
+
+`simulate` runs one scenario and `simulate_batch` a stack of them with one compiled `vmap`;
+both are differentiable with respect to the gains.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from anfc_jax._pytree import cast_floats, concrete, pytree_dataclass
+from anfc_jax.arm import (
+    ArmParams,
+    inverse_kinematics,
+    jacobian_inverse_apply,
+    joint_accelerations,
+    kinematics,
+    mass_entries,
+    tip_position,
+    tip_velocity,
+)
+from anfc_jax.controllers import CONTROLLERS, CtmGains, Gains, Measurement
+from anfc_jax.metrics import finalize_metrics, init_metrics, update_metrics
+from anfc_jax.reference import circle_reference
+from anfc_jax.scenario import Scenario, batch_size
+from anfc_jax.surface import SurfaceParams, normal_force, stribeck_friction
+
+Array = jax.Array
+Vec3 = tuple[Array, Array, Array]
+
+INTEGRATORS = ("semi_implicit_euler", "rk4")
+DTYPES = ("float32", "float64")
+
+# Runaway limits that flag a divergence (besides any non-finite value).
+RUNAWAY = {"joint_rate": 200.0, "penetration": 0.2, "torque": 1.0e5}
+
+
+@pytree_dataclass
+class PlantState:
+    """Joint angles q (rad) and rates qd (rad/s), one scalar per joint."""
+
+    q: Vec3
+    qd: Vec3
+
+
+@pytree_dataclass
+class Trajectory:
+    """Recorded time series (T steps) and the metrics dict; a leading batch axis if batched.
+
+    Attributes:
+      t (T,) s; x (T, 3) true tip position, m; x_des (T, 3) desired position (x3: the height
+      at which the true surface gives f_d), m; f_e, f_des (T,) true and desired normal force, N;
+      tau (T, 3) joint torques, N m; x_meas (T, 3), f_meas (T,) what the sensors reported;
+      f_s, f_s_hat (T, 2) true and estimated surface friction along x1, x2, N;
+      k_hat, stiffness (T,) estimated and true k_e, N/m; s (T, 3) sliding vector (hybrid
+      coordinates), m/s; w (T, 3, 9), theta (T, 2, 7) adaptive weights (zeros for computed
+      torque); V_s (T,) = 1/2 s^T M_x s, J; V_s_dot (T,) its time derivative, W; sKs (T,)
+      = -s^T K s, W (zeros for computed torque); metrics: see `anfc_jax.metrics`.
+    """
+
+    t: Array
+    x: Array
+    x_des: Array
+    f_e: Array
+    f_des: Array
+    tau: Array
+    x_meas: Array
+    f_meas: Array
+    f_s: Array
+    f_s_hat: Array
+    k_hat: Array
+    stiffness: Array
+    s: Array
+    w: Array
+    theta: Array
+    V_s: Array
+    V_s_dot: Array
+    sKs: Array
+    metrics: dict[str, Array]
+
+
+# ------------------------------------------------------------------------------- plant
+
+
+def contact(
+    arm: ArmParams, surface: SurfaceParams, q: Vec3, qd: Vec3
+) -> tuple[Any, Vec3, Vec3, Array, tuple[Array, Array]]:
+    """Kinematics, tip position (m) and velocity (m/s), normal force f_e (N), friction f_s (N)."""
+    kin = kinematics(arm, *q)
+    x = tip_position(kin)
+    v = tip_velocity(arm, kin, *qd)
+    f_e = normal_force(surface, x[2], v[2])
+    f_s = stribeck_friction(surface, v[0], v[1], f_e)
+    return kin, x, v, f_e, f_s
+
+
+def joint_acceleration(
+    arm: ArmParams, surface: SurfaceParams, q: Vec3, qd: Vec3, tau: Vec3
+) -> Vec3:
+    """qdd (rad/s^2) of the arm on the surface under joint torques tau (N m), eqs (1), (8), (9)."""
+    kin, _, _, f_e, f_s = contact(arm, surface, q, qd)
+    return joint_accelerations(arm, kin, qd, tau, (-f_s[0], -f_s[1], f_e))
+
+
+def _axpy(a: Array, x: Vec3, y: Vec3) -> Vec3:
+    return tuple(yi + a * xi for xi, yi in zip(x, y, strict=True))
+
+
+def integrate(
+    integrator: str, arm: ArmParams, surface: SurfaceParams, state: PlantState, tau: Vec3, dt: Array
+) -> PlantState:
+    """One step of the plant with torques held constant (zero-order hold)."""
+    q, qd = state.q, state.qd
+    if integrator == "semi_implicit_euler":
+        qd_new = _axpy(dt, joint_acceleration(arm, surface, q, qd, tau), qd)
+        return PlantState(q=_axpy(dt, qd_new, q), qd=qd_new)
+    if integrator == "rk4":
+        a1 = joint_acceleration(arm, surface, q, qd, tau)
+        q2, qd2 = _axpy(dt / 2, qd, q), _axpy(dt / 2, a1, qd)
+        a2 = joint_acceleration(arm, surface, q2, qd2, tau)
+        q3, qd3 = _axpy(dt / 2, qd2, q), _axpy(dt / 2, a2, qd)
+        a3 = joint_acceleration(arm, surface, q3, qd3, tau)
+        q4, qd4 = _axpy(dt, qd3, q), _axpy(dt, a3, qd)
+        a4 = joint_acceleration(arm, surface, q4, qd4, tau)
+        q_new = tuple(
+            q[i] + dt / 6 * (qd[i] + 2 * qd2[i] + 2 * qd3[i] + qd4[i]) for i in range(3)
+        )
+        qd_new = tuple(
+            qd[i] + dt / 6 * (a1[i] + 2 * a2[i] + 2 * a3[i] + a4[i]) for i in range(3)
+        )
+        return PlantState(q=q_new, qd=qd_new)
+    raise ValueError(f"integrator {integrator!r} is unknown: allowed {', '.join(INTEGRATORS)}")
+
+
+def initial_state(sc: Scenario) -> PlantState:
+    """At rest on the surface at (R, 0), pressed in to the static penetration f_d / k_e."""
+    x0 = jnp.stack([sc.radius, jnp.zeros_like(sc.radius), -sc.force / sc.surface.stiffness])
+    q = inverse_kinematics(sc.arm, x0)
+    z = jnp.zeros_like(sc.radius)
+    return PlantState(q=(q[0], q[1], q[2]), qd=(z, z, z))
+
+
+def cartesian_energy(arm: ArmParams, kin: Any, s_cart: Vec3) -> Array:
+    """1/2 s^T M_x s (J) for a Cartesian vector s, as 1/2 v^T M v with v = J^{-1} s."""
+    v = jacobian_inverse_apply(arm, kin, *s_cart)
+    m = mass_entries(arm, kin)
+    return 0.5 * (m.m11 * v[0] ** 2 + m.m22 * v[1] ** 2 + 2 * m.m23 * v[1] * v[2] + m.m33 * v[2] ** 2)
+
+
+# ------------------------------------------------------------------------------ rollout
+
+
+def rollout(
+    sc: Scenario,
+    gains: Any,
+    key: Array,
+    dt: Array,
+    transient: Array,
+    *,
+    controller: str,
+    n_steps: int,
+    integrator: str,
+    record: bool,
+    noisy: bool,
+) -> tuple[dict[str, Array], dict[str, Array] | None]:
+    """The closed loop over n_steps (pure; jit/vmap/grad it). Returns (metrics, records)."""
+    ctrl = CONTROLLERS[controller]
+    dtype = jnp.asarray(sc.radius).dtype
+    plant0 = initial_state(sc)
+    ctrl0 = ctrl.init(sc.arm, gains)
+    acc0 = init_metrics(dtype)
+
+    def body(carry, i):
+        plant, cstate, acc = carry
+        t = i.astype(dtype) * dt
+        arm_t, surf_t = sc.plant_at(t)
+        kin, x, v, f_e, f_s = contact(arm_t, surf_t, plant.q, plant.qd)
+
+        # sensing, eq. (10)'s inputs with optional noise from an explicit key
+        if noisy:
+            n = jax.random.normal(jax.random.fold_in(key, i), (4,), dtype)
+            sq = sc.noise * sc.angle_noise_scale
+            q_meas = tuple(plant.q[j] + sq * n[j] for j in range(3))
+            f_meas = f_e + sc.noise * sc.force * n[3]
+        else:
+            q_meas, f_meas = plant.q, f_e
+        meas = Measurement(q=q_meas, qd=plant.qd, f_e=f_meas)
+        ref = circle_reference(t, sc.radius, sc.angular_speed, sc.ramp_time, sc.force)
+
+        cmd, cstate_new = ctrl.step(cstate, meas, ref, gains, dt)
+        plant_new = integrate(integrator, arm_t, surf_t, plant, cmd.tau, dt)
+
+        # divergence: non-finite or runaway; freeze the state from then on
+        tau_max = jnp.maximum(jnp.maximum(jnp.abs(cmd.tau[0]), jnp.abs(cmd.tau[1])), jnp.abs(cmd.tau[2]))
+        leaves = jax.tree_util.tree_leaves((plant_new, cstate_new))
+        finite = functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a)) for a in leaves])
+        rate = functools.reduce(jnp.maximum, [jnp.abs(a) for a in plant_new.qd])
+        ok = (
+            finite
+            & (rate < RUNAWAY["joint_rate"])
+            & (-x[2] < RUNAWAY["penetration"])
+            & (tau_max < RUNAWAY["torque"])
+        )
+        keep = ok & acc.alive
+        plant_next = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), plant_new, plant)
+        cstate_next = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(keep, a, b), cstate_new, cstate
+        )
+
+        pos_err = jnp.sqrt((x[0] - ref.x_d[0]) ** 2 + (x[1] - ref.x_d[1]) ** 2)
+        force_err = f_e - ref.f_d
+        acc_new = update_metrics(acc, t, transient, pos_err, force_err, f_e > 0, tau_max, ok)
+
+        out = None
+        if record:
+            nan = jnp.asarray(jnp.nan, dtype)
+
+            def live(a):
+                return jnp.where(acc_new.alive, a, nan)
+
+            s_cart = (cmd.s[0], cmd.s[1], -cmd.s[2])
+            kin_m = kinematics(arm_t, *q_meas)
+            out = {
+                "x": live(jnp.stack(x)),
+                "x_des": jnp.stack((ref.x_d[0], ref.x_d[1], -ref.f_d / surf_t.stiffness)),
+                "f_e": live(f_e),
+                "tau": live(jnp.stack(cmd.tau)),
+                "x_meas": live(jnp.stack(tip_position(kin_m))),
+                "f_meas": live(f_meas),
+                "f_s": live(jnp.stack(f_s)),
+                "f_s_hat": live(jnp.stack(cmd.f_s_hat)),
+                "k_hat": live(cmd.k_hat),
+                "stiffness": surf_t.stiffness,
+                "s": live(jnp.stack(cmd.s)),
+                "w": live(getattr(cstate, "w", jnp.zeros((3, 9), dtype))),
+                "theta": live(getattr(cstate, "theta", jnp.zeros((2, 7), dtype))),
+                "V_s": live(cartesian_energy(arm_t, kin, s_cart)),
+            }
+        return (plant_next, cstate_next, acc_new), out
+
+    (_, _, acc), records = jax.lax.scan(body, (plant0, ctrl0, acc0), jnp.arange(n_steps))
+    return finalize_metrics(acc), records
+
+
+# ------------------------------------------------------------------------ public entry
+
+
+def _check_inputs(
+    controller: str, gains: Any, dt: float, duration: float, integrator: str, dtype: str,
+    transient: float,
+) -> tuple[Any, int]:
+    if controller not in CONTROLLERS:
+        raise ValueError(f"controller {controller!r} is unknown: allowed {', '.join(CONTROLLERS)}")
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator {integrator!r} is unknown: allowed {', '.join(INTEGRATORS)}")
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype {dtype!r} is unknown: allowed {', '.join(DTYPES)}")
+    if dtype == "float64" and not jax.config.jax_enable_x64:
+        raise ValueError(
+            "dtype 'float64' needs 64-bit JAX: call jax.config.update('jax_enable_x64', True) "
+            "(or set JAX_ENABLE_X64=1) before creating arrays"
+        )
+    dt_c = concrete(dt)
+    if dt_c is None or dt_c.ndim or not (0 < dt_c <= 0.1):
+        raise ValueError(f"dt = {dt} is out of range: allowed (0, 0.1] s, a Python number")
+    dur_c = concrete(duration)
+    if dur_c is None or dur_c.ndim or not (dt_c <= dur_c <= 1e5):
+        raise ValueError(f"duration = {duration} is out of range: allowed [dt, 1e5] s")
+    tr_c = concrete(transient)
+    if tr_c is None or tr_c.ndim or not (0 <= tr_c < dur_c):
+        raise ValueError(f"transient = {transient} is out of range: allowed [0, duration) s")
+    expected = Gains if controller == "anfc" else CtmGains
+    if gains is None:
+        gains = Gains.working() if controller == "anfc" else CtmGains()
+    elif not isinstance(gains, expected):
+        raise ValueError(
+            f"gains for controller {controller!r} must be {expected.__name__}, "
+            f"got {type(gains).__name__}"
+        )
+    return gains, int(math.floor(float(dur_c) / float(dt_c) + 1e-9))
+
+
+@functools.partial(
+    jax.jit, static_argnames=("controller", "n_steps", "integrator", "record", "noisy", "batched")
+)
+def _run(sc, gains, key, dt, transient, *, controller, n_steps, integrator, record, noisy, batched):
+    fn = functools.partial(
+        rollout,
+        controller=controller,
+        n_steps=n_steps,
+        integrator=integrator,
+        record=record,
+        noisy=noisy,
+    )
+    if batched is None:
+        return fn(sc, gains, key, dt, transient)
+    key_axis = 0 if batched == "keys" else None
+    return jax.vmap(fn, in_axes=(0, None, key_axis, None, None))(sc, gains, key, dt, transient)
+
+
+def _finish(
+    records: dict[str, Array], metrics: dict[str, Array], sc: Scenario, gains: Any, dt: float,
+    n_steps: int, controller: str,
+) -> Trajectory:
+    dtype = records["f_e"].dtype
+    t = jnp.arange(n_steps, dtype=dtype) * dt
+    V = records["V_s"]
+    V_dot = jnp.gradient(V, dt, axis=-1)
+    s = records["s"]
+    if controller == "anfc":
+        sKs = -jnp.sum(jnp.asarray(gains.K) * s * s, axis=-1)
+    else:
+        sKs = jnp.zeros_like(V)
+    force = jnp.asarray(sc.force)[..., None]
+    return Trajectory(
+        t=t,
+        f_des=jnp.broadcast_to(force, records["f_e"].shape),
+        V_s_dot=V_dot,
+        sKs=sKs,
+        metrics=metrics,
+        **{k: v for k, v in records.items() if k != "V_s"},
+        V_s=V,
+    )
+
+
+def _prepare(sc: Scenario, gains: Any, key: Array | None, dtype: str) -> tuple[Any, Any, Array]:
+    dt_ = jnp.float64 if dtype == "float64" else jnp.float32
+    sc = cast_floats(sc, dt_)
+    gains = cast_floats(gains, dt_)
+    key = jax.random.PRNGKey(0) if key is None else key
+    return sc, gains, key
+
+
+def _is_noisy(sc: Scenario) -> bool:
+    n = concrete(sc.noise)
+    return True if n is None else bool(np.any(n > 0))
+
+
+def simulate(
+    sc: Scenario,
+    controller: str = "anfc",
+    gains: Any = None,
+    dt: float = 1e-3,
+    duration: float = 10.0,
+    key: Array | None = None,
+    *,
+    integrator: str = "semi_implicit_euler",
+    dtype: str = "float32",
+    transient: float = 2.0,
+    record: bool = True,
+) -> Trajectory:
+    """Run one scenario in closed loop and return its trajectory and metrics.
+
+    Args:
+      sc: the scenario (unbatched). controller: "anfc" or "ctm".
+      gains: `Gains` for "anfc" (None: `Gains.working()`), `CtmGains` for "ctm" (None: default).
+      dt: time step (s). duration: simulated time (s). key: PRNG key for sensor noise.
+      integrator: "semi_implicit_euler" or "rk4". dtype: "float32" (default, fast) or "float64".
+      transient: start of the metrics window (s). record: keep the time series (else only
+        metrics; the Trajectory's series are then None).
+    """
+    if batch_size(sc) is not None:
+        raise ValueError("simulate takes one scenario; use simulate_batch for a stack")
+    gains, n_steps = _check_inputs(controller, gains, dt, duration, integrator, dtype, transient)
+    sc_c, gains_c, key = _prepare(sc, gains, key, dtype)
+    metrics, records = _run(
+        sc_c, gains_c, key, dt, transient, controller=controller, n_steps=n_steps,
+        integrator=integrator, record=record, noisy=_is_noisy(sc), batched=None,
+    )
+    if not record:
+        return _metrics_only(metrics)
+    return _finish(records, metrics, sc_c, gains_c, dt, n_steps, controller)
+
+
+def simulate_batch(
+    batch: Scenario,
+    controller: str = "anfc",
+    gains: Any = None,
+    dt: float = 1e-3,
+    duration: float = 10.0,
+    key: Array | None = None,
+    *,
+    integrator: str = "semi_implicit_euler",
+    dtype: str = "float32",
+    transient: float = 2.0,
+    record: bool = True,
+) -> Trajectory:
+    """Run a stack of scenarios (see `stack_scenarios`) with one compiled `vmap`.
+
+    A single `key` is shared by every member (so the result equals a loop of `simulate` calls
+    with that key); pass keys of shape (B, 2) (e.g. `jax.random.split(key, B)`) for independent
+    noise. Other arguments as in `simulate`; every output has a leading batch axis.
+    """
+    if batch_size(batch) is None:
+        raise ValueError("simulate_batch takes a stacked scenario; see stack_scenarios")
+    gains, n_steps = _check_inputs(controller, gains, dt, duration, integrator, dtype, transient)
+    sc_c, gains_c, key = _prepare(batch, gains, key, dtype)
+    batched = "keys" if jnp.ndim(key) == 2 else "shared"
+    metrics, records = _run(
+        sc_c, gains_c, key, dt, transient, controller=controller, n_steps=n_steps,
+        integrator=integrator, record=record, noisy=_is_noisy(batch), batched=batched,
+    )
+    if not record:
+        return _metrics_only(metrics)
+    return _finish(records, metrics, sc_c, gains_c, dt, n_steps, controller)
+
+
+def _metrics_only(metrics: dict[str, Array]) -> Trajectory:
+    fields = {f.name: None for f in dataclasses.fields(Trajectory) if f.name != "metrics"}
+    return Trajectory(metrics=metrics, **fields)

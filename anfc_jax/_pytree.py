@@ -30,7 +30,27 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
     data, meta = [], []
     for f in dataclasses.fields(cls):
         (meta if f.metadata.get("static", False) else data).append(f.name)
-    jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+    data_t, meta_t = tuple(data), tuple(meta)
+    keys = tuple(jax.tree_util.GetAttrKey(n) for n in data_t)
+
+    def flatten_with_keys(obj):
+        children = tuple((k, getattr(obj, n)) for k, n in zip(keys, data_t, strict=True))
+        return children, tuple(getattr(obj, n) for n in meta_t)
+
+    def flatten(obj):
+        return tuple(getattr(obj, n) for n in data_t), tuple(getattr(obj, n) for n in meta_t)
+
+    def unflatten(aux, children):
+        # JAX rebuilds nodes from tracers, cotangents or placeholders: bypass __init__ so that
+        # user-facing validation in __post_init__ never sees them (a gradient may be negative).
+        obj = object.__new__(cls)
+        for n, v in zip(data_t, children, strict=True):
+            object.__setattr__(obj, n, v)
+        for n, v in zip(meta_t, aux, strict=True):
+            object.__setattr__(obj, n, v)
+        return obj
+
+    jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
     return cls
 
 

@@ -112,9 +112,9 @@ class Gains:
       estimator: the stiffness-estimate settings.
     """
 
-    K: Array = (50.0, 50.0, 200.0)
-    Lambda: Array = (5.0, 5.0, 200.0)
-    Gamma: Array = (200.0, 200.0, 5000.0)
+    K: Array = (100.0, 100.0, 200.0)
+    Lambda: Array = (20.0, 20.0, 200.0)
+    Gamma: Array = (2000.0, 2000.0, 5000.0)
     Phi: Array = (1.0, 1.0)
     Q: Array = (1.0, 1.0, 1.0)
     boundary_layer: Array = (0.02, 0.02, 0.02)

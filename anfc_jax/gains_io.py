@@ -1,0 +1,69 @@
+"""Reading and writing gains as JSON or TOML (what `anfc tune` writes, `anfc paper --gains` reads).
+
+File layout: a table with `controller = "anfc"` or `"ctm"` and one key per `Gains` / `CtmGains`
+field (nested tables for `memberships` and `estimator`); missing keys keep the working-preset
+(or default computed-torque) value, unknown keys are refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from anfc_jax.controllers import CtmGains, Gains, Memberships, StiffnessEstimator
+
+_NESTED = {"memberships": Memberships, "estimator": StiffnessEstimator}
+
+
+def gains_to_dict(gains: Gains | CtmGains) -> dict[str, Any]:
+    """A JSON-ready dict of the gains, with a `controller` key."""
+    out: dict[str, Any] = {"controller": "anfc" if isinstance(gains, Gains) else "ctm"}
+    for f in dataclasses.fields(gains):
+        v = getattr(gains, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = {g.name: np.asarray(getattr(v, g.name)).tolist() for g in dataclasses.fields(v)}
+        else:
+            out[f.name] = np.asarray(v).tolist()
+    return out
+
+
+def gains_from_dict(d: dict[str, Any]) -> Gains | CtmGains:
+    """Inverse of `gains_to_dict`; raises ValueError naming an unknown key."""
+    d = dict(d)
+    controller = d.pop("controller", "anfc")
+    if controller not in ("anfc", "ctm"):
+        raise ValueError(f"gains.controller = {controller!r} is unknown: allowed anfc, ctm")
+    base = Gains.working() if controller == "anfc" else CtmGains()
+    names = {f.name for f in dataclasses.fields(base)}
+    kwargs: dict[str, Any] = {}
+    for k, v in d.items():
+        if k not in names:
+            raise ValueError(f"gains.{k} is not a field of {type(base).__name__}: allowed {sorted(names)}")
+        if k in _NESTED:
+            sub = getattr(base, k)
+            sub_names = {f.name for f in dataclasses.fields(sub)}
+            for kk in v:
+                if kk not in sub_names:
+                    raise ValueError(f"gains.{k}.{kk} is unknown: allowed {sorted(sub_names)}")
+            kwargs[k] = dataclasses.replace(sub, **{kk: np.asarray(vv, float) for kk, vv in v.items()})
+        else:
+            kwargs[k] = np.asarray(v, float)
+    return dataclasses.replace(base, **kwargs)
+
+
+def save_gains(gains: Gains | CtmGains, path: str | Path) -> None:
+    """Write gains as JSON."""
+    Path(path).write_text(json.dumps(gains_to_dict(gains), indent=2) + "\n")
+
+
+def load_gains(path: str | Path) -> Gains | CtmGains:
+    """Read gains from a .json or .toml file."""
+    path = Path(path)
+    text = path.read_text()
+    d = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    return gains_from_dict(d)

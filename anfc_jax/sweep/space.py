@@ -1,0 +1,440 @@
+"""Parameter spaces: which Scenario fields a sweep varies, and how, parsed from a TOML table.
+
+A space maps *names* to *specs*. Names address `Scenario` fields with dots:
+
+- top level: ``change_time`` (s), ``stiffness_factor``, ``mass_factor``,
+  ``joint_friction_factor``, ``surface_friction_factor`` (multipliers applied from change_time
+  on), ``noise`` (fraction), ``angle_noise_scale`` (rad), ``radius`` (m), ``force`` (N),
+  ``angular_speed`` (rad/s), ``ramp_time`` (s);
+- ``arm.<field>``: ``l1 l2 l3`` (m), ``m1 m2 m3`` (kg), ``waist_inertia`` (kg m^2), ``g``
+  (m/s^2), ``joint_viscous`` (N m s/rad), ``joint_coulomb`` (N m), ``coulomb_width`` (rad/s);
+  a vector field (the joint frictions) gets the same sampled value on all three joints;
+- ``surface.<field>``: ``stiffness`` (N/m), ``damping`` (N s/m), ``g0 g1 g2`` (-), ``b1 b2``
+  (s/m), ``velocity_width`` (m/s);
+- ``case``: one of the paper's six cases (`anfc_jax.scenario.PAPER_CASES`), which sets the
+  change factors and the noise of that case; it cannot be combined with those five names.
+
+The list is derived from the dataclasses (`allowed_names()`), so new fields are picked up.
+
+Specs (TOML inline tables; a nested table ``[space.surface]`` works like the dotted name):
+
+- a bare number (or ``{dist = "fixed", value = x}``): fixed value;
+- ``{dist = "uniform", low, high}``; ``{dist = "loguniform", low, high}`` (low > 0);
+- ``{dist = "normal", mean, std, low, high}``: normal truncated to [low, high] (required);
+- ``{dist = "choice", values = [...], weights = [...]}`` (weights optional);
+- ``{grid = [...]}``, ``{dist = "grid", values = [...]}`` or
+  ``{dist = "grid", low, high, num, scale = "linear" | "log"}``: a grid value.
+
+Grids form a full factorial: with grid sizes s_1..s_k (G = prod s_j), scenario i takes grid
+cell ``i % G`` (row-major, the last grid fastest), so any prefix of G consecutive indices covers
+the grid once; random names are drawn independently on top.
+
+Determinism: scenario i's key is ``fold_in(PRNGKey(seed), i)``; each name draws 53 random bits
+from ``fold_in(key_i, crc32(name))`` and its sensor-noise key is ``fold_in(key_i,
+crc32("__noise__"))``. Only integer bits come from JAX; the transforms (uniform, log, inverse
+normal CDF) run elementwise in float64 numpy / Python, so a scenario's values depend only on
+(seed, i, its spec), never on the batch, chunk size, device or process count.
+
+Validation happens at parse time (`from_dict`), naming the key: unknown names or spec keys,
+bad distributions, and supports that leave a field's physical range (probed by building the
+scenario at every support endpoint, and at every corner of radius x arm.l2 x arm.l3 for the
+reach constraint). `sample` validates the sampled batch again, concretely.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import math
+import statistics
+import zlib
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from anfc_jax.scenario import PAPER_CASES, Scenario, paper_scenario
+
+DISTRIBUTIONS = ("fixed", "uniform", "loguniform", "normal", "choice", "grid")
+_SPEC_KEYS = {
+    "fixed": ({"value"}, set()),
+    "uniform": ({"low", "high"}, set()),
+    "loguniform": ({"low", "high"}, set()),
+    "normal": ({"mean", "std", "low", "high"}, set()),
+    "choice": ({"values"}, {"weights"}),
+    "grid": (set(), {"values", "low", "high", "num", "scale"}),
+}
+_SUB = ("arm", "surface")
+_COUPLED = ("radius", "arm.l2", "arm.l3")  # the reach constraint couples these
+_NOISE_TAG = zlib.crc32(b"__noise__")
+# The fields a paper case sets (see `anfc_jax.scenario.paper_scenario`).
+_CASE_FIELDS = (
+    "stiffness_factor",
+    "mass_factor",
+    "joint_friction_factor",
+    "surface_friction_factor",
+    "noise",
+)
+
+
+def allowed_names(base: Scenario | None = None) -> tuple[str, ...]:
+    """Every name a space may vary: Scenario fields, ``arm.*``, ``surface.*`` and ``case``."""
+    base = Scenario() if base is None else base
+    out = []
+    for f in dataclasses.fields(base):
+        v = getattr(base, f.name)
+        if f.name in _SUB:
+            out += [f"{f.name}.{g.name}" for g in dataclasses.fields(v)]
+        elif not dataclasses.is_dataclass(v):
+            out.append(f.name)
+    return (*out, "case")
+
+
+@dataclasses.dataclass(frozen=True)
+class Dist:
+    """One parsed spec. `kind` is one of DISTRIBUTIONS; `params` its normalised parameters."""
+
+    name: str
+    kind: str
+    params: dict[str, Any]
+
+    @property
+    def support(self) -> list[Any]:
+        """The values that bound what this spec can produce (endpoints, or every value)."""
+        p = self.params
+        if self.kind == "fixed":
+            return [p["value"]]
+        if self.kind in ("choice", "grid"):
+            return list(p["values"])
+        return [p["low"], p["high"]]
+
+    def to_dict(self) -> dict[str, Any]:
+        """The canonical spec (what the manifest records)."""
+        return {"dist": self.kind, **self.params}
+
+
+def _num(name: str, key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ValueError(f"space[{name!r}].{key} = {v!r} must be a finite number")
+    return float(v)
+
+
+def _parse_spec(name: str, spec: Any) -> Dist:
+    is_case = name == "case"
+    if not isinstance(spec, Mapping):
+        if is_case and isinstance(spec, str):
+            return Dist(name, "fixed", {"value": spec})
+        return Dist(name, "fixed", {"value": _num(name, "value", spec)})
+    spec = dict(spec)
+    if "grid" in spec and "dist" not in spec:
+        spec = {"dist": "grid", "values": spec.pop("grid"), **spec}
+    kind = spec.pop("dist", None)
+    if kind not in DISTRIBUTIONS:
+        raise ValueError(
+            f"space[{name!r}].dist = {kind!r} is unknown: allowed {', '.join(DISTRIBUTIONS)} "
+            "(or a bare number for a fixed value, or {grid = [...]})"
+        )
+    required, optional = _SPEC_KEYS[kind]
+    for k in spec:
+        if k not in required | optional:
+            raise ValueError(
+                f"space[{name!r}]: key {k!r} is unknown for dist {kind!r}: allowed "
+                f"{', '.join(sorted(required | optional))}"
+            )
+    for k in sorted(required):
+        if k not in spec:
+            raise ValueError(f"space[{name!r}]: dist {kind!r} needs key {k!r}")
+    if is_case and kind not in ("fixed", "choice", "grid"):
+        raise ValueError(f"space['case'] must be fixed, a choice or a grid of {PAPER_CASES}")
+
+    if kind == "fixed":
+        v = spec["value"]
+        return Dist(name, kind, {"value": v if is_case else _num(name, "value", v)})
+    if kind in ("uniform", "loguniform", "normal"):
+        p = {k: _num(name, k, spec[k]) for k in sorted(required)}
+        if not p["low"] < p["high"]:
+            raise ValueError(
+                f"space[{name!r}]: low = {p['low']:g} must be below high = {p['high']:g}"
+            )
+        if kind == "loguniform" and p["low"] <= 0:
+            raise ValueError(f"space[{name!r}]: loguniform needs low > 0, got {p['low']:g}")
+        if kind == "normal" and p["std"] <= 0:
+            raise ValueError(f"space[{name!r}]: normal needs std > 0, got {p['std']:g}")
+        return Dist(name, kind, p)
+    if kind == "grid" and "values" not in spec:
+        missing = [k for k in ("low", "high", "num") if k not in spec]
+        if missing:
+            raise ValueError(
+                f"space[{name!r}]: a grid needs values = [...] or low, high, num (missing "
+                f"{', '.join(missing)})"
+            )
+        lo, hi = _num(name, "low", spec["low"]), _num(name, "high", spec["high"])
+        num, scale = spec["num"], spec.get("scale", "linear")
+        if isinstance(num, bool) or not isinstance(num, int) or num < 1:
+            raise ValueError(f"space[{name!r}].num = {num!r} must be an integer >= 1")
+        if scale not in ("linear", "log"):
+            raise ValueError(f"space[{name!r}].scale = {scale!r} is unknown: allowed linear, log")
+        if scale == "log" and lo <= 0:
+            raise ValueError(f"space[{name!r}]: a log grid needs low > 0, got {lo:g}")
+        vals = np.geomspace(lo, hi, num) if scale == "log" else np.linspace(lo, hi, num)
+        spec = {"values": [float(v) for v in vals]}
+    values = spec["values"]
+    if not isinstance(values, list | tuple) or not values:
+        raise ValueError(f"space[{name!r}].values must be a non-empty list")
+    if is_case:
+        for v in values:
+            if v not in PAPER_CASES:
+                raise ValueError(
+                    f"space['case'] value {v!r} is unknown: allowed {', '.join(PAPER_CASES)}"
+                )
+        values = list(values)
+    else:
+        values = [_num(name, "values", v) for v in values]
+    p: dict[str, Any] = {"values": values}
+    if kind == "choice" and "weights" in spec:
+        w = spec["weights"]
+        if not isinstance(w, list | tuple) or len(w) != len(values):
+            raise ValueError(
+                f"space[{name!r}].weights must be a list of {len(values)} numbers (one per value)"
+            )
+        w = [_num(name, "weights", x) for x in w]
+        if min(w) < 0 or sum(w) <= 0:
+            raise ValueError(f"space[{name!r}].weights must be >= 0 with a positive sum")
+        p["weights"] = w
+    return Dist(name, kind, p)
+
+
+def _flatten(d: Mapping[str, Any], allowed: tuple[str, ...]) -> dict[str, Any]:
+    """Accept dotted names and nested tables ({"surface": {"stiffness": ...}}) alike."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if k in _SUB and isinstance(v, Mapping) and "dist" not in v and "grid" not in v:
+            for kk, vv in v.items():
+                out[f"{k}.{kk}"] = vv
+        else:
+            out[k] = v
+    for k in out:
+        if k not in allowed:
+            raise ValueError(f"space: unknown name {k!r}: allowed {', '.join(allowed)}")
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("tags",))
+def _derive(seed_key: jax.Array, idx: jax.Array, tags: tuple[int, ...]) -> jax.Array:
+    """(B, n_tags + 1, 2) uint32: per scenario, two random words per tag, then its noise key."""
+
+    def one(i):
+        k = jax.random.fold_in(seed_key, i)
+        words = [jax.random.bits(jax.random.fold_in(k, t), (2,), jnp.uint32) for t in tags]
+        return jnp.stack([*words, jax.random.fold_in(k, _NOISE_TAG)])
+
+    return jax.vmap(one)(idx)
+
+
+class ParameterSpace:
+    """A parsed, validated parameter space over a base Scenario (see module docstring)."""
+
+    def __init__(self, dists: dict[str, Dist], base: Scenario) -> None:
+        self.dists = dists
+        self.base = base
+        self._grid_names = tuple(n for n, d in dists.items() if d.kind == "grid")
+        self._grid_shape = tuple(len(dists[n].params["values"]) for n in self._grid_names)
+        self._random_names = tuple(
+            n for n, d in dists.items() if d.kind in ("uniform", "loguniform", "normal", "choice")
+        )
+        self._tags = tuple(zlib.crc32(n.encode()) for n in self._random_names)
+        if len(set(self._tags) | {_NOISE_TAG}) != len(self._tags) + 1:  # pragma: no cover
+            raise ValueError("space: two names hash to the same stream; rename one")
+        self._validate_supports()
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], base: Scenario | None = None) -> ParameterSpace:
+        """Parse and validate a space table; raises ValueError naming the offending key.
+
+        Args:
+          d: name -> spec (see module docstring), dotted names or nested tables.
+          base: the scenario every unvaried field comes from (default `Scenario()`).
+        """
+        if not isinstance(d, Mapping):
+            raise ValueError(f"space must be a table, got {type(d).__name__}")
+        base = Scenario() if base is None else base
+        flat = _flatten(d, allowed_names(base))
+        dists = {n: _parse_spec(n, s) for n, s in flat.items()}
+        if "case" in dists:
+            clash = [n for n in _CASE_FIELDS if n in dists]
+            if clash:
+                raise ValueError(
+                    f"space['case'] sets {', '.join(_CASE_FIELDS)}; it cannot be combined with "
+                    f"space[{clash[0]!r}]"
+                )
+        return cls(dists, base)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Every name in the space, in declaration order."""
+        return tuple(self.dists)
+
+    @property
+    def varied(self) -> tuple[str, ...]:
+        """The names that take more than one value."""
+        return tuple(n for n, d in self.dists.items() if len(set(map(str, d.support))) > 1)
+
+    @property
+    def grid_size(self) -> int:
+        """Number of grid cells G (1 without grids)."""
+        return int(np.prod(self._grid_shape)) if self._grid_shape else 1
+
+    def to_dict(self) -> dict[str, Any]:
+        """The canonical spec of every name (for manifests)."""
+        return {n: d.to_dict() for n, d in self.dists.items()}
+
+    # --------------------------------------------------------------------- sampling
+
+    def keys(self, seed: int, indices: np.ndarray) -> np.ndarray:
+        """Sensor-noise PRNG keys, (B, 2) uint32: fold_in(fold_in(PRNGKey(seed), i), tag)."""
+        return self._words(seed, indices)[:, -1]
+
+    def sample(self, seed: int, indices: np.ndarray) -> tuple[Scenario, dict[str, np.ndarray]]:
+        """Scenarios `indices` of the sweep with this `seed`.
+
+        Returns:
+          A stacked Scenario (leading axis B = len(indices)), validated concretely, and the
+          value of every name per scenario (float64 arrays; strings for ``case``).
+        """
+        idx = _check_indices(indices)
+        words = self._words(seed, idx)
+        u = _unit(words)
+        values: dict[str, np.ndarray] = {}
+        cell = idx % self.grid_size
+        grid_pos = np.unravel_index(cell, self._grid_shape) if self._grid_shape else ()
+        for n, d in self.dists.items():
+            if d.kind == "grid":
+                pos = grid_pos[self._grid_names.index(n)]
+                values[n] = np.asarray(d.params["values"])[pos]
+            elif d.kind == "fixed":
+                values[n] = np.full(len(idx), d.params["value"])
+            else:
+                values[n] = _transform(d, u[:, self._random_names.index(n)])
+        try:
+            sc = self.build(values, len(idx))
+        except ValueError as e:
+            raise ValueError(f"space: a sampled scenario is not physical: {e}") from None
+        return sc, values
+
+    def build(self, values: Mapping[str, np.ndarray], batch: int) -> Scenario:
+        """The stacked Scenario that sets each name to its per-scenario value (validated)."""
+        sc = jax.tree_util.tree_map(
+            lambda a: np.broadcast_to(np.asarray(a), (batch, *np.shape(a))).copy(), self.base
+        )
+        top: dict[str, Any] = {}
+        sub: dict[str, dict[str, Any]] = {s: {} for s in _SUB}
+        for n, v in values.items():
+            if n == "case":
+                cases = [paper_scenario(str(c)) for c in v]
+                for f in _CASE_FIELDS:
+                    top[f] = np.array([float(getattr(c, f)) for c in cases])
+                continue
+            if "." in n:
+                s, f = n.split(".", 1)
+                shape = np.shape(getattr(getattr(sc, s), f))[1:]
+                col = np.asarray(v, float).reshape(-1, *[1] * len(shape))
+                sub[s][f] = np.broadcast_to(col, (batch, *shape)).copy()
+            else:
+                top[n] = np.asarray(v, float)
+        parts = {s: dataclasses.replace(getattr(sc, s), **sub[s]) for s in _SUB}
+        return dataclasses.replace(sc, **parts, **top)
+
+    def _words(self, seed: int, indices: np.ndarray) -> np.ndarray:
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise ValueError(f"seed = {seed!r} must be a non-negative integer")
+        idx = _check_indices(indices)
+        w = _derive(jax.random.PRNGKey(int(seed)), jnp.asarray(idx, jnp.uint32), self._tags)
+        return np.asarray(w)
+
+    # ------------------------------------------------------------------- validation
+
+    def _validate_supports(self) -> None:
+        """Build the scenario at every support endpoint (and reach corners) to refuse ranges."""
+        low = {n: d.support[0] for n, d in self.dists.items()}
+        rows: list[tuple[str, dict[str, Any]]] = [("every name at its first value", low)]
+        coupled = [n for n in _COUPLED if n in self.dists]
+        for n, d in self.dists.items():
+            for v in d.support[1:]:
+                what = f"space[{n!r}] = {v!r}"
+                if d.kind in ("uniform", "loguniform", "normal"):
+                    what = f"space[{n!r}] high = {v!r}"
+                if n in coupled and len(coupled) > 1:
+                    others = ", ".join(f"{k} = {low[k]!r}" for k in coupled if k != n)
+                    what += f" (with {others})"
+                rows.append((what, {**low, n: v}))
+        corners = itertools.product(*[self.dists[n].support for n in coupled]) if coupled else ()
+        for combo in corners:
+            vals = dict(zip(coupled, combo, strict=True))
+            desc = ", ".join(f"{k} = {v!r}" for k, v in vals.items())
+            rows.append((f"space[{coupled[0]!r}] with {desc}", {**low, **vals}))
+        for what, vals in rows:
+            try:
+                self.build({k: np.asarray([v]) for k, v in vals.items()}, 1)
+            except ValueError as e:
+                if what.startswith("every name"):
+                    what = _first_culprit(self, low, e)
+                raise ValueError(f"{what} makes the plant non-physical: {e}") from None
+
+
+def _first_culprit(space: ParameterSpace, low: dict[str, Any], err: Exception) -> str:
+    """Name the key whose first value breaks the base scenario, for a clear message."""
+    for n, v in low.items():
+        try:
+            space.build({n: np.asarray([v])}, 1)
+        except ValueError:
+            ranged = space.dists[n].kind in ("uniform", "loguniform", "normal")
+            return f"space[{n!r}] {'low ' if ranged else ''}= {v!r}"
+    return "the space"
+
+
+def _check_indices(indices: Any) -> np.ndarray:
+    idx = np.asarray(indices)
+    if idx.ndim != 1 or (idx.size and idx.dtype.kind not in "iu"):
+        raise ValueError("indices must be a 1-D array of integers")
+    idx = idx.astype(np.int64)
+    if idx.size and (idx.min() < 0 or idx.max() >= 2**32):
+        raise ValueError("indices must lie in [0, 2**32)")
+    return idx
+
+
+def _unit(words: np.ndarray) -> np.ndarray:
+    """(B, n) float64 uniforms in [0, 1) with 53 random bits, from two uint32 words each."""
+    w = words[:, :-1].astype(np.uint64)
+    hi, lo = w[..., 0] >> np.uint64(5), w[..., 1] >> np.uint64(6)
+    return (hi * np.uint64(1 << 26) + lo).astype(np.float64) / float(1 << 53)
+
+
+_STD_NORMAL = statistics.NormalDist()
+
+
+def _transform(d: Dist, u: np.ndarray) -> np.ndarray:
+    """Map uniforms u in [0, 1) to the spec's distribution, elementwise in float64."""
+    p = d.params
+    if d.kind == "uniform":
+        return np.clip(p["low"] + u * (p["high"] - p["low"]), p["low"], p["high"])
+    if d.kind == "loguniform":
+        a, b = math.log(p["low"]), math.log(p["high"])
+        return np.clip(np.exp(a + u * (b - a)), p["low"], p["high"])
+    if d.kind == "choice":
+        w = np.asarray(p.get("weights", [1.0] * len(p["values"])), float)
+        cdf = np.cumsum(w) / w.sum()
+        pos = np.minimum(np.searchsorted(cdf, u, side="right"), len(w) - 1)
+        return np.asarray(p["values"])[pos]
+    # truncated normal by inverse CDF; reflect so the tail we invert is the lower one (precise)
+    m, s, lo, hi = p["mean"], p["std"], p["low"], p["high"]
+    flip = (lo - m) / s > 0
+    a, b = ((m - hi) / s, (m - lo) / s) if flip else ((lo - m) / s, (hi - m) / s)
+    pa, pb = _STD_NORMAL.cdf(a), _STD_NORMAL.cdf(b)
+    q = np.clip(pa + u * (pb - pa), 1e-300, 1.0 - 1e-16)
+    z = np.array([_STD_NORMAL.inv_cdf(float(x)) for x in q])
+    return np.clip(m + s * (-z if flip else z), lo, hi)

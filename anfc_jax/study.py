@@ -1,0 +1,195 @@
+"""The paper's simulation study (sec. 6) from one call: six cases, ANFC against computed torque.
+
+`run_paper_study` simulates the six cases with three controllers (ANFC with the working preset or
+user gains, ANFC with the printed gains, computed torque), one compiled `vmap` per controller,
+writes the metrics table (CSV and JSON) and the figures, and returns the table rows.
+`register` adds the `anfc paper` subcommand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from anfc_jax.controllers import CtmGains, Gains
+from anfc_jax.gains_io import load_gains
+from anfc_jax.metrics import METRIC_NAMES
+from anfc_jax.scenario import PAPER_CASES, paper_scenario, stack_scenarios
+from anfc_jax.sim import INTEGRATORS, Trajectory, simulate_batch
+
+# (label, controller kind, gains); gains None means the default for that kind
+DEFAULT_CONTROLLERS = ("anfc", "anfc_paper", "ctm")
+
+
+def _controllers(gains: Any) -> dict[str, tuple[str, Any]]:
+    anfc_gains = gains if isinstance(gains, Gains) else Gains.working()
+    ctm_gains = gains if isinstance(gains, CtmGains) else CtmGains()
+    return {
+        "anfc": ("anfc", anfc_gains),
+        "anfc_paper": ("anfc", Gains.paper()),
+        "ctm": ("ctm", ctm_gains),
+    }
+
+
+def run_paper_study(
+    out_dir: str | Path | None,
+    *,
+    gains: Gains | CtmGains | None = None,
+    cases: tuple[str, ...] = PAPER_CASES,
+    controllers: tuple[str, ...] = DEFAULT_CONTROLLERS,
+    dt: float = 1e-3,
+    duration: float = 10.0,
+    transient: float = 2.0,
+    integrator: str = "semi_implicit_euler",
+    dtype: str = "float32",
+    seed: int = 0,
+    figures: bool = True,
+    verbose: bool = True,
+) -> tuple[list[dict[str, Any]], dict[str, Trajectory]]:
+    """Run the study; returns (metrics rows, {controller label: batched Trajectory})."""
+    for c in cases:
+        paper_scenario(c)  # validates the name
+    table = _controllers(gains)
+    for c in controllers:
+        if c not in table:
+            raise ValueError(f"controller {c!r} is unknown: allowed {', '.join(table)}")
+    batch = stack_scenarios([paper_scenario(c) for c in cases])
+    key = jax.random.PRNGKey(seed)
+    rows: list[dict[str, Any]] = []
+    trajs: dict[str, Trajectory] = {}
+    for label in controllers:
+        kind, g = table[label]
+        t0 = time.perf_counter()
+        traj = simulate_batch(
+            batch, kind, gains=g, dt=dt, duration=duration, key=key,
+            integrator=integrator, dtype=dtype, transient=transient,
+        )
+        jax.block_until_ready(traj.x)
+        wall = time.perf_counter() - t0
+        trajs[label] = traj
+        m = {k: np.asarray(v) for k, v in traj.metrics.items()}
+        for i, case in enumerate(cases):
+            row: dict[str, Any] = {"case": case, "controller": label}
+            for name in METRIC_NAMES:
+                v = m[name][i]
+                row[name] = bool(v) if name == "diverged" else float(v)
+            rows.append(row)
+        if verbose:
+            print(f"  {label}: {len(cases)} cases in {wall:.1f} s (compile included)", flush=True)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        write_table(rows, out)
+        if figures:
+            write_figures(trajs, cases, out)
+    return rows, trajs
+
+
+def write_table(rows: list[dict[str, Any]], out: Path) -> None:
+    """metrics.csv and metrics.json in `out`."""
+    with open(out / "metrics.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    (out / "metrics.json").write_text(json.dumps(rows, indent=2, allow_nan=True) + "\n")
+
+
+def write_figures(trajs: dict[str, Trajectory], cases: tuple[str, ...], out: Path) -> None:
+    """One 3x3 PNG per case and controller, and one comparison PNG per case."""
+    from anfc_jax.plots import comparison_figure, member, scenario_figure
+
+    fig_dir = out / "figures"
+    fig_dir.mkdir(exist_ok=True)
+    for i, case in enumerate(cases):
+        members = {label: member(tr, i) for label, tr in trajs.items()}
+        for label, tr in members.items():
+            scenario_figure(tr, f"{case} - {label}", fig_dir / f"{case}_{label}.png")
+        comparison_figure(members, case, fig_dir / f"{case}_comparison.png")
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    """A Markdown table of the headline metrics (mm, N)."""
+    head = (
+        "| case | controller | RMS pos (mm) | max pos (mm) | RMS force (N) | max force (N) "
+        "| contact loss | peak torque (N m) | diverged (t) |"
+    )
+    lines = [head, "|" + "---|" * 9]
+    for r in rows:
+        div = f"yes ({r['divergence_time']:.2f} s)" if r["diverged"] else "no"
+        lines.append(
+            f"| {r['case']} | {r['controller']} | {1e3 * r['rms_position_error']:.2f} "
+            f"| {1e3 * r['max_position_error']:.2f} | {r['rms_force_error']:.3f} "
+            f"| {r['max_force_error']:.2f} | {r['contact_loss_fraction']:.3f} "
+            f"| {r['peak_torque']:.1f} | {div} |"
+        )
+    return "\n".join(lines)
+
+
+def _run(args: argparse.Namespace) -> int:
+    gains = load_gains(args.gains) if args.gains else None
+    print(f"anfc paper: {len(args.cases)} cases x {len(args.controllers)} controllers -> {args.out}")
+    rows, _ = run_paper_study(
+        args.out,
+        gains=gains,
+        cases=tuple(args.cases),
+        controllers=tuple(args.controllers),
+        dt=args.dt,
+        duration=args.duration,
+        transient=args.transient,
+        integrator=args.integrator,
+        dtype=args.dtype,
+        seed=args.seed,
+        figures=not args.no_figures,
+    )
+    print(format_table(rows))
+    print(f"wrote {args.out}/metrics.csv, metrics.json" + ("" if args.no_figures else ", figures/"))
+    return 0
+
+
+def register(sub: Any) -> None:
+    """Add the `paper` subcommand."""
+    p = sub.add_parser(
+        "paper",
+        help="reproduce the paper's study: six cases, ANFC vs computed torque, with figures",
+        description=(
+            "Simulate the paper's six cases (nominal, +100%% stiffness, mass, joint friction, "
+            "surface friction at t = 5 s, and 10%% sensor noise) with ANFC (working preset or "
+            "--gains), ANFC with the printed gains, and computed torque. Writes metrics.csv, "
+            "metrics.json and figures/ to --out and prints the table."
+        ),
+    )
+    p.add_argument("--out", type=Path, default=Path("anfc-paper"), help="output directory")
+    p.add_argument(
+        "--gains", type=Path, default=None,
+        help="gains file (JSON/TOML, e.g. from `anfc tune`) replacing the working ANFC preset "
+        "(or the computed-torque gains if it says controller = 'ctm')",
+    )
+    p.add_argument(
+        "--cases", nargs="+", default=list(PAPER_CASES), choices=PAPER_CASES,
+        metavar="CASE", help=f"subset of cases (default all: {', '.join(PAPER_CASES)})",
+    )
+    p.add_argument(
+        "--controllers", nargs="+", default=list(DEFAULT_CONTROLLERS),
+        choices=DEFAULT_CONTROLLERS, metavar="CTRL",
+        help="anfc (working preset or --gains), anfc_paper (printed gains), ctm (default all)",
+    )
+    p.add_argument("--dt", type=float, default=1e-3, help="time step in s (default 1e-3)")
+    p.add_argument("--duration", type=float, default=10.0, help="simulated time in s (default 10)")
+    p.add_argument(
+        "--transient", type=float, default=2.0,
+        help="metrics are computed over t >= transient, in s (default 2)",
+    )
+    p.add_argument("--integrator", choices=INTEGRATORS, default="semi_implicit_euler",
+                   help="plant integrator (default semi_implicit_euler)")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
+                   help="float32 (default, fast) or float64 (turns on 64-bit JAX)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the sensor noise")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.set_defaults(run=_run)

@@ -1,0 +1,27 @@
+"""Shared, session-scoped rollouts: each compiled function is built once for the whole suite."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+import anfc_jax as anfc  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def paper_batch() -> anfc.Scenario:
+    return anfc.stack_scenarios([anfc.paper_scenario(c) for c in anfc.PAPER_CASES])
+
+
+@pytest.fixture(scope="session")
+def paper_runs(paper_batch) -> dict[str, anfc.Trajectory]:
+    """The six paper cases, 10 s, working ANFC preset and computed torque, recorded."""
+    key = jax.random.PRNGKey(0)
+    return {
+        "anfc": anfc.simulate_batch(paper_batch, "anfc", key=key),
+        "ctm": anfc.simulate_batch(paper_batch, "ctm", key=key),
+    }

@@ -114,9 +114,7 @@ def check_range(
         lo_s = "-inf" if lo is None else f"{lo:g}"
         hi_s = "inf" if hi is None else f"{hi:g}"
         rng = f"{'(' if lo_open or lo is None else '['}{lo_s}, {hi_s}{')' if hi_open or hi is None else ']'}"
-        raise ValueError(
-            f"{owner}.{name} = {np.ravel(bad)[0]:g} is out of range: allowed {rng}"
-        )
+        raise ValueError(f"{owner}.{name} = {np.ravel(bad)[0]:g} is out of range: allowed {rng}")
 
 
 def cast_floats(tree: T, dtype: Any) -> T:

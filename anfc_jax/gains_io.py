@@ -26,7 +26,9 @@ def gains_to_dict(gains: Gains | CtmGains) -> dict[str, Any]:
     for f in dataclasses.fields(gains):
         v = getattr(gains, f.name)
         if dataclasses.is_dataclass(v):
-            out[f.name] = {g.name: np.asarray(getattr(v, g.name)).tolist() for g in dataclasses.fields(v)}
+            out[f.name] = {
+                g.name: np.asarray(getattr(v, g.name)).tolist() for g in dataclasses.fields(v)
+            }
         else:
             out[f.name] = np.asarray(v).tolist()
     return out
@@ -43,14 +45,18 @@ def gains_from_dict(d: dict[str, Any]) -> Gains | CtmGains:
     kwargs: dict[str, Any] = {}
     for k, v in d.items():
         if k not in names:
-            raise ValueError(f"gains.{k} is not a field of {type(base).__name__}: allowed {sorted(names)}")
+            raise ValueError(
+                f"gains.{k} is not a field of {type(base).__name__}: allowed {sorted(names)}"
+            )
         if k in _NESTED:
             sub = getattr(base, k)
             sub_names = {f.name for f in dataclasses.fields(sub)}
             for kk in v:
                 if kk not in sub_names:
                     raise ValueError(f"gains.{k}.{kk} is unknown: allowed {sorted(sub_names)}")
-            kwargs[k] = dataclasses.replace(sub, **{kk: np.asarray(vv, float) for kk, vv in v.items()})
+            kwargs[k] = dataclasses.replace(
+                sub, **{kk: np.asarray(vv, float) for kk, vv in v.items()}
+            )
         else:
             kwargs[k] = np.asarray(v, float)
     return dataclasses.replace(base, **kwargs)

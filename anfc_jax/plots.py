@@ -148,9 +148,7 @@ def scenario_figure(traj: Trajectory, title: str, path: str | Path) -> Path:
     return path
 
 
-def comparison_figure(
-    trajs: dict[str, Trajectory], case: str, path: str | Path
-) -> Path:
+def comparison_figure(trajs: dict[str, Trajectory], case: str, path: str | Path) -> Path:
     """Position and force error over time of several controllers on one case."""
     import matplotlib
 

@@ -24,9 +24,7 @@ def circle_reference(
     T = jnp.maximum(ramp_time, 1e-9)
     u = jnp.clip(t / T, 0.0, 1.0)
     ramping = t < T
-    phi = jnp.where(
-        ramping, angular_speed * T * (u**3 - 0.5 * u**4), angular_speed * (t - 0.5 * T)
-    )
+    phi = jnp.where(ramping, angular_speed * T * (u**3 - 0.5 * u**4), angular_speed * (t - 0.5 * T))
     omega = angular_speed * jnp.where(ramping, 3 * u**2 - 2 * u**3, 1.0)
     alpha = angular_speed * jnp.where(ramping, (6 * u - 6 * u**2) / T, 0.0)
     c, s = jnp.cos(phi), jnp.sin(phi)

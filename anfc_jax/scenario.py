@@ -83,8 +83,10 @@ class Scenario:
         def factor(f: Array) -> Array:
             return jnp.where(after, f, 1.0)
 
-        fm, fj, fs = factor(self.mass_factor), factor(self.joint_friction_factor), factor(
-            self.surface_friction_factor
+        fm, fj, fs = (
+            factor(self.mass_factor),
+            factor(self.joint_friction_factor),
+            factor(self.surface_friction_factor),
         )
         arm = dataclasses.replace(
             self.arm,

@@ -68,8 +68,15 @@ def run_paper_study(
         kind, g = table[label]
         t0 = time.perf_counter()
         traj = simulate_batch(
-            batch, kind, gains=g, dt=dt, duration=duration, key=key,
-            integrator=integrator, dtype=dtype, transient=transient,
+            batch,
+            kind,
+            gains=g,
+            dt=dt,
+            duration=duration,
+            key=key,
+            integrator=integrator,
+            dtype=dtype,
+            transient=transient,
         )
         jax.block_until_ready(traj.x)
         wall = time.perf_counter() - t0
@@ -134,7 +141,9 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 
 def _run(args: argparse.Namespace) -> int:
     gains = load_gains(args.gains) if args.gains else None
-    print(f"anfc paper: {len(args.cases)} cases x {len(args.controllers)} controllers -> {args.out}")
+    print(
+        f"anfc paper: {len(args.cases)} cases x {len(args.controllers)} controllers -> {args.out}"
+    )
     rows, _ = run_paper_study(
         args.out,
         gains=gains,
@@ -167,29 +176,48 @@ def register(sub: Any) -> None:
     )
     p.add_argument("--out", type=Path, default=Path("anfc-paper"), help="output directory")
     p.add_argument(
-        "--gains", type=Path, default=None,
+        "--gains",
+        type=Path,
+        default=None,
         help="gains file (JSON/TOML, e.g. from `anfc tune`) replacing the working ANFC preset "
         "(or the computed-torque gains if it says controller = 'ctm')",
     )
     p.add_argument(
-        "--cases", nargs="+", default=list(PAPER_CASES), choices=PAPER_CASES,
-        metavar="CASE", help=f"subset of cases (default all: {', '.join(PAPER_CASES)})",
+        "--cases",
+        nargs="+",
+        default=list(PAPER_CASES),
+        choices=PAPER_CASES,
+        metavar="CASE",
+        help=f"subset of cases (default all: {', '.join(PAPER_CASES)})",
     )
     p.add_argument(
-        "--controllers", nargs="+", default=list(DEFAULT_CONTROLLERS),
-        choices=DEFAULT_CONTROLLERS, metavar="CTRL",
+        "--controllers",
+        nargs="+",
+        default=list(DEFAULT_CONTROLLERS),
+        choices=DEFAULT_CONTROLLERS,
+        metavar="CTRL",
         help="anfc (working preset or --gains), anfc_paper (printed gains), ctm (default all)",
     )
     p.add_argument("--dt", type=float, default=1e-3, help="time step in s (default 1e-3)")
     p.add_argument("--duration", type=float, default=10.0, help="simulated time in s (default 10)")
     p.add_argument(
-        "--transient", type=float, default=2.0,
+        "--transient",
+        type=float,
+        default=2.0,
         help="metrics are computed over t >= transient, in s (default 2)",
     )
-    p.add_argument("--integrator", choices=INTEGRATORS, default="semi_implicit_euler",
-                   help="plant integrator (default semi_implicit_euler)")
-    p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
-                   help="float32 (default, fast) or float64 (turns on 64-bit JAX)")
+    p.add_argument(
+        "--integrator",
+        choices=INTEGRATORS,
+        default="semi_implicit_euler",
+        help="plant integrator (default semi_implicit_euler)",
+    )
+    p.add_argument(
+        "--dtype",
+        choices=("float32", "float64"),
+        default="float32",
+        help="float32 (default, fast) or float64 (turns on 64-bit JAX)",
+    )
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the sensor noise")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.set_defaults(run=_run)

@@ -85,7 +85,9 @@ def test_mass_matrix_symmetric_positive_definite():
 
 def test_mdot_minus_2c_is_skew():
     for q, qd in zip(QS[:10], QDS[:10], strict=True):
-        _, Mdot = jax.jvp(lambda qq: anfc.mass_matrix(ARM, qq), (jnp.asarray(q),), (jnp.asarray(qd),))
+        _, Mdot = jax.jvp(
+            lambda qq: anfc.mass_matrix(ARM, qq), (jnp.asarray(q),), (jnp.asarray(qd),)
+        )
         S = np.asarray(Mdot - 2.0 * anfc.coriolis_matrix(ARM, q, qd))
         np.testing.assert_allclose(S, -S.T, atol=1e-5)
         assert np.abs(S).max() > 1e-3  # not trivially zero
@@ -94,20 +96,33 @@ def test_mdot_minus_2c_is_skew():
 def test_forward_kinematics_and_jacobian_consistent_with_autodiff():
     for q, qd in zip(QS[:10], QDS[:10], strict=True):
         q = jnp.asarray(q)
-        np.testing.assert_allclose(anfc.forward_kinematics(ARM, q), _joint_points(ARM, q)[1], atol=1e-6)
         np.testing.assert_allclose(
-            anfc.jacobian(ARM, q), jax.jacfwd(lambda qq: anfc.forward_kinematics(ARM, qq))(q), atol=1e-5
+            anfc.forward_kinematics(ARM, q), _joint_points(ARM, q)[1], atol=1e-6
+        )
+        np.testing.assert_allclose(
+            anfc.jacobian(ARM, q),
+            jax.jacfwd(lambda qq: anfc.forward_kinematics(ARM, qq))(q),
+            atol=1e-5,
         )
         # Jdot qd: the tip acceleration at zero joint acceleration
         k = arm_mod.kinematics(ARM, *q)
         jdqd = jnp.stack(arm_mod.jacobian_dot_qd(ARM, k, *jnp.asarray(qd)))
-        _, jd = jax.jvp(lambda qq: anfc.jacobian(ARM, qq) @ jnp.asarray(qd), (q,), (jnp.asarray(qd),))
+        _, jd = jax.jvp(
+            lambda qq, v=jnp.asarray(qd): anfc.jacobian(ARM, qq) @ v, (q,), (jnp.asarray(qd),)
+        )
         np.testing.assert_allclose(jdqd, jd, atol=1e-5)
         # closed-form J^{-1} v and J^T f agree with the matrix
         v = jnp.asarray(qd)
         Jm = anfc.jacobian(ARM, q)
-        np.testing.assert_allclose(jnp.stack(arm_mod.jacobian_inverse_apply(ARM, k, *v)), jnp.linalg.solve(Jm, v), rtol=1e-4, atol=1e-4)
-        np.testing.assert_allclose(jnp.stack(arm_mod.jacobian_transpose_apply(ARM, k, *v)), Jm.T @ v, atol=1e-5)
+        np.testing.assert_allclose(
+            jnp.stack(arm_mod.jacobian_inverse_apply(ARM, k, *v)),
+            jnp.linalg.solve(Jm, v),
+            rtol=1e-4,
+            atol=1e-4,
+        )
+        np.testing.assert_allclose(
+            jnp.stack(arm_mod.jacobian_transpose_apply(ARM, k, *v)), Jm.T @ v, atol=1e-5
+        )
 
 
 def test_gravity_is_gradient_of_potential_energy():
@@ -129,15 +144,27 @@ def test_paper_printed_entries_match_and_m11_misprint_is_corrected():
         m22 = m3 * l3 * l2 * c3 + m3 * l3**2 / 3 + m3 * l2**2 + m2 * l2**2 / 3
         m23 = 0.5 * m3 * l3 * l2 * c3 + m3 * l3**2 / 3
         m33 = m3 * l3**2 / 3
-        np.testing.assert_allclose([M[1, 1], M[1, 2], M[2, 1], M[2, 2]], [m22, m23, m23, m33], rtol=1e-5)
+        np.testing.assert_allclose(
+            [M[1, 1], M[1, 2], M[2, 1], M[2, 2]], [m22, m23, m23, m33], rtol=1e-5
+        )
         np.testing.assert_allclose([M[0, 1], M[0, 2]], [0.0, 0.0])
-        g = 9.81 * np.array([0.0, m3 * (l3 * c23 / 2 + l2 * c2) + m2 * l2 * c2 / 2, m3 * l3 * c23 / 2])
+        g = 9.81 * np.array(
+            [0.0, m3 * (l3 * c23 / 2 + l2 * c2) + m2 * l2 * c2 / 2, m3 * l3 * c23 / 2]
+        )
         np.testing.assert_allclose(anfc.gravity(p, q), g, rtol=1e-5, atol=1e-5)
         printed_m11 = (
-            m3 * l3 * l2 * c2 * c3 + m3 * l2**2 * c2**2 + 2 / 3 * m1 * l1**2
-            + m3 * l3**2 * c2**2 / 3 + m2 * l2**2 * c2**2 / 3
+            m3 * l3 * l2 * c2 * c3
+            + m3 * l2**2 * c2**2
+            + 2 / 3 * m1 * l1**2
+            + m3 * l3**2 * c2**2 / 3
+            + m2 * l2**2 * c2**2 / 3
         )
-        correct_m11 = 2 / 3 * m1 * l1**2 + (m3 + m2 / 3) * l2**2 * c2**2 + m3 * l2 * l3 * c2 * c23 + m3 * l3**2 * c23**2 / 3
+        correct_m11 = (
+            2 / 3 * m1 * l1**2
+            + (m3 + m2 / 3) * l2**2 * c2**2
+            + m3 * l2 * l3 * c2 * c23
+            + m3 * l3**2 * c23**2 / 3
+        )
         np.testing.assert_allclose(M[0, 0], correct_m11, rtol=1e-5)
         worst_misprint = max(worst_misprint, abs(printed_m11 - M[0, 0]))
     assert worst_misprint > 0.1  # the printed M11 is really different (NOTES: up to 0.47 kg m^2)
@@ -158,5 +185,7 @@ def test_cartesian_quantities_consistent_with_joint_space():
     k = arm_mod.kinematics(ARM, *q)
     xdd = J @ qdd + jnp.stack(arm_mod.jacobian_dot_qd(ARM, k, *qd))
     f = anfc.cartesian_mass_matrix(ARM, q) @ xdd + anfc.cartesian_bias(ARM, q, qd)
-    tau = anfc.mass_matrix(ARM, q) @ qdd + anfc.bias_forces(ARM, q, qd) + anfc.joint_friction(ARM, qd)
+    tau = (
+        anfc.mass_matrix(ARM, q) @ qdd + anfc.bias_forces(ARM, q, qd) + anfc.joint_friction(ARM, qd)
+    )
     np.testing.assert_allclose(J.T @ f, tau, rtol=1e-3, atol=1e-3)

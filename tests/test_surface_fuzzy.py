@@ -44,7 +44,9 @@ def test_friction_opposes_motion_and_scales_with_normal_force():
     fs1, fs2 = anfc.stribeck_friction(SURF, v1, v2, jnp.array(10.0))
     assert float(fs1 * v1 + fs2 * v2) > 0  # f_s along v, so the force on the tip (-f_s) opposes
     mag = float(jnp.hypot(fs1, fs2))
-    np.testing.assert_allclose(mag, float(stribeck_coefficient(SURF, jnp.array(0.5))) * 10.0, rtol=1e-3)
+    np.testing.assert_allclose(
+        mag, float(stribeck_coefficient(SURF, jnp.array(0.5))) * 10.0, rtol=1e-3
+    )
     g1, g2 = anfc.stribeck_friction(SURF, v1, v2, jnp.array(20.0))
     np.testing.assert_allclose([g1, g2], [2 * fs1, 2 * fs2], rtol=1e-5)
 
@@ -56,7 +58,9 @@ def test_stiffness_estimate_guarded():
     for f, pen in ((10.0, 0.0), (0.0, 1e-3), (0.0, 0.0), (10.0, -1e-3)):
         held = anfc.stiffness_estimate(jnp.array(5e3), jnp.array(f), jnp.array(pen), **kw)
         assert float(held) == 5e3
-    grad = jax.grad(lambda p: anfc.stiffness_estimate(jnp.array(5e3), jnp.array(10.0), p, **kw))(0.0)
+    grad = jax.grad(lambda p: anfc.stiffness_estimate(jnp.array(5e3), jnp.array(10.0), p, **kw))(
+        0.0
+    )
     assert np.isfinite(grad)
 
 
@@ -90,4 +94,6 @@ def test_grid_inference_equals_explicit_product_rule():
             fuzzy.normalised_memberships(jnp.array(b), c2, w2),
             fuzzy.normalised_memberships(jnp.array(a), c1, w1),
         )
-        np.testing.assert_allclose(float(fuzzy.defuzzify(jnp.asarray(y), eta)), num / den, rtol=1e-4)
+        np.testing.assert_allclose(
+            float(fuzzy.defuzzify(jnp.asarray(y), eta)), num / den, rtol=1e-4
+        )

@@ -1,0 +1,79 @@
+"""The `anfc` command: help texts and a tiny `anfc paper` run that writes table and figures."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from anfc_jax import cli
+
+
+def test_help_explains_every_option(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    out = capsys.readouterr().out
+    assert "paper" in out and "--cache-dir" in out
+    with pytest.raises(SystemExit):
+        cli.main(["paper", "--help"])
+    out = capsys.readouterr().out
+    for opt in (
+        "--out",
+        "--gains",
+        "--cases",
+        "--controllers",
+        "--dt",
+        "--duration",
+        "--transient",
+        "--integrator",
+        "--dtype",
+        "--seed",
+        "--no-figures",
+    ):
+        assert opt in out
+
+
+def test_paper_command_writes_table_and_figures(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = cli.main(
+        [
+            "--cache-dir",
+            str(tmp_path / "cache"),
+            "paper",
+            "--out",
+            str(out),
+            "--cases",
+            "nominal",
+            "mass",
+            "--controllers",
+            "anfc",
+            "ctm",
+            "--duration",
+            "0.3",
+            "--transient",
+            "0.1",
+        ]
+    )
+    assert rc == 0
+    with open(out / "metrics.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["case"], r["controller"]) for r in rows] == [
+        ("nominal", "anfc"),
+        ("mass", "anfc"),
+        ("nominal", "ctm"),
+        ("mass", "ctm"),
+    ]
+    data = json.loads((out / "metrics.json").read_text())
+    assert set(data[0]) >= {"rms_position_error", "rms_force_error", "diverged", "peak_torque"}
+    figs = sorted(p.name for p in (out / "figures").iterdir())
+    assert "mass_anfc.png" in figs and "nominal_comparison.png" in figs
+    assert (out / "figures" / "mass_ctm.png").stat().st_size > 10_000
+    assert "| mass | ctm |" in capsys.readouterr().out
+
+
+def test_paper_command_rejects_bad_gains_file(tmp_path):
+    bad = tmp_path / "g.json"
+    bad.write_text(json.dumps({"controller": "anfc", "Kay": [1, 2, 3]}))
+    with pytest.raises(ValueError, match="gains.Kay"):
+        cli.main(["--no-cache", "paper", "--out", str(tmp_path / "o"), "--gains", str(bad)])

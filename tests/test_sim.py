@@ -1,0 +1,223 @@
+"""The closed loop: batching, divergence containment, bad input, gradients, recorded signals."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import anfc_jax as anfc
+from anfc_jax import fuzzy
+
+SHORT = dict(duration=0.6, transient=0.2)
+
+
+@pytest.fixture(scope="module")
+def varied():
+    """Three scenarios that differ in several numeric fields (nested ones included)."""
+    base = anfc.paper_scenario("nominal")
+    return [
+        base,
+        dataclasses.replace(
+            base, radius=0.9, arm=anfc.ArmParams(m2=1.5), change_time=0.3, mass_factor=1.5
+        ),
+        dataclasses.replace(
+            base,
+            force=15.0,
+            surface=anfc.SurfaceParams(stiffness=5e3, g0=0.3),
+            noise=0.1,
+            change_time=0.2,
+            surface_friction_factor=2.0,
+        ),
+    ]
+
+
+def test_batch_equals_loop_of_single_runs(varied):
+    key = jax.random.PRNGKey(3)
+    rb = anfc.simulate_batch(anfc.stack_scenarios(varied), key=key, **SHORT)
+    for i, sc in enumerate(varied):
+        r = anfc.simulate(sc, key=key, **SHORT)
+        np.testing.assert_allclose(rb.x[i], r.x, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(rb.f_e[i], r.f_e, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(rb.w[i], r.w, rtol=1e-4, atol=1e-4)
+        for name in ("rms_position_error", "rms_force_error"):
+            np.testing.assert_allclose(rb.metrics[name][i], r.metrics[name], rtol=2e-3)
+    # and the members really differ
+    assert float(jnp.abs(rb.f_e[2] - rb.f_e[0]).max()) > 1.0
+
+
+def test_output_shapes_and_true_vs_measured_signals(varied):
+    r = anfc.simulate(varied[2], key=jax.random.PRNGKey(0), **SHORT)
+    T = 600
+    assert r.t.shape == (T,) and r.x.shape == (T, 3) and r.x_des.shape == (T, 3)
+    assert r.f_e.shape == (T,) and r.f_des.shape == (T,) and r.tau.shape == (T, 3)
+    assert r.w.shape == (T, 3, 9) and r.theta.shape == (T, 2, 7)
+    # the noisy case: measurements differ from the true signals by the documented noise
+    f_noise = np.asarray(r.f_meas - r.f_e)
+    np.testing.assert_allclose(f_noise.std(), 0.1 * 15.0, rtol=0.15)
+    x_noise = np.asarray(r.x_meas - r.x)
+    assert 0 < np.abs(x_noise).max() < 1e-3
+
+
+def test_noise_depends_only_on_the_key(varied):
+    sc = varied[2]
+    a = anfc.simulate(sc, key=jax.random.PRNGKey(1), **SHORT)
+    b = anfc.simulate(sc, key=jax.random.PRNGKey(1), **SHORT)
+    c = anfc.simulate(sc, key=jax.random.PRNGKey(2), **SHORT)
+    np.testing.assert_array_equal(a.f_meas, b.f_meas)
+    assert not np.allclose(a.f_meas, c.f_meas)
+
+
+def test_diverging_member_is_flagged_and_contained(varied):
+    """A diverging scenario (explicitly unstable: a 1e9 N/m surface at dt = 1 ms) is flagged,
+    its NaNs stay in its own row, and its neighbours are bitwise what they are without it."""
+    bad = dataclasses.replace(varied[0], surface=anfc.SurfaceParams(stiffness=1e9))
+    with_bad = anfc.stack_scenarios([varied[1], bad, varied[2]])
+    without = anfc.stack_scenarios([varied[1], varied[0], varied[2]])
+    key = jax.random.PRNGKey(3)
+    rb = anfc.simulate_batch(with_bad, key=key, **SHORT)
+    rg = anfc.simulate_batch(without, key=key, **SHORT)
+    m = rb.metrics
+    assert bool(m["diverged"][1]) and not bool(m["diverged"][0]) and not bool(m["diverged"][2])
+    assert 0 < float(m["divergence_time"][1]) < 0.6
+    assert np.isinf(float(m["rms_position_error"][1]))
+    assert np.all(np.isfinite(np.asarray(rb.x[0]))) and np.all(np.isfinite(np.asarray(rb.x[2])))
+    for i in (0, 2):
+        np.testing.assert_array_equal(rb.x[i], rg.x[i])
+        np.testing.assert_array_equal(rb.tau[i], rg.tau[i])
+        for k in anfc.METRIC_NAMES:
+            np.testing.assert_array_equal(m[k][i], rg.metrics[k][i])
+
+
+def test_in_scan_metrics_agree_with_recorded_trajectory(paper_runs):
+    for label, r in paper_runs.items():
+        t = np.asarray(r.t)
+        win = t >= 2.0
+        x, xd = np.asarray(r.x), np.asarray(r.x_des)
+        err = np.hypot(x[..., 0] - xd[..., 0], x[..., 1] - xd[..., 1])[:, win]
+        ferr = (np.asarray(r.f_e) - np.asarray(r.f_des))[:, win]
+        ok = ~np.asarray(r.metrics["diverged"])
+        np.testing.assert_allclose(
+            np.asarray(r.metrics["rms_position_error"])[ok],
+            np.sqrt((err**2).mean(1))[ok],
+            rtol=1e-3,
+            err_msg=label,
+        )
+        np.testing.assert_allclose(
+            np.asarray(r.metrics["max_force_error"])[ok],
+            np.abs(ferr).max(1)[ok],
+            rtol=1e-4,
+            err_msg=label,
+        )
+        np.testing.assert_allclose(
+            np.asarray(r.metrics["peak_torque"])[ok],
+            np.abs(np.asarray(r.tau)).max((1, 2))[ok],
+            rtol=1e-5,
+        )
+
+
+def test_lyapunov_terms(paper_runs):
+    """V_s = 1/2 s^T M_x s >= 0 (checked against the matrix API), and -s^T K s <= 0."""
+    r = paper_runs["anfc"]
+    i, k = anfc.PAPER_CASES.index("mass"), 7000  # after the mass change at 5 s
+    sc = dataclasses.replace(anfc.paper_scenario("mass"))
+    arm_t, _ = sc.plant_at(jnp.array(7.0))
+    q = anfc.inverse_kinematics(arm_t, jnp.asarray(r.x[i, k]))
+    s = np.asarray(r.s[i, k]) * np.array([1.0, 1.0, -1.0])  # hybrid -> Cartesian
+    V = 0.5 * s @ np.asarray(anfc.cartesian_mass_matrix(arm_t, q)) @ s
+    np.testing.assert_allclose(float(r.V_s[i, k]), V, rtol=2e-3)
+    assert float(jnp.min(r.V_s)) >= 0.0
+    assert float(jnp.max(r.sKs)) <= 0.0
+    np.testing.assert_allclose(
+        np.asarray(r.V_s_dot[i, 1:-1]),
+        (np.asarray(r.V_s[i, 2:]) - np.asarray(r.V_s[i, :-2])) / 2e-3,
+        rtol=1e-4,
+        atol=1e-6,
+    )
+
+
+def test_adaptation_follows_eq_46_with_the_exact_plant():
+    """No change, no noise, no leakage: w(t+dt) - w(t) = dt Gamma s eta, rule by rule."""
+    g = dataclasses.replace(anfc.Gains.working(), leak_w=jnp.zeros(3), leak_theta=jnp.zeros(2))
+    r = anfc.simulate(anfc.paper_scenario("nominal"), gains=g, **SHORT)
+    dt = 1e-3
+    dw = np.asarray(r.w[1:] - r.w[:-1])
+    mf = g.memberships
+    x = np.asarray(r.x_meas)[:-1]
+    s = np.asarray(r.s)[:-1]
+    norm_sets = fuzzy.normalised_memberships(
+        jnp.linalg.norm(x, axis=-1), mf.norm_centres, mf.norm_widths
+    )
+    s_sets = fuzzy.normalised_memberships(jnp.asarray(s), mf.s_centres, mf.s_widths)  # (T, 3, 3)
+    eta = np.asarray(fuzzy.grid_firing_strengths(s_sets, norm_sets[:, None, :]))  # (T, 3, 9)
+    expected = dt * np.asarray(g.Gamma)[None, :, None] * s[:, :, None] * eta
+    np.testing.assert_allclose(dw, expected, rtol=2e-2, atol=2e-6)
+    # the weights move with the sign of s_i (eq. 46) wherever they move noticeably
+    big = np.abs(expected) > 1e-4
+    assert big.sum() > 100
+    assert np.all(np.sign(dw[big]) == np.sign(expected[big]))
+
+
+def test_gradient_with_respect_to_gains():
+    from anfc_jax.sim import rollout
+
+    sc = anfc.paper_scenario("mass")
+
+    def loss(g):
+        m, _ = rollout(
+            sc,
+            g,
+            jax.random.PRNGKey(0),
+            1e-3,
+            0.1,
+            controller="anfc",
+            n_steps=300,
+            integrator="semi_implicit_euler",
+            record=False,
+            noisy=False,
+        )
+        return m["rms_position_error"] ** 2 + 1e-4 * m["rms_force_error"] ** 2
+
+    vg = jax.jit(jax.value_and_grad(loss))
+    value, grads = vg(anfc.Gains.working())
+    assert isinstance(grads, anfc.Gains)
+    leaves = jax.tree_util.tree_leaves(grads)
+    assert all(np.all(np.isfinite(np.asarray(v))) for v in leaves)
+    assert float(jnp.abs(grads.Lambda).max()) > 0
+    # and the gradient points downhill: a small step against it lowers the loss
+    step = jax.tree_util.tree_map(
+        lambda p, d: p - 1e-2 * p * jnp.sign(d), anfc.Gains.working(), grads
+    )
+    step = dataclasses.replace(step, w0=anfc.Gains.working().w0, theta0=anfc.Gains.working().theta0)
+    assert float(vg(step)[0]) < float(value)
+
+
+@pytest.mark.parametrize(
+    "make, field",
+    [
+        (lambda: anfc.ArmParams(m2=-1.0), "ArmParams.m2"),
+        (lambda: anfc.ArmParams(l3=0.0), "ArmParams.l3"),
+        (lambda: anfc.ArmParams(joint_viscous=(2.0, -1.0, 2.0)), "ArmParams.joint_viscous"),
+        (lambda: anfc.SurfaceParams(stiffness=0.0), "SurfaceParams.stiffness"),
+        (lambda: anfc.SurfaceParams(g1=-0.1), "SurfaceParams.g1"),
+        (lambda: anfc.Scenario(noise=-0.1), "Scenario.noise"),
+        (lambda: anfc.Scenario(radius=1.2), "Scenario.radius"),
+        (lambda: anfc.Scenario(radius=0.1), "Scenario.radius"),
+        (lambda: anfc.Scenario(mass_factor=0.0), "Scenario.mass_factor"),
+        (lambda: anfc.Scenario(force=float("nan")), "Scenario.force"),
+        (lambda: anfc.Gains(K=(1.0, -1.0, 1.0)), "Gains.K"),
+        (lambda: anfc.paper_scenario("bogus"), "scenario name"),
+        (lambda: anfc.simulate(anfc.Scenario(), controller="pid"), "controller"),
+        (lambda: anfc.simulate(anfc.Scenario(), dt=0.0), "dt"),
+        (lambda: anfc.simulate(anfc.Scenario(), dt=1e-3, duration=1e-4), "duration"),
+        (lambda: anfc.simulate(anfc.Scenario(), integrator="euler"), "integrator"),
+        (lambda: anfc.simulate(anfc.Scenario(), controller="ctm", gains=anfc.Gains()), "gains"),
+    ],
+)
+def test_bad_input_raises_value_error_naming_the_field(make, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")) as err:
+        make()
+    assert "allowed" in str(err.value) or "must be" in str(err.value)

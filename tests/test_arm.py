@@ -107,9 +107,8 @@ def test_forward_kinematics_and_jacobian_consistent_with_autodiff():
         # Jdot qd: the tip acceleration at zero joint acceleration
         k = arm_mod.kinematics(ARM, *q)
         jdqd = jnp.stack(arm_mod.jacobian_dot_qd(ARM, k, *jnp.asarray(qd)))
-        _, jd = jax.jvp(
-            lambda qq, v=jnp.asarray(qd): anfc.jacobian(ARM, qq) @ v, (q,), (jnp.asarray(qd),)
-        )
+        qd_j = jnp.asarray(qd)
+        _, jd = jax.jvp(lambda qq, v=qd_j: anfc.jacobian(ARM, qq) @ v, (q,), (qd_j,))
         np.testing.assert_allclose(jdqd, jd, atol=1e-5)
         # closed-form J^{-1} v and J^T f agree with the matrix
         v = jnp.asarray(qd)

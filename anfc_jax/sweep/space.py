@@ -306,6 +306,13 @@ class ParameterSpace:
           A stacked Scenario (leading axis B = len(indices)), validated concretely, and the
           value of every name per scenario (float64 arrays; strings for ``case``).
         """
+        sc, values, _ = self.sample_with_keys(seed, indices)
+        return sc, values
+
+    def sample_with_keys(
+        self, seed: int, indices: np.ndarray
+    ) -> tuple[Scenario, dict[str, np.ndarray], np.ndarray]:
+        """`sample` and `keys` in one pass: (Scenario, values, (B, 2) uint32 noise keys)."""
         idx = _check_indices(indices)
         words = self._words(seed, idx)
         u = _unit(words)
@@ -324,7 +331,16 @@ class ParameterSpace:
             sc = self.build(values, len(idx))
         except ValueError as e:
             raise ValueError(f"space: a sampled scenario is not physical: {e}") from None
-        return sc, values
+        return sc, values, words[:, -1]
+
+    @property
+    def may_be_noisy(self) -> bool:
+        """Whether any scenario of the space can have sensor noise (noise > 0)."""
+        if "case" in self.dists:
+            return "noise" in self.dists["case"].support or float(self.base.noise) > 0
+        if "noise" in self.dists:
+            return max(self.dists["noise"].support) > 0
+        return bool(np.any(np.asarray(self.base.noise) > 0))
 
     def build(self, values: Mapping[str, np.ndarray], batch: int) -> Scenario:
         """The stacked Scenario that sets each name to its per-scenario value (validated)."""

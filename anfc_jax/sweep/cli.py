@@ -1,0 +1,105 @@
+"""`anfc sweep CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...]` and `anfc report DIR`.
+
+Multi-process: add ``--coordinator HOST:PORT --num-processes P --process-id p`` on each
+process (or ``--distributed`` to let `jax.distributed.initialize()` detect the cluster); see
+`anfc_jax.sweep.run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the `sweep` and `report` subcommands."""
+    p = subparsers.add_parser(
+        "sweep",
+        help="run a Monte Carlo robustness sweep from a TOML config",
+        description="Run (or --resume) a sweep: results stream to DIR chunk by chunk.",
+    )
+    p.add_argument("config", type=Path, help="sweep config (TOML), e.g. sweeps/smoke.toml")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--resume", action="store_true", help="continue the sweep in DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value (dotted key, TOML value), e.g. --set n=1000; repeatable",
+    )
+    p.add_argument("--coordinator", help="jax.distributed coordinator HOST:PORT")
+    p.add_argument("--num-processes", type=int, help="jax.distributed process count")
+    p.add_argument("--process-id", type=int, help="jax.distributed index of this process")
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="call jax.distributed.initialize() with cluster auto-detection",
+    )
+    p.set_defaults(run=_run_sweep)
+
+    r = subparsers.add_parser(
+        "report", help="write the report of a sweep directory", description="Write DIR/report/."
+    )
+    r.add_argument("dir", type=Path, help="sweep output directory")
+    r.set_defaults(run=_run_report)
+
+
+def _run_sweep(args: argparse.Namespace) -> int:
+    import jax
+
+    if args.coordinator or args.distributed:
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator,
+            num_processes=args.num_processes,
+            process_id=args.process_id,
+        )
+    from anfc_jax.sweep.config import load_config
+    from anfc_jax.sweep.run import run_sweep
+
+    try:
+        cfg = load_config(args.config, args.overrides)
+        if cfg.dtype == "float64":
+            jax.config.update("jax_enable_x64", True)
+        table = run_sweep(
+            args.config, args.out, resume=args.resume, overrides=args.overrides, quiet=args.quiet
+        )
+    except (ValueError, ImportError) as e:
+        print(f"anfc sweep: error: {e}", file=sys.stderr)
+        return 2
+    if jax.process_index() == 0 and not args.quiet:
+        _print_summary(args.out, table)
+    return 0
+
+
+def _print_summary(out: Path, table: object) -> None:
+    import json
+
+    stats = out / "report" / "stats.json"
+    if stats.is_file():
+        st = json.loads(stats.read_text())["controllers"]
+        for c, s in st.items():
+            print(
+                f"{c:>12}: success {100 * s['success_rate']:6.2f}%  diverged "
+                f"{100 * s['divergence_rate']:6.2f}%  median RMS force error "
+                f"{s['rms_force_error']['q50']:.3g} N, position "
+                f"{1e3 * s['rms_position_error']['q50']:.3g} mm"
+            )
+        print(f"report: {out / 'report' / 'report.md'}")
+    else:
+        print(f"results: {out}")
+
+
+def _run_report(args: argparse.Namespace) -> int:
+    from anfc_jax.sweep.report import write_report
+
+    try:
+        path = write_report(args.dir)
+    except ValueError as e:
+        print(f"anfc report: error: {e}", file=sys.stderr)
+        return 2
+    print(path)
+    return 0

@@ -1,0 +1,382 @@
+"""Sweep configs: a TOML file (read with `tomllib`) or a dict, validated before anything runs.
+
+Keys (defaults in brackets; every unknown key is refused, naming it)::
+
+    name = "robustness"            # free text [the file's stem]
+    description = "..."            # free text [""]
+    n = 100000                     # number of scenarios (>= 1)
+    seed = 0                       # scenario i is sampled from fold_in(PRNGKey(seed), i) [0]
+    chunk_size = 2048              # scenarios per stored chunk (the resume unit) [1024]
+    tile = 256                     # rows per device per vectorised call (see below) [256]
+    duration = 10.0                # simulated time per scenario, s [10.0]
+    dt = 1e-3                      # time step, s, in (0, 0.1] [1e-3]
+    integrator = "semi_implicit_euler"   # or "rk4"
+    dtype = "float32"              # or "float64" (needs jax_enable_x64)
+    transient = 2.0                # start of the metrics window, s, in [0, duration) [2.0]
+    format = "parquet"             # chunk/result files: "parquet" (pyarrow) or "npz"
+    worst_k = 0                    # keep the time series of the k worst scenarios per controller
+    worst_by = "rms_force_error"   # the metric that ranks them (diverged rows rank first)
+    report = true                  # write the report at the end of the sweep
+    controllers = ["anfc", "ctm"]  # or a table: [controllers.NAME] controller = "anfc",
+                                   #   gains = "file.json" (relative to the config file)
+    [success]                      # a row succeeds if not diverged and metric < bound for each
+    rms_force_error = 1.0          #   N   [defaults: these two]
+    rms_position_error = 0.01      #   m
+    [space]                        # see anfc_jax.sweep.space
+    "surface.stiffness" = { dist = "uniform", low = 2000.0, high = 20000.0 }
+
+`tile`: the compiled per-device computation always has `tile` rows, so each row's floating-
+point result depends only on its scenario, `tile` and dtype, never on chunk size, device or
+process count (XLA may generate different code for different batch shapes).
+
+`--set KEY=VALUE` overrides (`apply_overrides`) use dotted keys into this table, with VALUE
+parsed as a TOML value (else taken as a string), e.g. ``n=1000``, ``space.noise.high=0.3``,
+``controllers.anfc.gains=tuned.json``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from anfc_jax.gains_io import gains_to_dict, load_gains
+from anfc_jax.metrics import METRIC_NAMES
+from anfc_jax.sweep.space import ParameterSpace
+
+INTEGRATORS = ("semi_implicit_euler", "rk4")
+DTYPES = ("float32", "float64")
+FORMATS = ("parquet", "npz")
+CONTROLLER_KINDS = ("anfc", "ctm")
+_FLOAT_METRICS = tuple(m for m in METRIC_NAMES if m != "diverged")
+DEFAULTS: dict[str, Any] = {
+    "name": None,
+    "description": "",
+    "n": None,
+    "seed": 0,
+    "chunk_size": 1024,
+    "tile": 256,
+    "duration": 10.0,
+    "dt": 1e-3,
+    "integrator": "semi_implicit_euler",
+    "dtype": "float32",
+    "transient": 2.0,
+    "format": "parquet",
+    "worst_k": 0,
+    "worst_by": "rms_force_error",
+    "report": True,
+    "controllers": ["anfc", "ctm"],
+    "success": {"rms_force_error": 1.0, "rms_position_error": 0.01},
+    "space": {},
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerSpec:
+    """One compared controller: its label, kind ("anfc"/"ctm"), gains file and gains."""
+
+    label: str
+    kind: str
+    gains_path: str | None
+    gains: Any
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """A validated sweep config (see module docstring); `canonical` is what gets hashed."""
+
+    name: str
+    description: str
+    n: int
+    seed: int
+    chunk_size: int
+    tile: int
+    duration: float
+    dt: float
+    integrator: str
+    dtype: str
+    transient: float
+    format: str
+    worst_k: int
+    worst_by: str
+    report: bool
+    controllers: tuple[ControllerSpec, ...]
+    success: dict[str, float]
+    space: ParameterSpace
+    overrides: tuple[str, ...]
+    canonical: dict[str, Any]
+
+    @property
+    def n_steps(self) -> int:
+        """Time steps per rollout: floor(duration / dt)."""
+        return int(math.floor(self.duration / self.dt + 1e-9))
+
+    @property
+    def n_chunks(self) -> int:
+        """Number of stored chunks, ceil(n / chunk_size)."""
+        return -(-self.n // self.chunk_size)
+
+    @property
+    def hash(self) -> str:
+        """sha256 of the canonical config (gains included by value)."""
+        return config_hash(self.canonical)
+
+
+def config_hash(canonical: Mapping[str, Any]) -> str:
+    """sha256 hex digest of a canonical config dict."""
+    text = json.dumps(canonical, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """``"a.b=VALUE"`` -> (["a", "b"], value); VALUE is parsed as TOML, else kept as a string."""
+    if "=" not in item:
+        raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+    key, text = item.split("=", 1)
+    key = key.strip()
+    if not key or any(not p for p in key.split(".")):
+        raise ValueError(f"--set {item!r}: the key must be dotted names, e.g. space.noise.high")
+    try:
+        value = tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text.strip()
+    return key.split("."), value
+
+
+def apply_overrides(raw: Mapping[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """A copy of `raw` with each ``KEY=VALUE`` applied (dotted keys; tables created as needed).
+
+    A key segment may also match a quoted dotted key of the table, e.g. ``space.surface.
+    stiffness.high`` reaches ``[space] "surface.stiffness" = {...}``.
+    """
+    out = copy.deepcopy(dict(raw))
+    for item in overrides:
+        parts, value = parse_override(item)
+        node: dict[str, Any] = out
+        i = 0
+        while i < len(parts) - 1:
+            for j in range(len(parts) - 1, i, -1):  # longest existing (dotted) key first
+                k = ".".join(parts[i:j])
+                if k in node and isinstance(node[k], dict):
+                    node, i = node[k], j
+                    break
+            else:
+                k = parts[i]
+                if k in node and not isinstance(node[k], dict):
+                    raise ValueError(
+                        f"--set {item!r}: {'.'.join(parts[: i + 1])} is a value, not a table"
+                    )
+                node = node.setdefault(k, {})
+                i += 1
+        last = ".".join(parts[i:])
+        node[last] = value
+    return out
+
+
+def _int(key: str, v: Any, lo: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise ValueError(f"config.{key} = {v!r} must be an integer >= {lo}")
+    return v
+
+
+def _float(key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise ValueError(f"config.{key} = {v!r} must be a finite number")
+    return float(v)
+
+
+def _choice(key: str, v: Any, allowed: tuple[str, ...]) -> str:
+    if v not in allowed:
+        raise ValueError(f"config.{key} = {v!r} is unknown: allowed {', '.join(allowed)}")
+    return v
+
+
+def _controllers(v: Any, root: Path) -> tuple[ControllerSpec, ...]:
+    if isinstance(v, list):
+        items = {}
+        for c in v:
+            if not isinstance(c, str):
+                raise ValueError(f"config.controllers: {c!r} must be a controller name")
+            items[c] = {}
+    elif isinstance(v, Mapping):
+        items = {k: (dict(t) if isinstance(t, Mapping) else t) for k, t in v.items()}
+    else:
+        raise ValueError("config.controllers must be a list of names or a table")
+    if not items:
+        raise ValueError("config.controllers must name at least one controller")
+    specs = []
+    for label, t in items.items():
+        if not isinstance(t, dict):
+            raise ValueError(f"config.controllers.{label} must be a table")
+        for k in t:
+            if k not in ("controller", "gains"):
+                raise ValueError(
+                    f"config.controllers.{label}.{k} is unknown: allowed controller, gains"
+                )
+        kind = _choice(
+            f"controllers.{label}.controller", t.get("controller", label), CONTROLLER_KINDS
+        )
+        path = t.get("gains")
+        gains = None
+        if path is not None:
+            if not isinstance(path, str):
+                raise ValueError(f"config.controllers.{label}.gains must be a file path")
+            p = Path(path) if Path(path).is_absolute() else root / path
+            if not p.is_file():
+                raise ValueError(f"config.controllers.{label}.gains: no such file {str(p)!r}")
+            gains = load_gains(p)
+            got = "anfc" if type(gains).__name__ == "Gains" else "ctm"
+            if got != kind:
+                raise ValueError(
+                    f"config.controllers.{label}.gains holds {got} gains, but the controller "
+                    f"is {kind!r}"
+                )
+            path = str(p)
+        specs.append(ControllerSpec(label, kind, path, gains))
+    return tuple(specs)
+
+
+def load_config(
+    source: str | Path | Mapping[str, Any], overrides: Iterable[str] = ()
+) -> SweepConfig:
+    """Read, override and validate a sweep config.
+
+    Args:
+      source: a TOML file path, or the config as a dict (gains paths relative to the cwd).
+      overrides: ``KEY=VALUE`` strings (see `apply_overrides`), recorded in the manifest.
+
+    Raises:
+      ValueError: naming the key, for any unknown key or out-of-range value.
+    """
+    overrides = tuple(overrides)
+    if isinstance(source, Mapping):
+        raw, root, stem = dict(source), Path.cwd(), "sweep"
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise ValueError(f"sweep config {str(path)!r} does not exist")
+        with path.open("rb") as f:
+            try:
+                raw = tomllib.load(f)
+            except tomllib.TOMLDecodeError as e:
+                raise ValueError(f"sweep config {str(path)!r} is not valid TOML: {e}") from None
+        root, stem = path.resolve().parent, path.stem
+    raw = apply_overrides(raw, overrides)
+    for k in raw:
+        if k not in DEFAULTS:
+            raise ValueError(f"config.{k} is unknown: allowed {', '.join(DEFAULTS)}")
+    c = {**copy.deepcopy(DEFAULTS), **raw}
+    if c["n"] is None:
+        raise ValueError("config.n (the number of scenarios) is required")
+    n = _int("n", c["n"], 1)
+    if n >= 2**32:
+        raise ValueError(f"config.n = {n} must be below 2**32")
+    seed = _int("seed", c["seed"], 0)
+    chunk_size = _int("chunk_size", c["chunk_size"], 1)
+    tile = _int("tile", c["tile"], 1)
+    dt = _float("dt", c["dt"])
+    if not 0 < dt <= 0.1:
+        raise ValueError(f"config.dt = {dt:g} is out of range: allowed (0, 0.1] s")
+    duration = _float("duration", c["duration"])
+    if not dt <= duration <= 1e5:
+        raise ValueError(f"config.duration = {duration:g} is out of range: allowed [dt, 1e5] s")
+    transient = _float("transient", c["transient"])
+    if not 0 <= transient < duration:
+        raise ValueError(
+            f"config.transient = {transient:g} is out of range: allowed [0, duration) = "
+            f"[0, {duration:g}) s"
+        )
+    integrator = _choice("integrator", c["integrator"], INTEGRATORS)
+    dtype = _choice("dtype", c["dtype"], DTYPES)
+    fmt = _choice("format", c["format"], FORMATS)
+    worst_k = _int("worst_k", c["worst_k"], 0)
+    worst_by = _choice("worst_by", c["worst_by"], _FLOAT_METRICS)
+    if not isinstance(c["report"], bool):
+        raise ValueError(f"config.report = {c['report']!r} must be true or false")
+    for k in ("name", "description"):
+        if c[k] is not None and not isinstance(c[k], str):
+            raise ValueError(f"config.{k} must be a string")
+    name = c["name"] or stem
+    if not isinstance(c["success"], Mapping):
+        raise ValueError("config.success must be a table of metric = upper bound")
+    success = {}
+    for k, v in c["success"].items():
+        _choice(f"success.{k}", k, _FLOAT_METRICS)
+        success[k] = _float(f"success.{k}", v)
+    controllers = _controllers(c["controllers"], root)
+    labels = [s.label for s in controllers]
+    if len(set(labels)) != len(labels):  # pragma: no cover - dict keys are unique
+        raise ValueError("config.controllers: labels must be unique")
+    if not isinstance(c["space"], Mapping):
+        raise ValueError("config.space must be a table")
+    try:
+        space = ParameterSpace.from_dict(c["space"])
+    except ValueError as e:
+        raise ValueError(f"config.{e}") from None
+    canonical = {
+        "name": name,
+        "description": c["description"],
+        "n": n,
+        "seed": seed,
+        "chunk_size": chunk_size,
+        "tile": tile,
+        "duration": duration,
+        "dt": dt,
+        "integrator": integrator,
+        "dtype": dtype,
+        "transient": transient,
+        "format": fmt,
+        "worst_k": worst_k,
+        "worst_by": worst_by,
+        "report": c["report"],
+        "controllers": {
+            s.label: {
+                "controller": s.kind,
+                "gains_file": s.gains_path,
+                "gains": None if s.gains is None else gains_to_dict(s.gains),
+            }
+            for s in controllers
+        },
+        "success": success,
+        "space": space.to_dict(),
+    }
+    return SweepConfig(
+        name=name,
+        description=c["description"],
+        n=n,
+        seed=seed,
+        chunk_size=chunk_size,
+        tile=tile,
+        duration=duration,
+        dt=dt,
+        integrator=integrator,
+        dtype=dtype,
+        transient=transient,
+        format=fmt,
+        worst_k=worst_k,
+        worst_by=worst_by,
+        report=c["report"],
+        controllers=controllers,
+        success=success,
+        space=space,
+        overrides=overrides,
+        canonical=canonical,
+    )
+
+
+def diff_keys(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two canonical configs."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, Mapping) and isinstance(vb, Mapping):
+            out += diff_keys(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            out.append(f"{prefix}{k}")
+    return out

@@ -1,0 +1,249 @@
+"""The output directory of a sweep: manifest, per-chunk result files, the merged table.
+
+Layout of DIR::
+
+    manifest.json            config (canonical), its sha256, overrides, versions; written first
+    chunks/chunk-000042.parquet   rows of chunk 42 (every controller), one file per chunk
+    results.parquet          every row, sorted by (controller order, index); at the end
+    summary.json             wall time, throughput, devices, processes; at the end
+    worst/<controller>.npz   time series of the k worst scenarios (optional)
+    report/report.md + *.png the report (see report.py)
+
+Every file is written atomically: to a temporary file in the same directory, flushed and
+fsync'ed, then renamed over its final name (and the directory fsync'ed), so a crash or kill -9
+leaves either the old file or the new one, never a torn one. A chunk file that exists is
+complete, which is all `--resume` needs. Tables are Parquet (pyarrow, the "sweep" extra) or NPZ
+(numpy, no pickle); both read without this package (`pandas.read_parquet`, `numpy.load`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from anfc_jax.sweep.config import SweepConfig, config_hash, diff_keys
+
+MANIFEST = "manifest.json"
+_CHUNK_RE = re.compile(r"^chunk-(\d{6,})\.(parquet|npz)$")
+
+
+def require_pyarrow() -> Any:
+    """Import pyarrow.parquet, or explain how to get it."""
+    try:
+        import pyarrow.parquet as pq
+    except ImportError:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "Parquet output needs pyarrow: pip install 'anfc-jax[sweep]' (or set "
+            'format = "npz" in the sweep config)'
+        ) from None
+    return pq
+
+
+@contextlib.contextmanager
+def atomic_file(path: Path, tag: str = "") -> Iterator[IO[bytes]]:
+    """Open a temporary file beside `path`; on success fsync it and rename it to `path`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp{tag}-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def _fsync_dir(d: Path) -> None:
+    with contextlib.suppress(OSError):
+        fd = os.open(d, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def write_json(path: Path, obj: Any) -> None:
+    """Write JSON atomically."""
+    with atomic_file(path) as f:
+        f.write((json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n").encode())
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def write_table(path: Path, table: dict[str, np.ndarray], fmt: str, tag: str = "") -> None:
+    """Write a column table atomically as Parquet or NPZ."""
+    if fmt == "parquet":
+        pq = require_pyarrow()
+        import pyarrow as pa
+
+        t = pa.table({k: pa.array(v) for k, v in table.items()})
+        with atomic_file(path, tag) as f:
+            pq.write_table(t, f)
+    else:
+        with atomic_file(path, tag) as f:
+            np.savez(f, **table)
+
+
+def read_table(path: Path) -> dict[str, np.ndarray]:
+    """Read a table written by `write_table` into numpy columns."""
+    if path.suffix == ".parquet":
+        pq = require_pyarrow()
+        t = pq.read_table(path)
+        return {name: _column(t.column(name)) for name in t.column_names}
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _column(col: Any) -> np.ndarray:
+    a = col.to_numpy()
+    return a.astype(str) if a.dtype == object else a
+
+
+def concat_tables(tables: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Concatenate column tables with the same columns."""
+    if not tables:
+        return {}
+    return {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
+
+
+class SweepStore:
+    """The files of one sweep directory (see module docstring)."""
+
+    def __init__(self, out_dir: str | Path, fmt: str = "parquet") -> None:
+        self.root = Path(out_dir)
+        self.fmt = fmt
+        self.chunks_dir = self.root / "chunks"
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.root / MANIFEST
+
+    @property
+    def results_path(self) -> Path:
+        return self.root / f"results.{self.fmt}"
+
+    def chunk_path(self, c: int) -> Path:
+        return self.chunks_dir / f"chunk-{c:06d}.{self.fmt}"
+
+    # --------------------------------------------------------------------- manifest
+
+    def read_manifest(self) -> dict[str, Any] | None:
+        """The manifest, or None if there is none yet."""
+        try:
+            return json.loads(self.manifest_path.read_text())
+        except FileNotFoundError:
+            return None
+
+    def create(self, manifest: dict[str, Any], resume: bool) -> bool:
+        """Start or reopen the sweep; returns True if it resumes an existing one.
+
+        Raises:
+          ValueError: if DIR holds another sweep (or other files) and `resume` is not set, or
+            if it holds a sweep of a different config.
+        """
+        old = self.read_manifest()
+        if old is None:
+            if self.root.exists() and any(self.root.iterdir()):
+                raise ValueError(
+                    f"{self.root} is not empty and holds no sweep manifest: choose a new --out"
+                )
+            write_json(self.manifest_path, manifest)
+            return False
+        if not resume:
+            raise ValueError(
+                f"{self.root} already holds a sweep: pass --resume (resume=True) to continue "
+                "it, or choose a new --out"
+            )
+        check_same_config(old, manifest["config"], self.root)
+        return True
+
+    def wait_manifest(self, canonical: dict[str, Any], timeout_s: float, sleep: Callable) -> None:
+        """(Processes other than 0.) Wait for process 0's manifest and check it is this config."""
+        waited = 0.0
+        while (old := self.read_manifest()) is None:
+            if waited > timeout_s:
+                raise TimeoutError(f"no {MANIFEST} in {self.root} after {timeout_s:g} s")
+            sleep(0.2)
+            waited += 0.2
+        check_same_config(old, canonical, self.root)
+
+    # ----------------------------------------------------------------------- chunks
+
+    def done_chunks(self) -> set[int]:
+        """Indices of the chunks whose file exists (complete, since writes are atomic)."""
+        if not self.chunks_dir.is_dir():
+            return set()
+        out = set()
+        for p in self.chunks_dir.iterdir():
+            m = _CHUNK_RE.match(p.name)
+            if m and m.group(2) == self.fmt:
+                out.add(int(m.group(1)))
+        return out
+
+    def clean_temp(self, process: int) -> None:
+        """Remove this process's temporary files left by a crash (process 0: also the rest)."""
+        pattern = f".tmp-p{process}-*"
+        found = list(self.chunks_dir.glob(pattern)) if self.chunks_dir.is_dir() else []
+        if process == 0:
+            for d in (self.root, self.root / "worst", self.root / "report"):
+                found += list(d.glob(".tmp-*")) if d.is_dir() else []
+        for p in found:
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+
+    def write_chunk(self, c: int, table: dict[str, np.ndarray], process: int = 0) -> None:
+        write_table(self.chunk_path(c), table, self.fmt, tag=f"-p{process}")
+
+    def read_chunk(self, c: int) -> dict[str, np.ndarray]:
+        return read_table(self.chunk_path(c))
+
+    def read_all_chunks(self, n_chunks: int) -> dict[str, np.ndarray]:
+        """Every chunk's rows, in chunk order."""
+        return concat_tables([self.read_chunk(c) for c in range(n_chunks)])
+
+
+def check_same_config(old: dict[str, Any], canonical: dict[str, Any], root: Path) -> None:
+    """Refuse to continue a sweep whose manifest records another config."""
+    new_hash = config_hash(canonical)
+    if old.get("config_hash") != new_hash:
+        keys = diff_keys(old.get("config", {}), canonical)
+        shown = ", ".join(keys[:8]) + (" ..." if len(keys) > 8 else "")
+        raise ValueError(
+            f"refusing to resume: {root} holds a sweep of a different config (hash "
+            f"{str(old.get('config_hash'))[:12]}, this config {new_hash[:12]}); differing keys: "
+            f"{shown or '?'}. Use the original config (and --set overrides) or a new --out"
+        )
+
+
+def manifest_for(cfg: SweepConfig, package_version: str, jax_version: str) -> dict[str, Any]:
+    """The manifest of a sweep: its canonical config and hash, overrides, versions, layout."""
+    return {
+        "format_version": 1,
+        "config": cfg.canonical,
+        "config_hash": cfg.hash,
+        "overrides": list(cfg.overrides),
+        "package_version": package_version,
+        "jax_version": jax_version,
+        "n_chunks": cfg.n_chunks,
+        "controllers": [s.label for s in cfg.controllers],
+        "space_names": list(cfg.space.names),
+        "varied": list(cfg.space.varied),
+    }

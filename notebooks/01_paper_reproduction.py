@@ -10,7 +10,6 @@
 #     language: python
 #     name: python3
 # ---
-# ruff: noqa: E402
 
 # %% [markdown]
 # # 01 - Reproducing the paper's simulation study
@@ -43,6 +42,7 @@ SEED = 0  # PRNG seed of the sensor noise
 DETAIL_CASE = "mass"  # the case shown panel by panel
 
 # %%
+# ruff: noqa: E402 (the imports follow the parameters cell)
 import dataclasses
 import time
 

@@ -10,7 +10,6 @@
 #     language: python
 #     name: python3
 # ---
-# ruff: noqa: E402
 
 # %% [markdown]
 # # 02 - Inside the controller
@@ -40,6 +39,7 @@ N_GRID = 31 if SMALL else 121  # resolution of the rule-surface plots
 CHANNEL = 0  # subcontroller shown in detail: 0 = x1, 1 = x2, 2 = force (penetration)
 
 # %%
+# ruff: noqa: E402 (the imports follow the parameters cell)
 import dataclasses
 
 import jax

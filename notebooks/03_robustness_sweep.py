@@ -10,7 +10,6 @@
 #     language: python
 #     name: python3
 # ---
-# ruff: noqa: E402
 
 # %% [markdown]
 # # 03 - A robustness sweep
@@ -52,6 +51,7 @@ OVERRIDES = (
 K_WORST = 3  # worst scenarios replayed per controller
 
 # %%
+# ruff: noqa: E402 (the imports follow the parameters cell)
 import json
 import shutil
 import time
@@ -62,14 +62,23 @@ import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+from IPython import get_ipython
 from IPython.display import Image, Markdown, display
 
 import anfc_jax as anfc
 from anfc_jax import plots, sweep
 
-# The report writer switches matplotlib to its file-only "Agg" backend; BACKEND restores this
-# notebook's (inline) one after it, so that figures keep showing.
 BACKEND = matplotlib.get_backend()
+
+
+def restore_backend() -> None:
+    """Undo the report writer's switch to matplotlib's file-only "Agg" backend."""
+    ip = get_ipython()
+    if ip is not None and "inline" in BACKEND:
+        ip.run_line_magic("matplotlib", "inline")
+    else:
+        plt.switch_backend(BACKEND)
+
 
 # %% [markdown]
 # ## The config
@@ -103,7 +112,7 @@ except ValueError as err:
 shutil.rmtree(OUT, ignore_errors=True)  # start afresh (or pass resume=True to continue)
 t0 = time.perf_counter()
 table = sweep.run_sweep(CONFIG, OUT, overrides=OVERRIDES)
-plt.switch_backend(BACKEND)
+restore_backend()  # the report writer switched matplotlib to Agg
 print(f"sweep done in {time.perf_counter() - t0:.1f} s")
 summary = json.loads((OUT / "summary.json").read_text())
 {k: summary[k] for k in ("rows", "compile_s", "run_s", "scenario_steps_per_s")}
@@ -147,7 +156,7 @@ per_controller.round(3)
 
 # %%
 report = sweep.write_report(OUT)
-plt.switch_backend(BACKEND)
+restore_backend()  # the report writer switched matplotlib to Agg
 text = report.read_text()
 display(Markdown(text.split("## Error distributions")[0]))
 for png in sorted(report.parent.glob("*.png")):

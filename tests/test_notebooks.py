@@ -34,9 +34,8 @@ LANES = (("01", "02"), ("04", "03"))
 CELL_TIMEOUT_S = 600
 
 PRIVATE_USE = re.compile(
-    r"\b(anfc_jax|anfc|plots|fuzzy|sweep|tune)\._\w"  # anfc._pytree, sweep._x
-    r"|from\s+anfc_jax[\w.]*\s+import\s+\(?[^)\n]*\b_\w"  # from anfc_jax.sim import _run
-    r"|\banfc_jax(\.\w+)*\._\w"  # import anfc_jax._pytree
+    r"\b(anfc_jax|anfc|plots|fuzzy|sweep|tune)(\.\w+)*\._(?!_)\w"  # anfc._pytree, not __version__
+    r"|from\s+anfc_jax[\w.]*\s+import\s+\(?[^)\n]*\b_(?!_)\w"  # from anfc_jax.sim import _run
 )
 
 
@@ -129,7 +128,12 @@ def test_private_use_pattern_catches_private_names():
         "anfc_jax.sim._finish(r)",
     ):
         assert PRIVATE_USE.search(bad), bad
-    for good in ("import anfc_jax as anfc", "from anfc_jax import plots", "anfc.simulate(sc)"):
+    for good in (
+        "import anfc_jax as anfc",
+        "from anfc_jax import plots",
+        "anfc.simulate(sc)",
+        "anfc.__version__",
+    ):
         assert not PRIVATE_USE.search(good), good
 
 

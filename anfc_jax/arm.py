@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
+from anfc_jax.fastmath import sincos
 
 Array = jax.Array
 
@@ -81,9 +82,14 @@ class Kinematics(NamedTuple):
 
 def kinematics(arm: ArmParams, q1: Array, q2: Array, q3: Array) -> Kinematics:
     """Trigonometric terms of the joint angles, computed once per step."""
-    c1, s1 = jnp.cos(q1), jnp.sin(q1)
-    c2, s2 = jnp.cos(q2), jnp.sin(q2)
-    c3, s3 = jnp.cos(q3), jnp.sin(q3)
+    (s1, c1), (s2, c2), (s3, c3) = sincos(q1), sincos(q2), sincos(q3)
+    return kinematics_from_trig(arm, c1, s1, c2, s2, c3, s3)
+
+
+def kinematics_from_trig(
+    arm: ArmParams, c1: Array, s1: Array, c2: Array, s2: Array, c3: Array, s3: Array
+) -> Kinematics:
+    """`kinematics` from the cosines and sines of the three joint angles."""
     c23 = c2 * c3 - s2 * s3
     s23 = s2 * c3 + c2 * s3
     rho = arm.l2 * c2 + arm.l3 * c23
@@ -213,14 +219,10 @@ def joint_friction_terms(
 ) -> tuple[Array, Array, Array]:
     """Eq. (7) joint friction D(qd) = viscous * qd + coulomb * sgn(qd) (N m), smooth sign."""
     v, c, w = arm.joint_viscous, arm.joint_coulomb, arm.coulomb_width
-    return tuple(
-        v[i] * qd + c[i] * smooth_sign(qd, w) for i, qd in enumerate((qd1, qd2, qd3))
-    )
+    return tuple(v[i] * qd + c[i] * smooth_sign(qd, w) for i, qd in enumerate((qd1, qd2, qd3)))
 
 
-def solve_mass(
-    m: MassEntries, r1: Array, r2: Array, r3: Array
-) -> tuple[Array, Array, Array]:
+def solve_mass(m: MassEntries, r1: Array, r2: Array, r3: Array) -> tuple[Array, Array, Array]:
     """M^{-1} r using the block structure: M11 is decoupled, joints 2-3 are a 2x2 block."""
     det = m.m22 * m.m33 - m.m23**2
     return r1 / m.m11, (m.m33 * r2 - m.m23 * r3) / det, (m.m22 * r3 - m.m23 * r2) / det
@@ -238,12 +240,23 @@ def joint_accelerations(
     `tip_force` is the external force the surface exerts on the end-effector (N): the normal
     reaction and the friction, i.e. -(f_e + f_s) of eq. (1) with the paper's sign convention.
     """
+    rhs = joint_force_balance(arm, k, qd, tau, tip_force)
+    return solve_mass(mass_entries(arm, k), *rhs)
+
+
+def joint_force_balance(
+    arm: ArmParams,
+    k: Kinematics,
+    qd: tuple[Array, Array, Array],
+    tau: tuple[Array, Array, Array],
+    tip_force: tuple[Array, Array, Array],
+) -> tuple[Array, Array, Array]:
+    """tau + J^T f_tip - C qd - G - D (N m): the right-hand side of the forward dynamics."""
     cq = coriolis_vector(arm, k, *qd)
     gq = gravity_terms(arm, k)
     dq = joint_friction_terms(arm, *qd)
     jf = jacobian_transpose_apply(arm, k, *tip_force)
-    rhs = tuple(tau[i] + jf[i] - cq[i] - gq[i] - dq[i] for i in range(3))
-    return solve_mass(mass_entries(arm, k), *rhs)
+    return tuple(tau[i] + jf[i] - cq[i] - gq[i] - dq[i] for i in range(3))
 
 
 # ---------------------------------------------------------------- matrix forms (public API)

@@ -61,35 +61,59 @@ def defuzzify(weights: Array, firing: Array) -> Array:
 # They compute the same quantities as the array forms above, up to float rounding.
 
 
-def membership_scalars(x: Array, centres: Array, widths: Array) -> tuple[Array, ...]:
-    """Normalised Gaussian memberships of a scalar x as a tuple, one entry per set (eq. 25).
+def gaussian_scale(widths: Array) -> Array:
+    """1 / (2 sigma^2) for each set (last axis): log mu_j(x) = -(x - c_j)^2 * scale_j."""
+    widths = jnp.asarray(widths)
+    return 0.5 / (widths * widths)
 
-    The same softmax of log-memberships as `normalised_memberships`, with the largest term's
-    exponential (exactly 1) never computed when there are 3 sets: 2 exponentials instead of 3.
+
+def clip_range(centres: Array, widths: Array) -> tuple[Array, Array]:
+    """The interval `gaussian_log_membership` clips its input to (last axis: the sets)."""
+    reach = 1e3 * jnp.max(widths, axis=-1)
+    return jnp.min(centres, axis=-1) - reach, jnp.max(centres, axis=-1) + reach
+
+
+def membership_terms(
+    x: Array,
+    centres: tuple[Array, ...],
+    scales: tuple[Array, ...],
+    lo: Array,
+    hi: Array,
+    shift: Array | None = None,
+) -> tuple[tuple[Array, ...], Array]:
+    """Un-normalised Gaussian memberships of a scalar x and their normaliser (eq. 25).
+
+    Returns (e, inv) with e_j = mu_j(x) / mu_max(x) and inv = 1 / sum_j e_j, so that the
+    normalised membership is e_j * inv: the softmax of log-memberships of
+    `normalised_memberships`, in scalars. `centres` and `scales` (see `gaussian_scale`) are
+    tuples of scalars, one per set; x is clipped to [lo, hi] (see `clip_range`). `shift`, if
+    given, is `log_membership_max` of the same x (computed once by the caller).
     """
-    n = centres.shape[-1]
-    h = 0.5 / (widths * widths)
-    logs = [-((x - centres[..., j]) ** 2) * h[..., j] for j in range(n)]
-    if n == 3:
-        return _softmax3(*logs)
-    m = jax.lax.stop_gradient(functools.reduce(jnp.maximum, logs))
-    e = [jnp.exp(lj - m) for lj in logs]
-    inv = 1.0 / functools.reduce(jnp.add, e)
+    logs = log_memberships(x, centres, scales, lo, hi)
+    m = functools.reduce(jnp.maximum, logs) if shift is None else shift
+    m = jax.lax.stop_gradient(m)  # the softmax does not depend on the shift
+    e = tuple(jnp.exp(lj - m) for lj in logs)
+    return e, 1.0 / functools.reduce(jnp.add, e)
+
+
+def log_memberships(
+    x: Array, centres: tuple[Array, ...], scales: tuple[Array, ...], lo: Array, hi: Array
+) -> list[Array]:
+    """log mu_j(x) for a scalar x clipped to [lo, hi], one entry per set."""
+    x = jnp.clip(x, lo, hi)
+    return [-((x - c) ** 2) * h for c, h in zip(centres, scales, strict=True)]
+
+
+def log_membership_max(
+    x: Array, centres: tuple[Array, ...], scales: tuple[Array, ...], lo: Array, hi: Array
+) -> Array:
+    """max_j log mu_j(x): the shift that keeps the normalisation finite."""
+    return functools.reduce(jnp.maximum, log_memberships(x, centres, scales, lo, hi))
+
+
+def membership_scalars(
+    x: Array, centres: tuple[Array, ...], scales: tuple[Array, ...], lo: Array, hi: Array
+) -> tuple[Array, ...]:
+    """Normalised Gaussian memberships of a scalar x, one entry per set (eq. 25)."""
+    e, inv = membership_terms(x, centres, scales, lo, hi)
     return tuple(ej * inv for ej in e)
-
-
-def _softmax3(l0: Array, l1: Array, l2: Array) -> tuple[Array, Array, Array]:
-    """softmax of three logits with two exponentials: the largest term is exp(0) = 1."""
-    k0 = (l0 >= l1) & (l0 >= l2)
-    k2 = ~k0 & (l2 > l1)
-    k1 = ~k0 & ~k2
-    m = jnp.where(k0, l0, jnp.where(k2, l2, l1))  # the max, differentiable through the select
-    ea = jnp.exp(jnp.where(k0, l1, l0) - m)  # the first of the other two
-    eb = jnp.exp(jnp.where(k2, l1, l2) - m)  # the second of the other two
-    inv = 1.0 / (1.0 + ea + eb)
-    one = jnp.ones_like(ea)
-    return (
-        jnp.where(k0, one, ea) * inv,
-        jnp.where(k0, ea, jnp.where(k1, one, eb)) * inv,
-        jnp.where(k2, one, eb) * inv,
-    )

@@ -26,13 +26,17 @@ from anfc_jax.arm import (
     ArmParams,
     inverse_kinematics,
     jacobian_inverse_apply,
-    joint_accelerations,
-    kinematics,
+    joint_force_balance,
+    kinematics_from_trig,
     mass_entries,
+    solve_mass,
     tip_position,
     tip_velocity,
 )
 from anfc_jax.controllers import CONTROLLERS, CtmGains, Gains, Measurement
+from anfc_jax.controllers import anfc as _anfc
+from anfc_jax.controllers import ctm as _ctm
+from anfc_jax.fastmath import fencer, sincos, unfenced
 from anfc_jax.metrics import finalize_metrics, init_metrics, update_metrics
 from anfc_jax.reference import circle_reference
 from anfc_jax.scenario import Scenario, batch_size
@@ -88,7 +92,7 @@ class Trajectory:
     theta: Array
     V_s: Array
     V_s_dot: Array
-    sKs: Array
+    sKs: Array  # noqa: N815 (the paper's name)
     metrics: dict[str, Array]
 
 
@@ -99,7 +103,14 @@ def contact(
     arm: ArmParams, surface: SurfaceParams, q: Vec3, qd: Vec3
 ) -> tuple[Any, Vec3, Vec3, Array, tuple[Array, Array]]:
     """Kinematics, tip position (m) and velocity (m/s), normal force f_e (N), friction f_s (N)."""
-    kin = kinematics(arm, *q)
+    return _contact(arm, surface, q, qd)
+
+
+def _contact(
+    arm: ArmParams, surface: SurfaceParams, q: Vec3, qd: Vec3, fz: Any = unfenced
+) -> tuple[Any, Vec3, Vec3, Array, tuple[Array, Array]]:
+    trig = fz(lambda q: tuple(x for qi in q for x in reversed(sincos(qi))), q)  # c1, s1, ...
+    kin = kinematics_from_trig(arm, *trig)
     x = tip_position(kin)
     v = tip_velocity(arm, kin, *qd)
     f_e = normal_force(surface, x[2], v[2])
@@ -111,8 +122,13 @@ def joint_acceleration(
     arm: ArmParams, surface: SurfaceParams, q: Vec3, qd: Vec3, tau: Vec3
 ) -> Vec3:
     """qdd (rad/s^2) of the arm on the surface under joint torques tau (N m), eqs (1), (8), (9)."""
-    kin, _, _, f_e, f_s = contact(arm, surface, q, qd)
-    return joint_accelerations(arm, kin, qd, tau, (-f_s[0], -f_s[1], f_e))
+    return _acceleration(arm, contact(arm, surface, q, qd), qd, tau)
+
+
+def _acceleration(arm: ArmParams, con: tuple, qd: Vec3, tau: Vec3, fz: Any = unfenced) -> Vec3:
+    kin, _, _, f_e, f_s = con
+    rhs = fz(lambda *a: joint_force_balance(arm, kin, qd, a, (-f_s[0], -f_s[1], f_e)), *tau)
+    return solve_mass(mass_entries(arm, kin), *rhs)
 
 
 def _axpy(a: Array, x: Vec3, y: Vec3) -> Vec3:
@@ -123,24 +139,39 @@ def integrate(
     integrator: str, arm: ArmParams, surface: SurfaceParams, state: PlantState, tau: Vec3, dt: Array
 ) -> PlantState:
     """One step of the plant with torques held constant (zero-order hold)."""
+    return _integrate(integrator, arm, surface, state, tau, dt)
+
+
+def _integrate(
+    integrator: str,
+    arm: ArmParams,
+    surface: SurfaceParams,
+    state: PlantState,
+    tau: Vec3,
+    dt: Array,
+    con: tuple | None = None,
+    fz: Any = unfenced,
+) -> PlantState:
+    """`integrate`, reusing `con` = contact(arm, surface, state.q, state.qd) if given."""
     q, qd = state.q, state.qd
+
+    def acc(q, qd, con=None):
+        con = _contact(arm, surface, q, qd, fz) if con is None else con
+        return _acceleration(arm, con, qd, tau, fz)
+
     if integrator == "semi_implicit_euler":
-        qd_new = _axpy(dt, joint_acceleration(arm, surface, q, qd, tau), qd)
+        qd_new = _axpy(dt, acc(q, qd, con), qd)
         return PlantState(q=_axpy(dt, qd_new, q), qd=qd_new)
     if integrator == "rk4":
-        a1 = joint_acceleration(arm, surface, q, qd, tau)
+        a1 = acc(q, qd, con)
         q2, qd2 = _axpy(dt / 2, qd, q), _axpy(dt / 2, a1, qd)
-        a2 = joint_acceleration(arm, surface, q2, qd2, tau)
+        a2 = acc(q2, qd2)
         q3, qd3 = _axpy(dt / 2, qd2, q), _axpy(dt / 2, a2, qd)
-        a3 = joint_acceleration(arm, surface, q3, qd3, tau)
+        a3 = acc(q3, qd3)
         q4, qd4 = _axpy(dt, qd3, q), _axpy(dt, a3, qd)
-        a4 = joint_acceleration(arm, surface, q4, qd4, tau)
-        q_new = tuple(
-            q[i] + dt / 6 * (qd[i] + 2 * qd2[i] + 2 * qd3[i] + qd4[i]) for i in range(3)
-        )
-        qd_new = tuple(
-            qd[i] + dt / 6 * (a1[i] + 2 * a2[i] + 2 * a3[i] + a4[i]) for i in range(3)
-        )
+        a4 = acc(q4, qd4)
+        q_new = tuple(q[i] + dt / 6 * (qd[i] + 2 * qd2[i] + 2 * qd3[i] + qd4[i]) for i in range(3))
+        qd_new = tuple(qd[i] + dt / 6 * (a1[i] + 2 * a2[i] + 2 * a3[i] + a4[i]) for i in range(3))
         return PlantState(q=q_new, qd=qd_new)
     raise ValueError(f"integrator {integrator!r} is unknown: allowed {', '.join(INTEGRATORS)}")
 
@@ -157,10 +188,39 @@ def cartesian_energy(arm: ArmParams, kin: Any, s_cart: Vec3) -> Array:
     """1/2 s^T M_x s (J) for a Cartesian vector s, as 1/2 v^T M v with v = J^{-1} s."""
     v = jacobian_inverse_apply(arm, kin, *s_cart)
     m = mass_entries(arm, kin)
-    return 0.5 * (m.m11 * v[0] ** 2 + m.m22 * v[1] ** 2 + 2 * m.m23 * v[1] * v[2] + m.m33 * v[2] ** 2)
+    return 0.5 * (
+        m.m11 * v[0] ** 2 + m.m22 * v[1] ** 2 + 2 * m.m23 * v[1] * v[2] + m.m33 * v[2] ** 2
+    )
 
 
 # ------------------------------------------------------------------------------ rollout
+
+
+class _Generic:
+    """The fast-path interface (see `controllers.anfc.flat_step`) around a plain `Controller`."""
+
+    def __init__(self, ctrl: Any) -> None:
+        self.ctrl = ctrl
+
+    def prepare(self, gains: Any, dt: Array) -> tuple:
+        return (gains, dt)
+
+    def flat_init(self, model: ArmParams, gains: Any) -> Any:
+        return self.ctrl.init(model, gains)
+
+    def flat_step(self, state, meas, ref, c, model, pre=None):  # noqa: ANN001, ANN201
+        return self.ctrl.step(state, meas, ref, *c)
+
+    def flat_weights(self, state: Any, n_w: int, n_t: int) -> tuple[Any, Any]:
+        return getattr(state, "w", None), getattr(state, "theta", None)
+
+
+def _fast(controller: str) -> Any:
+    if controller == "anfc":
+        return _anfc
+    if controller == "ctm":
+        return _ctm
+    return _Generic(CONTROLLERS[controller])
 
 
 def rollout(
@@ -176,18 +236,28 @@ def rollout(
     record: bool,
     noisy: bool,
 ) -> tuple[dict[str, Array], dict[str, Array] | None]:
-    """The closed loop over n_steps (pure; jit/vmap/grad it). Returns (metrics, records)."""
-    ctrl = CONTROLLERS[controller]
+    """The closed loop over n_steps (pure; jit/vmap/grad it). Returns (metrics, records).
+
+    The controller runs through its scalar fast path (`controllers.anfc.flat_step`), which
+    computes the same as its `step`; without noise it reuses the plant's kinematics.
+    """
+    impl = _fast(controller)
     dtype = jnp.asarray(sc.radius).dtype
     plant0 = initial_state(sc)
-    ctrl0 = ctrl.init(sc.arm, gains)
+    consts = impl.prepare(gains, dt)
+    ctrl0 = impl.flat_init(sc.arm, gains)
     acc0 = init_metrics(dtype)
+    n_w = int(np.shape(getattr(gains, "w0", np.zeros((3, 9))))[-1])
+    n_t = int(np.shape(getattr(gains, "theta0", np.zeros((2, 7))))[-1])
+    fz = fencer(jnp.asarray(dt) > 0)  # dt > 0 always (checked): a run-time-true predicate
+    generic = isinstance(impl, _Generic)
 
     def body(carry, i):
         plant, cstate, acc = carry
         t = i.astype(dtype) * dt
         arm_t, surf_t = sc.plant_at(t)
-        kin, x, v, f_e, f_s = contact(arm_t, surf_t, plant.q, plant.qd)
+        con = _contact(arm_t, surf_t, plant.q, plant.qd, fz)
+        kin, x, v, f_e, f_s = con
 
         # sensing, eq. (10)'s inputs with optional noise from an explicit key
         if noisy:
@@ -195,30 +265,42 @@ def rollout(
             sq = sc.noise * sc.angle_noise_scale
             q_meas = tuple(plant.q[j] + sq * n[j] for j in range(3))
             f_meas = f_e + sc.noise * sc.force * n[3]
+            trig = fz(lambda q: tuple(y for qi in q for y in reversed(sincos(qi))), q_meas)
+            kin_m = kinematics_from_trig(sc.arm, *trig)
+            pre = (kin_m, tip_position(kin_m), tip_velocity(sc.arm, kin_m, *plant.qd))
         else:
             q_meas, f_meas = plant.q, f_e
+            pre = (kin, x, v)  # the controller's kinematics are the plant's
         meas = Measurement(q=q_meas, qd=plant.qd, f_e=f_meas)
-        ref = circle_reference(t, sc.radius, sc.angular_speed, sc.ramp_time, sc.force)
+        ref = fz(circle_reference, t, sc.radius, sc.angular_speed, sc.ramp_time, sc.force)
 
-        cmd, cstate_new = ctrl.step(cstate, meas, ref, gains, dt)
-        plant_new = integrate(integrator, arm_t, surf_t, plant, cmd.tau, dt)
+        if generic:
+            cmd, cstate_new = impl.flat_step(cstate, meas, ref, consts, sc.arm, pre)
+        else:
+            cmd, cstate_new = impl.flat_step(cstate, meas, ref, consts, sc.arm, pre, fz)
+        plant_new = _integrate(integrator, arm_t, surf_t, plant, cmd.tau, dt, con, fz)
 
-        # divergence: non-finite or runaway; freeze the state from then on
-        tau_max = jnp.maximum(jnp.maximum(jnp.abs(cmd.tau[0]), jnp.abs(cmd.tau[1])), jnp.abs(cmd.tau[2]))
-        leaves = jax.tree_util.tree_leaves((plant_new, cstate_new))
-        finite = functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a)) for a in leaves])
-        rate = functools.reduce(jnp.maximum, [jnp.abs(a) for a in plant_new.qd])
-        ok = (
-            finite
-            & (rate < RUNAWAY["joint_rate"])
-            & (-x[2] < RUNAWAY["penetration"])
-            & (tau_max < RUNAWAY["torque"])
-        )
-        keep = ok & acc.alive
+        def check(tau, qd_new, x3):
+            # divergence: runaway or non-finite; for the built-in controllers the bounds on the
+            # torque and the joint rates imply that every new state value is finite (NaN fails
+            # every comparison), so their state leaves need not be scanned one by one
+            tau_max = functools.reduce(jnp.maximum, [jnp.abs(a) for a in tau])
+            rate = functools.reduce(jnp.maximum, [jnp.abs(a) for a in qd_new])
+            ok = (
+                (rate < RUNAWAY["joint_rate"])
+                & (-x3 < RUNAWAY["penetration"])
+                & (tau_max < RUNAWAY["torque"])
+            )
+            return ok, ok & acc.alive, tau_max
+
+        ok, keep, tau_max = fz(check, cmd.tau, plant_new.qd, x[2])
+        if generic:
+            leaves = jax.tree_util.tree_leaves((plant_new, cstate_new))
+            finite = functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a)) for a in leaves])
+            ok, keep = ok & finite, keep & finite
+        # freeze the state from the divergence on
         plant_next = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), plant_new, plant)
-        cstate_next = jax.tree_util.tree_map(
-            lambda a, b: jnp.where(keep, a, b), cstate_new, cstate
-        )
+        cstate_next = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), cstate_new, cstate)
 
         pos_err = jnp.sqrt((x[0] - ref.x_d[0]) ** 2 + (x[1] - ref.x_d[1]) ** 2)
         force_err = f_e - ref.f_d
@@ -232,21 +314,21 @@ def rollout(
                 return jnp.where(acc_new.alive, a, nan)
 
             s_cart = (cmd.s[0], cmd.s[1], -cmd.s[2])
-            kin_m = kinematics(arm_t, *q_meas)
+            w, theta = impl.flat_weights(cstate, n_w, n_t)
             out = {
                 "x": live(jnp.stack(x)),
                 "x_des": jnp.stack((ref.x_d[0], ref.x_d[1], -ref.f_d / surf_t.stiffness)),
                 "f_e": live(f_e),
                 "tau": live(jnp.stack(cmd.tau)),
-                "x_meas": live(jnp.stack(tip_position(kin_m))),
+                "x_meas": live(jnp.stack(pre[1])),
                 "f_meas": live(f_meas),
                 "f_s": live(jnp.stack(f_s)),
                 "f_s_hat": live(jnp.stack(cmd.f_s_hat)),
                 "k_hat": live(cmd.k_hat),
                 "stiffness": surf_t.stiffness,
                 "s": live(jnp.stack(cmd.s)),
-                "w": live(getattr(cstate, "w", jnp.zeros((3, 9), dtype))),
-                "theta": live(getattr(cstate, "theta", jnp.zeros((2, 7), dtype))),
+                "w": live(jnp.zeros((3, n_w), dtype) if w is None else w),
+                "theta": live(jnp.zeros((2, n_t), dtype) if theta is None else theta),
                 "V_s": live(cartesian_energy(arm_t, kin, s_cart)),
             }
         return (plant_next, cstate_next, acc_new), out
@@ -259,7 +341,12 @@ def rollout(
 
 
 def _check_inputs(
-    controller: str, gains: Any, dt: float, duration: float, integrator: str, dtype: str,
+    controller: str,
+    gains: Any,
+    dt: float,
+    duration: float,
+    integrator: str,
+    dtype: str,
     transient: float,
 ) -> tuple[Any, int]:
     if controller not in CONTROLLERS:
@@ -312,8 +399,13 @@ def _run(sc, gains, key, dt, transient, *, controller, n_steps, integrator, reco
 
 
 def _finish(
-    records: dict[str, Array], metrics: dict[str, Array], sc: Scenario, gains: Any, dt: float,
-    n_steps: int, controller: str,
+    records: dict[str, Array],
+    metrics: dict[str, Array],
+    sc: Scenario,
+    gains: Any,
+    dt: float,
+    n_steps: int,
+    controller: str,
 ) -> Trajectory:
     dtype = records["f_e"].dtype
     t = jnp.arange(n_steps, dtype=dtype) * dt
@@ -377,8 +469,17 @@ def simulate(
     gains, n_steps = _check_inputs(controller, gains, dt, duration, integrator, dtype, transient)
     sc_c, gains_c, key = _prepare(sc, gains, key, dtype)
     metrics, records = _run(
-        sc_c, gains_c, key, dt, transient, controller=controller, n_steps=n_steps,
-        integrator=integrator, record=record, noisy=_is_noisy(sc), batched=None,
+        sc_c,
+        gains_c,
+        key,
+        dt,
+        transient,
+        controller=controller,
+        n_steps=n_steps,
+        integrator=integrator,
+        record=record,
+        noisy=_is_noisy(sc),
+        batched=None,
     )
     if not record:
         return _metrics_only(metrics)
@@ -410,8 +511,17 @@ def simulate_batch(
     sc_c, gains_c, key = _prepare(batch, gains, key, dtype)
     batched = "keys" if jnp.ndim(key) == 2 else "shared"
     metrics, records = _run(
-        sc_c, gains_c, key, dt, transient, controller=controller, n_steps=n_steps,
-        integrator=integrator, record=record, noisy=_is_noisy(batch), batched=batched,
+        sc_c,
+        gains_c,
+        key,
+        dt,
+        transient,
+        controller=controller,
+        n_steps=n_steps,
+        integrator=integrator,
+        record=record,
+        noisy=_is_noisy(batch),
+        batched=batched,
     )
     if not record:
         return _metrics_only(metrics)

@@ -12,17 +12,20 @@ own adaptive weights w (subcontrollers) and theta (friction subcompensators).
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax import fuzzy
+from anfc_jax import fastmath, fuzzy
 from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
     jacobian_transpose_apply,
     kinematics,
-    smooth_sign,
     tip_position,
     tip_velocity,
 )
@@ -199,68 +202,249 @@ def step(
 ) -> tuple[Command, AnfcState]:
     """One control period: stiffness estimate, sliding vector, fuzzy control, adaptation."""
     geometry = ArmParams(l2=state.l2, l3=state.l3)
-    kin = kinematics(geometry, *meas.q)
-    x1, x2, x3 = tip_position(kin)
-    v1, v2, v3 = tip_velocity(geometry, kin, *meas.qd)
-    f_e = meas.f_e
-    est = gains.estimator
+    n_w, n_t = state.w.shape[-1], state.theta.shape[-1]
+    flat = FlatState(
+        w=tuple(state.w[i, j] for i in range(3) for j in range(n_w)),
+        theta=tuple(state.theta[i, j] for i in range(2) for j in range(n_t)),
+        k_hat=state.k_hat,
+    )
+    cmd, flat = flat_step(flat, meas, ref, prepare(gains, dt), geometry)
+    w, theta = flat_weights(flat, n_w, n_t)
+    return cmd, AnfcState(w=w, theta=theta, k_hat=flat.k_hat, l2=state.l2, l3=state.l3)
 
-    # eq. (10), guarded, optionally low-passed
-    k_raw = stiffness_estimate(
-        state.k_hat,
-        f_e,
-        -x3,
+
+ANFC = Controller(init=init, step=step)
+
+
+# ------------------------------------------------------------------ the fast path (internal)
+#
+# `step` above is the public, array-shaped interface. The closed loop (`sim.rollout`) carries the
+# weights as one scalar per weight instead (`FlatState`), so that under `vmap` each is one (B,)
+# array and the whole step is elementwise over the batch; gain-derived constants are computed
+# once per rollout (`prepare`). `step` is a thin wrapper around the same `flat_step`.
+
+
+class FlatState(NamedTuple):
+    """ANFC state as scalars: w row-major (channel, rule), theta row-major (channel, set)."""
+
+    w: tuple[Array, ...]
+    theta: tuple[Array, ...]
+    k_hat: Array
+
+
+class Prepared(NamedTuple):
+    """Gain-derived constants of one rollout (tuples of scalars, indexed by channel/set)."""
+
+    lam: tuple[Array, ...]
+    K: tuple[Array, ...]
+    Q: tuple[Array, ...]
+    bl_on: tuple[Array, ...]  # boundary layer > 0
+    bl_inv: tuple[Array, ...]  # 1 / boundary layer (1 where it is 0)
+    gamma_dt: tuple[Array, ...]
+    phi_dt: tuple[Array, ...]
+    leak_w_dt: tuple[Array, ...]
+    leak_theta_dt: tuple[Array, ...]
+    w0: tuple[tuple[Array, ...], ...]
+    theta0: tuple[tuple[Array, ...], ...]
+    norm_sets: tuple  # (centres, scales, lo, hi) of ||x||, see fuzzy.membership_scalars
+    s_sets: tuple  # the same per channel of s
+    v_sets: tuple  # the same per channel of xdot_1, xdot_2
+    alpha: Array
+    min_penetration: Array
+    min_force: Array
+    k_min: Array
+    k_max: Array
+
+
+def _scalars(a: Array, shape: tuple[int, ...]) -> tuple:
+    a = jnp.broadcast_to(jnp.asarray(a), shape)
+    if len(shape) == 1:
+        return tuple(a[i] for i in range(shape[0]))
+    return tuple(_scalars(a[i], shape[1:]) for i in range(shape[0]))
+
+
+def _rows(c: Array, w: Array, shape: tuple[int, int]) -> tuple[list, list]:
+    c, w = jnp.broadcast_to(jnp.asarray(c), shape), jnp.broadcast_to(jnp.asarray(w), shape)
+    return [c[i] for i in range(shape[0])], [w[i] for i in range(shape[0])]
+
+
+def _sets(centres: Array, widths: Array) -> tuple:
+    n = jnp.shape(centres)[-1]
+    lo, hi = fuzzy.clip_range(centres, widths)
+    return _scalars(centres, (n,)), _scalars(fuzzy.gaussian_scale(widths), (n,)), lo, hi
+
+
+def prepare(gains: Gains, dt: Array) -> Prepared:
+    """The gain-derived constants `flat_step` uses, computed once (outside the time loop)."""
+    mf, est = gains.memberships, gains.estimator
+    n_norm = jnp.shape(mf.norm_centres)[-1]
+    n_s = jnp.shape(mf.s_centres)[-1]
+    n_v = jnp.shape(mf.velocity_centres)[-1]
+    bl = jnp.broadcast_to(jnp.asarray(gains.boundary_layer), (3,))
+    on = bl > 0
+    return Prepared(
+        lam=_scalars(gains.Lambda, (3,)),
+        K=_scalars(gains.K, (3,)),
+        Q=_scalars(gains.Q, (3,)),
+        bl_on=_scalars(on, (3,)),
+        bl_inv=_scalars(1.0 / jnp.where(on, bl, 1.0), (3,)),
+        gamma_dt=_scalars(dt * jnp.broadcast_to(gains.Gamma, (3,)), (3,)),
+        phi_dt=_scalars(dt * jnp.broadcast_to(gains.Phi, (2,)), (2,)),
+        leak_w_dt=_scalars(dt * jnp.broadcast_to(gains.leak_w, (3,)), (3,)),
+        leak_theta_dt=_scalars(dt * jnp.broadcast_to(gains.leak_theta, (2,)), (2,)),
+        w0=_scalars(gains.w0, (3, n_s * n_norm)),
+        theta0=_scalars(gains.theta0, (2, n_v)),
+        norm_sets=_sets(mf.norm_centres, mf.norm_widths),
+        s_sets=tuple(
+            _sets(c, w) for c, w in zip(*_rows(mf.s_centres, mf.s_widths, (3, n_s)), strict=True)
+        ),
+        v_sets=tuple(
+            _sets(c, w)
+            for c, w in zip(*_rows(mf.velocity_centres, mf.velocity_widths, (2, n_v)), strict=True)
+        ),
+        alpha=dt / (est.time_constant + dt),
         min_penetration=est.min_penetration,
         min_force=est.min_force,
         k_min=est.k_min,
         k_max=est.k_max,
     )
-    alpha = dt / (est.time_constant + dt)
-    k_hat = state.k_hat + alpha * (k_raw - state.k_hat)
 
-    # eqs (13)-(14): hybrid error and sliding vector
-    e = (ref.x_d[0] - x1, ref.x_d[1] - x2, (ref.f_d - f_e) / k_hat)
-    e_dot = (ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3)
-    lam = gains.Lambda
-    s = tuple(e_dot[i] + lam[i] * e[i] for i in range(3))
 
-    # eqs (24)-(25): subcontrollers on (||x||, s_i), table 1 rule grid
-    mf = gains.memberships
-    norm_sets = fuzzy.normalised_memberships(
-        jnp.sqrt(x1 * x1 + x2 * x2 + x3 * x3), mf.norm_centres, mf.norm_widths
+def flat_init(model: ArmParams, gains: Gains) -> FlatState:
+    """`init` in the scalar layout."""
+    w0, th0 = jnp.asarray(gains.w0), jnp.asarray(gains.theta0)
+    return FlatState(
+        w=tuple(w0[i, j] for i in range(3) for j in range(w0.shape[-1])),
+        theta=tuple(th0[i, j] for i in range(2) for j in range(th0.shape[-1])),
+        k_hat=jnp.asarray(gains.estimator.k0),
     )
-    s_vec = jnp.stack(s)
-    s_sets = fuzzy.normalised_memberships(s_vec, mf.s_centres, mf.s_widths)  # (3, 3) via bcast
-    eta = fuzzy.grid_firing_strengths(s_sets, norm_sets[None, :])  # (3, 9)
-    u_fuzzy = fuzzy.defuzzify(state.w, eta)  # (3,)
 
-    # eqs (26)-(30): friction subcompensators on xdot_1, xdot_2, output times f_e
-    v_vec = jnp.stack((v1, v2))
-    xi = fuzzy.normalised_memberships(v_vec, mf.velocity_centres, mf.velocity_widths)  # (2, 7)
-    f_s_hat = fuzzy.defuzzify(state.theta, xi) * f_e  # eq. (28)
 
-    # eq. (58): f = w^T eta + f_e + f_s_hat + K s + Q sgn(s)
-    robust = gains.Q * smooth_sign(s_vec, gains.boundary_layer)
-    f_h = u_fuzzy + gains.K * s_vec + robust
-    f_h = f_h + jnp.stack((f_s_hat[0], f_s_hat[1], f_e))
+def flat_weights(flat: FlatState, n_w: int, n_t: int) -> tuple[Array, Array]:
+    """(w, theta) as arrays of shape (3, n_w) and (2, n_t)."""
+    w = jnp.stack(flat.w, axis=-1).reshape(jnp.shape(flat.k_hat) + (3, n_w))
+    theta = jnp.stack(flat.theta, axis=-1).reshape(jnp.shape(flat.k_hat) + (2, n_t))
+    return w, theta
+
+
+def flat_step(
+    flat: FlatState,
+    meas: Measurement,
+    ref: Reference,
+    c: Prepared,
+    geometry: ArmParams,
+    pre: tuple | None = None,
+    fz: Callable[..., Any] = fastmath.unfenced,
+) -> tuple[Command, FlatState]:
+    """One control period on scalars.
+
+    `pre` = (kinematics, x, xdot) of `meas` if the caller knows them; `fz` (see
+    `fastmath.fencer`) marks the values every later kernel of the step reads: the sliding
+    vector, the memberships and the Cartesian command.
+    """
+    if pre is None:
+        kin = kinematics(geometry, *meas.q)
+        x1, x2, x3 = tip_position(kin)
+        v1, v2, v3 = tip_velocity(geometry, kin, *meas.qd)
+    else:
+        kin, (x1, x2, x3), (v1, v2, v3) = pre
+    f_e = meas.f_e
+
+    def sliding(x1, x2, x3, v1, v2, v3, f_e, k_hat_old, ref):
+        # eq. (10), guarded, optionally low-passed
+        k_raw = stiffness_estimate(
+            k_hat_old,
+            f_e,
+            -x3,
+            min_penetration=c.min_penetration,
+            min_force=c.min_force,
+            k_min=c.k_min,
+            k_max=c.k_max,
+        )
+        k_hat = k_hat_old + c.alpha * (k_raw - k_hat_old)
+        # eqs (13)-(14): hybrid error and sliding vector
+        e = (ref.x_d[0] - x1, ref.x_d[1] - x2, (ref.f_d - f_e) / k_hat)
+        e_dot = (ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3)
+        s = tuple(e_dot[i] + c.lam[i] * e[i] for i in range(3))
+        return s, k_hat, jnp.sqrt(x1 * x1 + x2 * x2 + x3 * x3)
+
+    s, k_hat, norm = fz(sliding, x1, x2, x3, v1, v2, v3, f_e, flat.k_hat, ref)
+
+    # eqs (24)-(30): memberships of ||x||, s_i (table 1) and xdot_1, xdot_2 (table 2), each as
+    # (e, inv) with normalised membership e_j * inv; the shifts first, so that no exponential
+    # recomputes the logits of its neighbours
+    inputs = (
+        (norm, c.norm_sets),
+        *zip(s, c.s_sets, strict=True),
+        (v1, c.v_sets[0]),
+        (v2, c.v_sets[1]),
+    )
+    xs = tuple(x for x, _ in inputs)
+    sets = tuple(st for _, st in inputs)
+    shifts = fz(
+        lambda xs: tuple(fuzzy.log_membership_max(x, *st) for x, st in zip(xs, sets, strict=True)),
+        xs,
+    )
+    terms = fz(
+        lambda xs, ms: tuple(
+            fuzzy.membership_terms(x, *st, shift=m) for x, st, m in zip(xs, sets, ms, strict=True)
+        ),
+        xs,
+        shifts,
+    )
+    (e_n, inv_n), s_terms, xi_terms = terms[0], terms[1:4], terms[4:6]
+    n_b = len(e_n)
+    n_v = len(xi_terms[0][0])
+    th = [flat.theta[i * n_v : (i + 1) * n_v] for i in range(2)]
+
+    def command(s, f_e, w, th):
+        # eq. (25): u_i = sum_(a, b) w_iab p_a n_b, the firing strength of rule (a, b) being
+        # the product of the normalised memberships of s_i (outer) and ||x|| (inner)
+        f_h = []
+        f_s_hat = []
+        for i in range(3):
+            e_s, inv_s = s_terms[i]
+            n_r = len(e_s) * n_b
+            w_i = w[i * n_r : (i + 1) * n_r]
+            rows = [
+                e_a * functools.reduce(jnp.add, [w_i[a * n_b + b] * e_n[b] for b in range(n_b)])
+                for a, e_a in enumerate(e_s)
+            ]
+            u = functools.reduce(jnp.add, rows) * (inv_s * inv_n)
+            if i < 2:  # eq. (28): friction subcompensator output times f_e
+                e_v, inv_v = xi_terms[i]
+                y = functools.reduce(jnp.add, [th[i][j] * e_v[j] for j in range(n_v)]) * inv_v
+                extra = y * f_e
+                f_s_hat.append(extra)
+            else:
+                extra = f_e
+            sgn = jnp.where(c.bl_on[i], jnp.tanh(s[i] * c.bl_inv[i]), jnp.sign(s[i]))
+            # eq. (58): f = w^T eta + f_e + f_s_hat + K s + Q sgn(s)
+            f_h.append(u + c.K[i] * s[i] + c.Q[i] * sgn + extra)
+        return tuple(f_h), tuple(f_s_hat)
+
+    f_h, f_s_hat = fz(command, s, f_e, flat.w, th)
     # back from hybrid to Cartesian coordinates: the third channel pushes down (-x3)
     tau = jacobian_transpose_apply(geometry, kin, f_h[0], f_h[1], -f_h[2])
 
     # eq. (46), integrated over this step (explicit Euler), with optional sigma-leakage
-    w_dot = gains.Gamma[:, None] * s_vec[:, None] * eta - gains.leak_w[:, None] * (
-        state.w - gains.w0
-    )
-    theta_dot = gains.Phi[:, None] * (s_vec[:2, None] * f_e) * xi - gains.leak_theta[
-        :, None
-    ] * (state.theta - gains.theta0)
-    new_state = AnfcState(
-        w=state.w + dt * w_dot,
-        theta=state.theta + dt * theta_dot,
-        k_hat=k_hat,
-        l2=state.l2,
-        l3=state.l3,
-    )
-    return Command(tau=tau, s=s, k_hat=k_hat, f_s_hat=(f_s_hat[0], f_s_hat[1])), new_state
-
-
-ANFC = Controller(init=init, step=step)
+    w_new = []
+    for i in range(3):
+        e_s, inv_s = s_terms[i]
+        n_r = len(e_s) * n_b
+        g = c.gamma_dt[i] * s[i] * (inv_s * inv_n)
+        for a, e_a in enumerate(e_s):
+            ga = g * e_a
+            for b in range(n_b):
+                r = a * n_b + b
+                w = flat.w[i * n_r + r]
+                w_new.append(w + (ga * e_n[b] - c.leak_w_dt[i] * (w - c.w0[i][r])))
+    theta_new = []
+    for i in range(2):
+        e_v, inv_v = xi_terms[i]
+        g = c.phi_dt[i] * (s[i] * f_e) * inv_v
+        for j in range(n_v):
+            t = th[i][j]
+            theta_new.append(t + (g * e_v[j] - c.leak_theta_dt[i] * (t - c.theta0[i][j])))
+    new = FlatState(w=tuple(w_new), theta=tuple(theta_new), k_hat=k_hat)
+    return Command(tau=tau, s=s, k_hat=k_hat, f_s_hat=f_s_hat), new

@@ -12,9 +12,13 @@ Then qdd_ref = J^{-1}(a - Jdot qd) and tau = M qdd_ref + C qd + G + D - J^T [0, 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 
+from anfc_jax import fastmath
 from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
@@ -22,7 +26,6 @@ from anfc_jax.arm import (
     gravity_terms,
     jacobian_dot_qd,
     jacobian_inverse_apply,
-    jacobian_transpose_apply,
     joint_friction_terms,
     kinematics,
     mass_entries,
@@ -63,9 +66,57 @@ def step(
     model: ArmParams, meas: Measurement, ref: Reference, gains: CtmGains, dt: Array
 ) -> tuple[Command, ArmParams]:
     """Computed torque on the nominal model, with the measured contact force cancelled."""
-    kin = kinematics(model, *meas.q)
-    x1, x2, _ = tip_position(kin)
-    v1, v2, v3 = tip_velocity(model, kin, *meas.qd)
+    cmd, _ = flat_step((), meas, ref, gains, model)
+    return cmd, model
+
+
+CTM = Controller(init=init, step=step)
+
+
+# ------------------------------------------------------------------ the fast path (internal)
+# The same interface as `anfc.flat_*`: the closed loop carries no state for computed torque
+# (its nominal model is a constant of the rollout) and passes the plant's kinematics when the
+# measured angles are the true ones.
+
+
+def prepare(gains: CtmGains, dt: Array) -> CtmGains:
+    """Nothing to precompute: the gains themselves."""
+    return gains
+
+
+def flat_init(model: ArmParams, gains: CtmGains) -> tuple:
+    """No state."""
+    return ()
+
+
+def flat_weights(flat: tuple, n_w: int, n_t: int) -> tuple[None, None]:
+    """Computed torque has no adaptive weights."""
+    return None, None
+
+
+def flat_step(
+    flat: tuple,
+    meas: Measurement,
+    ref: Reference,
+    gains: CtmGains,
+    model: ArmParams,
+    pre: tuple | None = None,
+    fz: Callable[..., Any] = fastmath.unfenced,
+) -> tuple[Command, tuple]:
+    """`step` on the nominal `model`; `pre` = (kinematics, x, xdot) of `meas` if known.
+
+    `fz` (see `fastmath.fencer`) marks the joint accelerations and torques as computed once.
+    """
+    if pre is None:
+        kin = kinematics(model, *meas.q)
+        x1, x2, _ = tip_position(kin)
+        v1, v2, v3 = tip_velocity(model, kin, *meas.qd)
+    else:
+        kin, (x1, x2, _), (v1, v2, v3) = pre
+    return fz(_torque, meas, ref, gains, model, kin, x1, x2, v1, v2, v3)
+
+
+def _torque(meas, ref, gains, model, kin, x1, x2, v1, v2, v3):  # noqa: ANN001, ANN202
     kp, kd = gains.Kp, gains.Kd
     e3 = -(ref.f_d - meas.f_e) / gains.k_nominal
     a = (
@@ -80,11 +131,14 @@ def step(
     cq = coriolis_vector(model, kin, *meas.qd)
     gq = gravity_terms(model, kin)
     dq = joint_friction_terms(model, *meas.qd)
+    # J^T [0, 0, -f_e]: the contact force cancelled
+    contact = (0.0, -kin.rho * meas.f_e, -model.l3 * kin.c23 * meas.f_e)
+    tau = (
+        inertial[0] + cq[0] + gq[0] + dq[0],
+        inertial[1] + cq[1] + gq[1] + dq[1] + contact[1],
+        inertial[2] + cq[2] + gq[2] + dq[2] + contact[2],
+    )
     zero = jnp.zeros_like(meas.f_e)
-    contact = jacobian_transpose_apply(model, kin, zero, zero, -meas.f_e)
-    tau = tuple(inertial[i] + cq[i] + gq[i] + dq[i] + contact[i] for i in range(3))
     s = (ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3)
-    return Command(tau=tau, s=s, k_hat=jnp.asarray(gains.k_nominal), f_s_hat=(zero, zero)), model
-
-
-CTM = Controller(init=init, step=step)
+    k_nom = jnp.broadcast_to(jnp.asarray(gains.k_nominal), jnp.shape(zero))
+    return Command(tau=tau, s=s, k_hat=k_nom, f_s_hat=(zero, zero)), ()

@@ -1,0 +1,99 @@
+"""Vectorisable elementary functions and an XLA fusion fence for the closed loop's hot path.
+
+XLA on CPU lowers `jnp.sin` and `jnp.cos` to scalar libm calls (8 calls per AVX vector) and, since
+it counts them as cheap, copies them into every kernel that uses them. `sincos` computes both
+with one range reduction and two short polynomials in plain arithmetic, which XLA vectorises:
+Cody-Waite reduction by pi/2 and the minimax kernels of Cephes (float32) and fdlibm (float64), to
+within a few ulp of the correctly rounded result for |x| < 1e5 rad in float64 and |x| < 1e4 rad in
+float32 (the accuracy of the float32 reduction degrades slowly beyond).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+# pi/2 split so that k * part is exact for the k that occur (Cody-Waite)
+_PIO2_F32 = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
+_PIO2_F64 = (1.57079632673412561417e00, 6.07710050650619224932e-11, 2.02226624879595063154e-21)
+# sin(r) = r + r^3 S(r^2), cos(r) = 1 - r^2 / 2 + r^4 C(r^2) on |r| <= pi/4
+_SIN_F32 = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
+_COS_F32 = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
+_SIN_F64 = (
+    -1.66666666666666324348e-01,
+    8.33333333332248946124e-03,
+    -1.98412698298579493134e-04,
+    2.75573137070700676789e-06,
+    -2.50507602534068634195e-08,
+    1.58969099521155010221e-10,
+)
+_COS_F64 = (
+    4.16666666666666019037e-02,
+    -1.38888888888741095749e-03,
+    2.48015872894767294178e-05,
+    -2.75573143513906633035e-07,
+    2.08757232129817482790e-09,
+    -1.13596475577881948265e-11,
+)
+
+
+def _horner(z: Array, coeffs: tuple[float, ...]) -> Array:
+    acc = coeffs[-1]
+    for c in coeffs[-2::-1]:
+        acc = acc * z + c
+    return acc
+
+
+def sincos(x: Array) -> tuple[Array, Array]:
+    """(sin x, cos x) for a floating-point array x (rad), in elementwise arithmetic only."""
+    x = jnp.asarray(x)
+    f64 = x.dtype == jnp.float64
+    pio2 = _PIO2_F64 if f64 else _PIO2_F32
+    k = jnp.round(x * (2.0 / np.pi))
+    r = ((x - k * pio2[0]) - k * pio2[1]) - k * pio2[2]
+    z = r * r
+    s = r + r * z * _horner(z, _SIN_F64 if f64 else _SIN_F32)
+    c = 1.0 - 0.5 * z + z * z * _horner(z, _COS_F64 if f64 else _COS_F32)
+    # quadrant k mod 4: (sin, cos) = (s, c), (c, -s), (-s, -c), (-c, s)
+    q = k - 4.0 * jnp.floor(k * 0.25)
+    swap = (q == 1.0) | (q == 3.0)
+    sin_x = jnp.where(swap, c, s)
+    cos_x = jnp.where(swap, s, c)
+    sin_x = jnp.where(q >= 2.0, -sin_x, sin_x)
+    cos_x = jnp.where((q == 1.0) | (q == 2.0), -cos_x, cos_x)
+    return sin_x, cos_x
+
+
+def fence(on: Array, fn: Callable[..., Any], *args: Any) -> Any:
+    """fn(*args), computed once per step: its outputs are materialised for every consumer.
+
+    XLA on CPU has no multi-output fusion: every value used by several kernels of the step is
+    either stored once or, when XLA counts it as cheap, recomputed inside each of them (for the
+    closed loop's sliding vector or memberships, dozens of times per step). A conditional is a
+    fusion boundary, so `fence` runs fn inside `lax.cond(on, ...)`. `on` must be true at run time
+    (e.g. `dt > 0`) and not batched; when it is batched the cond becomes a select: same result.
+    """
+    out_shape = jax.eval_shape(fn, *args)
+
+    def zeros(*_: Any) -> Any:
+        return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)
+
+    return jax.lax.cond(on, fn, zeros, *args)
+
+
+def unfenced(fn: Callable[..., Any], *args: Any) -> Any:
+    """fn(*args): the no-op `fencer`."""
+    return fn(*args)
+
+
+def fencer(on: Array | None) -> Callable[..., Any]:
+    """`fz(fn, *args)` that fences with predicate `on`, or just calls fn when `on` is None."""
+    if on is None:
+        return unfenced
+    return lambda fn, *args: fence(on, fn, *args)

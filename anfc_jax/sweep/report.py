@@ -43,6 +43,11 @@ def load_results(out_dir: str | Path) -> tuple[dict[str, Any], dict[str, np.ndar
     return manifest, read_table(rpath)
 
 
+def _quantile(v: np.ndarray, q: Any) -> Any:
+    """Sample quantiles without interpolation, so +inf (diverged) rows give inf, not NaN."""
+    return np.quantile(v, q, method="inverted_cdf")
+
+
 def success_mask(table: dict[str, np.ndarray], success: dict[str, float]) -> np.ndarray:
     """Not diverged and every thresholded metric below its bound."""
     ok = ~table["diverged"].astype(bool)
@@ -68,7 +73,7 @@ def controller_stats(
         for m, *_ in ERRORS:
             v = table[m][rows]
             st[m] = {
-                f"q{round(q * 100):02d}": float(np.quantile(v, q)) if n else float("nan")
+                f"q{round(q * 100):02d}": float(_quantile(v, q)) if n else float("nan")
                 for q in QUANTILES
             }
         out[c] = st
@@ -147,7 +152,7 @@ def _plots(table, factors, controllers, success, ok, infl, out: Path) -> list[st
                     qs = []
                     for b in range(len(labels)):
                         v = table[m][rows & (codes == b)] * scale
-                        qs.append(np.quantile(v, [0.25, 0.5, 0.75]) if len(v) else [np.nan] * 3)
+                        qs.append(_quantile(v, [0.25, 0.5, 0.75]) if len(v) else [np.nan] * 3)
                     qs = np.where(np.isfinite(qs), qs, np.nan)
                     ax.plot(x, qs[:, 1], "o-", color=colors[c], label=c, ms=3)
                     ax.fill_between(x, qs[:, 0], qs[:, 2], color=colors[c], alpha=0.15)

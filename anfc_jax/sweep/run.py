@@ -60,10 +60,36 @@ def padded_batch(chunk_rows: int, n_devices: int, tile: int) -> int:
     return -(-chunk_rows // unit) * unit
 
 
+_RUNNERS: dict[Any, Any] = {}
+
+
 def build_runner(
     cfg: SweepConfig, kind: str, mesh: Mesh, noisy: bool, example: tuple[Any, ...]
 ) -> Callable[..., dict[str, jax.Array]]:
-    """The AOT-compiled chunk function (sc, gains, keys, dt, transient) -> metrics (sharded)."""
+    """The AOT-compiled chunk function (sc, gains, keys, dt, transient) -> metrics (sharded).
+
+    Compiled once per process for a given (controller, steps, integrator, noise, tile, input
+    shapes, mesh); later sweeps with the same layout reuse it.
+    """
+    leaves, tree = jax.tree_util.tree_flatten(example)
+    key = (
+        kind,
+        cfg.n_steps,
+        cfg.integrator,
+        noisy,
+        cfg.tile,
+        tree,
+        tuple((a.shape, str(a.dtype)) for a in leaves),
+        tuple(mesh.devices.flat),
+    )
+    if key not in _RUNNERS:
+        _RUNNERS[key] = _compile_runner(cfg, kind, mesh, noisy, example)
+    return _RUNNERS[key]
+
+
+def _compile_runner(
+    cfg: SweepConfig, kind: str, mesh: Mesh, noisy: bool, example: tuple[Any, ...]
+) -> Callable[..., dict[str, jax.Array]]:
     tile = cfg.tile
     one = functools.partial(
         rollout,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -31,6 +32,24 @@ def worst_rows(table: dict[str, np.ndarray], label: str, metric: str, k: int) ->
     return rows[order[:k]]
 
 
+_RECORDERS: dict[Any, Any] = {}
+
+
+def _recorder(kind: str, n_steps: int, integrator: str, noisy: bool) -> Any:
+    key = (kind, n_steps, integrator, noisy)
+    if key not in _RECORDERS:
+        one = functools.partial(
+            rollout,
+            controller=kind,
+            n_steps=n_steps,
+            integrator=integrator,
+            record=True,
+            noisy=noisy,
+        )
+        _RECORDERS[key] = jax.jit(jax.vmap(one, in_axes=(0, None, 0, None, None)))
+    return _RECORDERS[key]
+
+
 def keep_worst(cfg: SweepConfig, table: dict[str, np.ndarray], out: Path) -> None:
     """Re-simulate and save the `cfg.worst_k` worst scenarios of every controller."""
     from anfc_jax.sweep.run import _dtype, _gains
@@ -42,19 +61,7 @@ def keep_worst(cfg: SweepConfig, table: dict[str, np.ndarray], out: Path) -> Non
             continue
         idx = table["index"][pos].astype(np.int64)
         sc, _, keys = cfg.space.sample_with_keys(cfg.seed, idx)
-        fn = jax.jit(
-            jax.vmap(
-                functools.partial(
-                    rollout,
-                    controller=spec.kind,
-                    n_steps=cfg.n_steps,
-                    integrator=cfg.integrator,
-                    record=True,
-                    noisy=cfg.space.may_be_noisy,
-                ),
-                in_axes=(0, None, 0, None, None),
-            )
-        )
+        fn = _recorder(spec.kind, cfg.n_steps, cfg.integrator, cfg.space.may_be_noisy)
         _, rec = fn(
             cast_floats(sc, dtype),
             _gains(spec, dtype),

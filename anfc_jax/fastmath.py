@@ -43,6 +43,21 @@ _COS_F64 = (
 )
 
 
+def select(c: Array, x: Any, y: Any) -> Array:
+    """`jnp.where(c, x, y)` for the hot path: a bare `lax.select` when the shapes and dtypes
+    already agree (no nested jit, which costs tracing time per call), else `jnp.where`."""
+    if isinstance(x, jax.Array | np.ndarray) and isinstance(y, jax.Array | np.ndarray):
+        c = jnp.asarray(c)
+        if x.dtype == y.dtype and x.shape == y.shape == c.shape and c.dtype == jnp.bool_:
+            return jax.lax.select(c, x, y)
+    return jnp.where(c, x, y)
+
+
+def clip(x: Array, lo: Any, hi: Any) -> Array:
+    """`jnp.clip` as max then min (NaN stays NaN), without a nested jit."""
+    return jnp.minimum(jnp.maximum(x, lo), hi)
+
+
 def _horner(z: Array, coeffs: tuple[float, ...]) -> Array:
     acc = coeffs[-1]
     for c in coeffs[-2::-1]:
@@ -55,7 +70,7 @@ def sincos(x: Array) -> tuple[Array, Array]:
     x = jnp.asarray(x)
     f64 = x.dtype == jnp.float64
     pio2 = _PIO2_F64 if f64 else _PIO2_F32
-    k = jnp.round(x * (2.0 / np.pi))
+    k = jax.lax.round(x * (2.0 / np.pi), jax.lax.RoundingMethod.TO_NEAREST_EVEN)
     r = ((x - k * pio2[0]) - k * pio2[1]) - k * pio2[2]
     z = r * r
     s = r + r * z * _horner(z, _SIN_F64 if f64 else _SIN_F32)
@@ -63,10 +78,10 @@ def sincos(x: Array) -> tuple[Array, Array]:
     # quadrant k mod 4: (sin, cos) = (s, c), (c, -s), (-s, -c), (-c, s)
     q = k - 4.0 * jnp.floor(k * 0.25)
     swap = (q == 1.0) | (q == 3.0)
-    sin_x = jnp.where(swap, c, s)
-    cos_x = jnp.where(swap, s, c)
-    sin_x = jnp.where(q >= 2.0, -sin_x, sin_x)
-    cos_x = jnp.where((q == 1.0) | (q == 2.0), -cos_x, cos_x)
+    sin_x = select(swap, c, s)
+    cos_x = select(swap, s, c)
+    sin_x = select(q >= 2.0, -sin_x, sin_x)
+    cos_x = select((q == 1.0) | (q == 2.0), -cos_x, cos_x)
     return sin_x, cos_x
 
 

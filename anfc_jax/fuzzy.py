@@ -100,7 +100,7 @@ def log_memberships(
     x: Array, centres: tuple[Array, ...], scales: tuple[Array, ...], lo: Array, hi: Array
 ) -> list[Array]:
     """log mu_j(x) for a scalar x clipped to [lo, hi], one entry per set."""
-    x = jnp.clip(x, lo, hi)
+    x = jnp.minimum(jnp.maximum(x, lo), hi)  # clip, NaN stays NaN
     return [-((x - c) ** 2) * h for c, h in zip(centres, scales, strict=True)]
 
 

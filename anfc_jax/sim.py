@@ -36,7 +36,7 @@ from anfc_jax.arm import (
 from anfc_jax.controllers import CONTROLLERS, CtmGains, Gains, Measurement
 from anfc_jax.controllers import anfc as _anfc
 from anfc_jax.controllers import ctm as _ctm
-from anfc_jax.fastmath import fencer, sincos, unfenced
+from anfc_jax.fastmath import fencer, select, sincos, unfenced
 from anfc_jax.metrics import finalize_metrics, init_metrics, update_metrics
 from anfc_jax.reference import circle_reference
 from anfc_jax.scenario import Scenario, batch_size
@@ -299,8 +299,8 @@ def rollout(
             finite = functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a)) for a in leaves])
             ok, keep = ok & finite, keep & finite
         # freeze the state from the divergence on
-        plant_next = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), plant_new, plant)
-        cstate_next = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), cstate_new, cstate)
+        plant_next = jax.tree_util.tree_map(lambda a, b: select(keep, a, b), plant_new, plant)
+        cstate_next = jax.tree_util.tree_map(lambda a, b: select(keep, a, b), cstate_new, cstate)
 
         pos_err = jnp.sqrt((x[0] - ref.x_d[0]) ** 2 + (x[1] - ref.x_d[1]) ** 2)
         force_err = f_e - ref.f_d

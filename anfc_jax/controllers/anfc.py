@@ -30,6 +30,7 @@ from anfc_jax.arm import (
     tip_velocity,
 )
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+from anfc_jax.fastmath import select
 from anfc_jax.surface import stiffness_estimate
 
 Array = jax.Array
@@ -418,7 +419,7 @@ def flat_step(
                 f_s_hat.append(extra)
             else:
                 extra = f_e
-            sgn = jnp.where(c.bl_on[i], jnp.tanh(s[i] * c.bl_inv[i]), jnp.sign(s[i]))
+            sgn = select(c.bl_on[i], jnp.tanh(s[i] * c.bl_inv[i]), jnp.sign(s[i]))
             # eq. (58): f = w^T eta + f_e + f_s_hat + K s + Q sgn(s)
             f_h.append(u + c.K[i] * s[i] + c.Q[i] * sgn + extra)
         return tuple(f_h), tuple(f_s_hat)

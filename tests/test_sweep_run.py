@@ -77,11 +77,12 @@ def test_table_has_every_row_once_with_params_and_metrics(baseline):
 def test_chunk_size_does_not_change_any_row(baseline, tmp_path):
     out, _ = baseline
     ref = read_table(out / "results.parquet")
-    # chunk 5: same compiled batch (8), other chunk boundaries and a padded last chunk;
-    # chunk 16: a compiled batch of 16 rows = 2 tiles
-    for chunk in (5, 16):
-        run_sweep({**BASE, "chunk_size": chunk}, tmp_path / f"c{chunk}")
-        tables_equal(ref, read_table(tmp_path / f"c{chunk}" / "results.parquet"))
+    # chunk 5: same compiled batch (8), other chunk boundaries and a padded last chunk
+    run_sweep({**BASE, "chunk_size": 5}, tmp_path / "c5")
+    tables_equal(ref, read_table(tmp_path / "c5" / "results.parquet"))
+    # chunk 16: a compiled batch of 16 rows = 2 tiles (ANFC only, to compile one function)
+    run_sweep({**BASE, "chunk_size": 16, "controllers": ["anfc"]}, tmp_path / "c16")
+    tables_equal(ref, read_table(tmp_path / "c16" / "results.parquet"), rows=slice(0, 24))
 
 
 def test_diverging_scenario_leaves_its_neighbours_bitwise_identical(tmp_path):
@@ -144,6 +145,9 @@ def test_report_renders_with_stats_plots_and_worst_series(baseline):
         rows = df[df["controller"] == "anfc"]
         assert z["index"][0] == rows.loc[rows["rms_force_error"].idxmax(), "index"]
         assert z["f_e"].shape == (1, 300) and z["t"].shape == (300,)
-    # `anfc report DIR` rewrites it
-    (out / "report" / "report.md").unlink()
-    assert write_report(out).is_file()
+    # `anfc report DIR` on a directory without finished results fails with a clear message
+    from anfc_jax.cli import main
+
+    assert main(["--no-cache", "report", str(out / "worst")]) == 2
+    with pytest.raises(ValueError, match="no manifest"):
+        write_report(out / "worst")

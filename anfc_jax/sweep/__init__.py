@@ -1,8 +1,31 @@
 """Monte Carlo robustness sweeps: parameter spaces, configs, sharded resumable runs, reports.
 
-`ParameterSpace` (space.py) describes what varies; `load_config` (config.py) reads a sweep's
-TOML; `run_sweep` (run.py) runs it into a directory (store.py) and `write_report` (report.py)
-summarises it. The CLI (`anfc sweep`, `anfc report`) is in cli.py.
+Modules: `space` (what varies: distributions and grids over Scenario fields), `config` (the
+sweep's TOML), `run` (`run_sweep`: one compiled, sharded, vmapped rollout per controller,
+chunk by chunk), `store` (the output directory, atomic writes, resume), `worst` (time series of
+the k worst scenarios), `report` (`write_report`: statistics, plots, Markdown), `cli`.
+
+Command line::
+
+    anfc sweep sweeps/smoke.toml --out runs/smoke                  # seconds (plus compiling)
+    anfc sweep sweeps/robustness_100k.toml --out runs/r100k --set n=10000 --set seed=1
+    anfc sweep sweeps/robustness_100k.toml --out runs/r100k --resume  # after a crash/kill -9
+    anfc report runs/r100k                                          # rewrite runs/r100k/report
+
+Python (notebooks, scripts)::
+
+    from anfc_jax.sweep import run_sweep
+    df = run_sweep("sweeps/smoke.toml", "runs/smoke", overrides=["n=128"])
+    df.groupby("controller")["success"].mean()
+
+Reading results without this package: ``pandas.read_parquet("runs/smoke/results.parquet")``
+(or ``numpy.load`` for ``format = "npz"``). One row per (controller, scenario): ``index``,
+``controller``, the space's values, every metric of `anfc_jax.metrics.METRIC_NAMES` and
+``success``.
+
+Determinism: scenario i's parameters and noise key come from ``fold_in(PRNGKey(seed), i)``,
+and every device evaluates fixed-size tiles, so a row is bitwise the same for any chunk size,
+device count or process count (same machine, dtype and `tile`).
 """
 
 from __future__ import annotations

@@ -1,0 +1,348 @@
+"""The optimiser loop: optax over a horizon curriculum, with validation, checkpoints and resume.
+
+Each stage of ``[[stages]]`` trains at its own horizon with a fresh optimiser: clipping by
+global norm, Adam (or SGD) on a schedule, all wrapped in `optax.apply_if_finite`, so a step whose
+gradient is NaN or inf is skipped (the parameters stay) and counted in the history. After every
+step the parameters are projected back into their box (`ParamSpace.project`). Every
+``validate_every`` steps the validation plants are run with the exact model (`sim.rollout`); a
+stage ends early after ``patience`` validations without improvement and hands its best
+parameters to the next stage. The tuner state is checkpointed every ``checkpoint_every`` steps
+(and at the end of each stage) by an atomic write, so ``resume=True`` continues a killed run
+exactly where the last checkpoint left it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from anfc_jax.tune.config import Stage, TuneConfig
+from anfc_jax.tune.evaluate import batch_cost
+from anfc_jax.tune.loss import SimSpec, batch_value_and_grad
+from anfc_jax.tune.plants import plant_batch
+
+CHECKPOINT = "checkpoint.npz"
+HISTORY_KEYS = (
+    "step",
+    "stage",
+    "loss",
+    "grad_norm",
+    "skipped",
+    "masked",
+    "diverged",
+    "learning_rate",
+    "validation",
+    "wall_s",
+)
+
+
+@dataclasses.dataclass
+class TunerState:
+    """Everything a resumed run needs (numpy / Python values, saved in the checkpoint).
+
+    Attributes:
+      stage, stage_step, step: current stage index, steps done in it, steps done in all.
+      u: current parameters; best_u, best_val, stale: the stage's best validated parameters,
+        their validation loss and the validations since it improved.
+      opt_leaves: the optimiser state's leaves (rebuilt on the structure of `opt.init`).
+      history: one dict per step (HISTORY_KEYS, plus ``values``: the tuned gains in their own
+        units, in `ParamSpace.labels` order); stages: one dict per finished stage.
+    """
+
+    stage: int
+    stage_step: int
+    step: int
+    u: np.ndarray
+    best_u: np.ndarray
+    best_val: float
+    stale: int
+    opt_leaves: list[np.ndarray] | None
+    history: list[dict[str, Any]]
+    stages: list[dict[str, Any]]
+
+
+def _schedule(cfg: TuneConfig, stage: Stage) -> Any:
+    o = cfg["optimizer"]
+    lr = stage.learning_rate or o["learning_rate"]
+    if o["schedule"] == "constant":
+        return optax.constant_schedule(lr)
+    if o["schedule"] == "cosine":
+        return optax.cosine_decay_schedule(lr, stage.steps, alpha=0.1)
+    warm = max(o["warmup_steps"], 1)
+    return optax.warmup_cosine_decay_schedule(0.0, lr, warm, max(stage.steps, warm + 1), lr * 0.1)
+
+
+def make_optimizer(cfg: TuneConfig, stage: Stage) -> optax.GradientTransformation:
+    """clip -> Adam/SGD on the schedule, skipping non-finite steps (optax.apply_if_finite)."""
+    o = cfg["optimizer"]
+    sched = _schedule(cfg, stage)
+    step = optax.adam(sched) if o["name"] == "adam" else optax.sgd(sched, momentum=0.9)
+    inner = optax.chain(optax.clip_by_global_norm(o["clip_norm"]), step)
+    return optax.apply_if_finite(inner, o["max_consecutive_errors"])
+
+
+def apply_update(
+    opt: optax.GradientTransformation,
+    project: Callable[[Any], Any],
+    u: Any,
+    opt_state: Any,
+    grad: Any,
+) -> tuple[Any, Any, bool]:
+    """One optimiser step and projection; returns (u, state, skipped) (skipped: non-finite)."""
+    updates, opt_state = opt.update(grad, opt_state, u)
+    u_new = project(optax.apply_updates(u, updates))
+    return u_new, opt_state, not bool(opt_state.last_finite)
+
+
+# ------------------------------------------------------------------------------ checkpoints
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_checkpoint(out: Path, state: TunerState, config_hash: str) -> None:
+    """Write the tuner state to out/checkpoint.npz atomically (temp file, fsync, rename)."""
+    arrays = {"u": state.u, "best_u": state.best_u}
+    for i, leaf in enumerate(state.opt_leaves or []):
+        arrays[f"opt_{i}"] = np.asarray(leaf)
+    meta = {
+        "config_hash": config_hash,
+        "stage": state.stage,
+        "stage_step": state.stage_step,
+        "step": state.step,
+        "best_val": state.best_val,
+        "stale": state.stale,
+        "n_opt": len(state.opt_leaves or []),
+        "has_opt": state.opt_leaves is not None,
+        "history": state.history,
+        "stages": state.stages,
+    }
+    buf = io.BytesIO()
+    np.savez(buf, meta=np.asarray(json.dumps(meta)), **arrays)
+    _atomic_write(out / CHECKPOINT, buf.getvalue())
+
+
+def load_checkpoint(out: Path, config_hash: str) -> TunerState:
+    """Read out/checkpoint.npz; refuses a checkpoint written with a different config."""
+    with np.load(out / CHECKPOINT) as z:
+        meta = json.loads(str(z["meta"]))
+        if meta["config_hash"] != config_hash:
+            raise ValueError(
+                f"{out / CHECKPOINT} was written by a different config (hash "
+                f"{meta['config_hash'][:12]} != {config_hash[:12]}): resume with the same "
+                "config and --set overrides, or use a new --out directory"
+            )
+        leaves = [z[f"opt_{i}"] for i in range(meta["n_opt"])] if meta["has_opt"] else None
+        return TunerState(
+            meta["stage"],
+            meta["stage_step"],
+            meta["step"],
+            z["u"],
+            z["best_u"],
+            meta["best_val"],
+            meta["stale"],
+            leaves,
+            meta["history"],
+            meta["stages"],
+        )
+
+
+# ------------------------------------------------------------------------------------ loop
+
+
+def _progress(total: int, initial: int, quiet: bool) -> Any:
+    from tqdm.auto import tqdm
+
+    return tqdm(
+        total=total,
+        initial=initial,
+        disable=quiet or not sys.stderr.isatty(),
+        desc="tune",
+        dynamic_ncols=True,
+    )
+
+
+def tune(
+    cfg: TuneConfig,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    quiet: bool = False,
+    value_and_grad: Callable[..., Any] | None = None,
+    stop_after: int | None = None,
+) -> TunerState:
+    """Run (or resume) the tuning loop of `cfg` in directory `out`; returns the final state.
+
+    Args:
+      cfg: a validated config (`load_config`). out: output directory (created).
+      resume: continue from out/checkpoint.npz (it must exist and match the config).
+      quiet: no progress bar or stage summaries.
+      value_and_grad: replaces `batch_value_and_grad` (same signature; for tests).
+      stop_after: stop after this many steps in all (for tests of resume), checkpointing first.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    vg = value_and_grad or batch_value_and_grad
+    space, start = cfg.space, cfg.start_gains
+    dtype = jnp.float64 if cfg["dtype"] == "float64" else jnp.float32
+    base = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), start)
+    project = jax.jit(space.project)
+    if resume:
+        if not (out / CHECKPOINT).exists():
+            raise ValueError(f"--resume: {out / CHECKPOINT} does not exist")
+        state = load_checkpoint(out, cfg.hash)
+    else:
+        u0 = np.asarray(space.from_gains(start, dtype))
+        state = TunerState(0, 0, 0, u0, u0, math.inf, 0, None, [], [])
+    total = sum(s.steps for s in cfg.stages)
+    done_before = sum(s.steps for s in cfg.stages[: state.stage]) + state.stage_step
+    bar = _progress(total, done_before, quiet)
+    loop = cfg["loop"]
+    try:
+        while state.stage < len(cfg.stages):
+            stage = cfg.stages[state.stage]
+            n_steps = int(round(stage.duration / cfg["dt"]))
+            train = plant_batch(cfg, "train", stage.duration)
+            val = plant_batch(cfg, "validation", stage.duration)
+            sim = SimSpec(
+                cfg["controller"],
+                cfg["dt"],
+                n_steps,
+                stage.transient,
+                cfg["integrator"],
+                train.noisy,
+            )
+            val_sim = dataclasses.replace(sim, noisy=val.noisy)
+            opt, sched = make_optimizer(cfg, stage), _schedule(cfg, stage)
+            u = jnp.asarray(state.u, dtype)
+            template = opt.init(u)
+            if state.opt_leaves is None:
+                opt_state = template
+            else:
+                treedef = jax.tree_util.tree_structure(template)
+                opt_state = jax.tree_util.tree_unflatten(
+                    treedef, [jnp.asarray(a) for a in state.opt_leaves]
+                )
+
+            def validate(u_: Any, val=val, val_sim=val_sim) -> float:
+                costs = batch_cost(
+                    space.to_gains(u_, base), val.scenarios, val.keys, sim=val_sim, loss=cfg.loss
+                )
+                return float(_aggregate(np.asarray(costs), cfg.loss.cvar_alpha))
+
+            if state.stage_step == 0 and not math.isfinite(state.best_val):
+                state.best_val, state.best_u, state.stale = validate(u), np.asarray(u), 0
+            early = False
+            while state.stage_step < stage.steps:
+                t0 = time.perf_counter()
+                loss, g, info = vg(
+                    u,
+                    base,
+                    train.scenarios,
+                    train.keys,
+                    space=space,
+                    loss=cfg.loss,
+                    sim=sim,
+                    grad=cfg.grad,
+                )
+                lr = float(sched(state.stage_step))
+                u, opt_state, skipped = apply_update(opt, project, u, opt_state, g)
+                state.stage_step += 1
+                state.step += 1
+                state.u = np.asarray(u)
+                row = {
+                    "step": state.step,
+                    "stage": state.stage,
+                    "loss": float(loss),
+                    "grad_norm": float(info["grad_norm"]),
+                    "skipped": int(skipped),
+                    "masked": int(np.sum(info["masked"])),
+                    "diverged": int(np.sum(info["diverged"])),
+                    "learning_rate": lr,
+                    "validation": math.nan,
+                    "values": _values(space, u),
+                }
+                if (
+                    state.stage_step % loop["validate_every"] == 0
+                    or state.stage_step == stage.steps
+                ):
+                    v = validate(u)
+                    row["validation"] = v
+                    if v < state.best_val - loop["min_delta"] * abs(state.best_val):
+                        state.best_val, state.best_u, state.stale = v, state.u, 0
+                    else:
+                        state.stale += 1
+                        early = state.stale >= loop["patience"]
+                row["wall_s"] = time.perf_counter() - t0
+                state.history.append(row)
+                state.opt_leaves = [np.asarray(a) for a in jax.tree_util.tree_leaves(opt_state)]
+                bar.update(1)
+                bar.set_postfix(
+                    stage=state.stage,
+                    loss=f"{row['loss']:.4g}",
+                    gnorm=f"{row['grad_norm']:.3g}",
+                    best=f"{state.best_val:.4g}",
+                )
+                if early:
+                    break
+                if state.step % loop["checkpoint_every"] == 0:
+                    save_checkpoint(out, state, cfg.hash)
+                if stop_after is not None and state.step >= stop_after:
+                    save_checkpoint(out, state, cfg.hash)
+                    return state
+            state.stages.append(
+                {
+                    "stage": state.stage,
+                    "duration": stage.duration,
+                    "steps": state.stage_step,
+                    "early_stop": early,
+                    "best_validation": state.best_val,
+                }
+            )
+            if not quiet:
+                bar.write(
+                    f"stage {state.stage + 1}/{len(cfg.stages)} ({stage.duration:g} s): best "
+                    f"validation {state.best_val:.4g} after {state.stage_step} steps"
+                    + (" (early stop)" if early else "")
+                )
+            bar.update(stage.steps - state.stage_step)
+            state.u = state.best_u
+            state.stage += 1
+            state.stage_step = 0
+            state.best_val = math.inf
+            state.opt_leaves = None
+            save_checkpoint(out, state, cfg.hash)
+    finally:
+        bar.close()
+    return state
+
+
+def _values(space: Any, u: Any) -> list[float]:
+    return np.concatenate([np.ravel(v) for v in space.values(u).values()]).tolist()
+
+
+def _aggregate(costs: np.ndarray, alpha: float) -> float:
+    """Mean, or CVaR at level alpha (mean of the worst ceil((1 - alpha) n))."""
+    if alpha == 0:
+        return float(np.mean(costs))
+    k = max(1, math.ceil((1 - alpha) * costs.size))
+    return float(np.mean(np.sort(costs)[-k:]))

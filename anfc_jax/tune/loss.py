@@ -1,0 +1,243 @@
+"""The tuning loss: weighted mean-square errors over a batch of plants, and its gradient.
+
+Per plant (one scenario of the batch), over the steps with t >= transient:
+  L = w_x <|x - x_d|^2> + w_f <(f_e - f_d)^2> + w_tau <|tau|^2> + w_c <(k_e max(0, x3))^2>
+with w_x in 1/m^2, w_f in 1/N^2, w_tau in 1/(N m)^2, w_c in 1/N^2 (the defaults make a plant at
+the paper-case thresholds, 5 mm and 0.5 N, cost 1 + 1). A diverged plant costs the finite
+`divergence_penalty` with zero gradient, so one bad plant does not poison the batch. The batch
+loss is the mean of L, or its CVaR at level alpha (the mean of the worst ceil((1 - alpha) B)).
+
+Smooth twins: training runs the ANFC's robust term Q sgn(s) (eq. 58) with a boundary layer of
+`boundary_layer + smooth_width` through `anfc_jax.arm.smooth_sign` (tanh), so gradients flow
+even from the paper's exact sign (boundary layer 0) and the gradient w.r.t. the boundary layer
+is not zero at 0. The contact max(0, .) of eq. 8 stays exact; the contact-gap term gives it a
+gradient off the surface. Evaluation (`tracking_cost`, `anfc_jax.tune.evaluate`) uses the exact
+model through `anfc_jax.sim.rollout`.
+
+Gradients are computed per plant (reverse: vmap of value-and-grad; forward: vmap of `jacfwd`
+over the few gain parameters) and combined with the batch weights dL/dL_i, so a plant whose
+gradient is not finite (a divergence, whose frozen state still meets NaNs in the branch `where`
+throws away) is masked and counted instead of turning the batch gradient into NaN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from anfc_jax.controllers import Gains
+from anfc_jax.scenario import Scenario
+from anfc_jax.tune.closed_loop import LOSS_TERMS, REMATS, closed_loop_metrics
+from anfc_jax.tune.params import ParamSpace
+
+Array = jax.Array
+
+GRAD_MODES = ("reverse", "forward")
+
+
+@dataclasses.dataclass(frozen=True)
+class LossSpec:
+    """Weights and robustness settings of the loss (hashable: a static jit argument).
+
+    Attributes:
+      position_weight: w_x (1/m^2). force_weight: w_f (1/N^2).
+      torque_weight: w_tau (1/(N m)^2). contact_weight: w_c (1/N^2).
+      cvar_alpha: 0 is the batch mean; in (0, 1) the CVaR (mean of the worst 1 - alpha).
+      divergence_penalty: loss of a diverged plant (dimensionless, zero gradient).
+      smooth_width: added to the boundary layer of sgn(s) in training (m/s).
+    """
+
+    position_weight: float = 4.0e4
+    force_weight: float = 4.0
+    torque_weight: float = 0.0
+    contact_weight: float = 0.0
+    cvar_alpha: float = 0.0
+    divergence_penalty: float = 1.0e4
+    smooth_width: float = 0.005
+
+    def __post_init__(self) -> None:
+        for name in ("position_weight", "force_weight", "torque_weight", "contact_weight"):
+            _check("loss", name, getattr(self, name), 0.0, 1e12)
+        _check("loss", "cvar_alpha", self.cvar_alpha, 0.0, 1.0, hi_open=True)
+        _check("loss", "divergence_penalty", self.divergence_penalty, 0.0, 1e30, lo_open=True)
+        _check("loss", "smooth_width", self.smooth_width, 0.0, 10.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimSpec:
+    """Static settings of the training rollouts: controller, dt (s), steps, window start (s)."""
+
+    controller: str = "anfc"
+    dt: float = 1e-3
+    n_steps: int = 300
+    transient: float = 0.0
+    integrator: str = "semi_implicit_euler"
+    noisy: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class GradSpec:
+    """How gradients are computed (see `closed_loop` for remat and truncation).
+
+    Attributes:
+      mode: "reverse" or "forward". remat: "none", "step" or "segment".
+      segment_steps: steps per checkpointed (or truncated) segment.
+      truncate: cut the state's gradient at segment boundaries (truncated BPTT).
+      plant_clip: clip each plant's gradient norm to this multiple of the batch median before
+        averaging (0: off), so that a plant whose loss is chaotic (gradients of 1e9 where the
+        others have 1e3) cannot steer the step alone.
+    """
+
+    mode: str = "reverse"
+    remat: str = "segment"
+    segment_steps: int = 100
+    truncate: bool = False
+    plant_clip: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in GRAD_MODES:
+            raise ValueError(
+                f"grad.mode = {self.mode!r} is unknown: allowed {', '.join(GRAD_MODES)}"
+            )
+        if self.remat not in REMATS:
+            raise ValueError(f"grad.remat = {self.remat!r} is unknown: allowed {', '.join(REMATS)}")
+        _check("grad", "segment_steps", self.segment_steps, 1, 1e9)
+        _check("grad", "plant_clip", self.plant_clip, 0.0, 1e30)
+
+
+def _check(
+    owner: str,
+    name: str,
+    v: float,
+    lo: float,
+    hi: float,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+) -> None:
+    ok = (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+    if not (isinstance(v, int | float) and math.isfinite(v) and ok):
+        raise ValueError(
+            f"{owner}.{name} = {v!r} is out of range: allowed "
+            f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+        )
+
+
+def smooth_twin(gains: Any, width: float) -> Any:
+    """The gains the training model runs: the sgn(s) boundary layer widened by `width` (m/s)."""
+    if not isinstance(gains, Gains) or width == 0:
+        return gains
+    return dataclasses.replace(gains, boundary_layer=gains.boundary_layer + width)
+
+
+def tracking_cost(metrics: dict[str, Array], spec: LossSpec) -> Array:
+    """Per-plant cost w_x rms_x^2 + w_f rms_f^2 from exact metrics; the penalty if diverged."""
+    c = (
+        spec.position_weight * metrics["rms_position_error"] ** 2
+        + spec.force_weight * metrics["rms_force_error"] ** 2
+    )
+    bad = metrics["diverged"] | ~jnp.isfinite(c)
+    return jnp.where(bad, jnp.asarray(spec.divergence_penalty, c.dtype), c)
+
+
+def plant_loss(
+    u: Array,
+    base: Any,
+    sc: Scenario,
+    key: Array,
+    *,
+    space: ParamSpace,
+    loss: LossSpec,
+    sim: SimSpec,
+    grad: GradSpec,
+) -> tuple[Array, dict[str, Array]]:
+    """L for one plant (unbatched) at parameters u; aux holds the terms and the divergence flag."""
+    gains = smooth_twin(space.to_gains(u, base), loss.smooth_width)
+    m = closed_loop_metrics(
+        sc,
+        gains,
+        key,
+        sim.dt,
+        sim.transient,
+        controller=sim.controller,
+        n_steps=sim.n_steps,
+        integrator=sim.integrator,
+        noisy=sim.noisy,
+        remat=grad.remat,
+        segment_steps=grad.segment_steps,
+        truncate=grad.truncate,
+    )
+    weights = (loss.position_weight, loss.force_weight, loss.torque_weight, loss.contact_weight)
+    value = sum(w * m[name] for w, name in zip(weights, LOSS_TERMS, strict=True))
+    bad = m["diverged"] | ~jnp.isfinite(value)
+    value = jnp.where(
+        bad, jax.lax.stop_gradient(jnp.asarray(loss.divergence_penalty, value.dtype)), value
+    )
+    return value, {"diverged": m["diverged"], "bad": bad}
+
+
+def batch_weights(losses: Array, cvar_alpha: float) -> Array:
+    """dL/dL_i of the batch loss: 1/B for the mean, 1/k on the worst k for the CVaR."""
+    b = losses.shape[0]
+    if cvar_alpha == 0:
+        return jnp.full((b,), 1.0 / b, losses.dtype)
+    k = max(1, math.ceil((1.0 - cvar_alpha) * b))
+    _, idx = jax.lax.top_k(losses, k)
+    return jnp.zeros((b,), losses.dtype).at[idx].set(1.0 / k)
+
+
+@functools.partial(jax.jit, static_argnames=("space", "loss", "sim", "grad"))
+def batch_value_and_grad(
+    u: Array,
+    base: Any,
+    sc: Scenario,
+    keys: Array,
+    *,
+    space: ParamSpace,
+    loss: LossSpec,
+    sim: SimSpec,
+    grad: GradSpec,
+) -> tuple[Array, Array, dict[str, Array]]:
+    """Batch loss, its gradient w.r.t. u and diagnostics, for a stacked scenario and (B, 2) keys.
+
+    Returns:
+      (loss, grad, info): info has ``losses`` (B,), ``diverged`` (B,), ``masked`` (B,) (plants
+      whose gradient was dropped: diverged or non-finite) and ``grad_norm``.
+    """
+    fn = functools.partial(plant_loss, space=space, loss=loss, sim=sim, grad=grad)
+    if grad.mode == "reverse":
+        per = jax.value_and_grad(fn, has_aux=True)
+        (values, aux), grads = jax.vmap(per, in_axes=(None, None, 0, 0))(u, base, sc, keys)
+    else:
+
+        def value_and_jac(u_, sc_, key_):
+            def with_value(v):
+                value, aux = fn(v, base, sc_, key_)
+                return value, (value, aux)
+
+            jac, value_aux = jax.jacfwd(with_value, has_aux=True)(u_)
+            return value_aux, jac
+
+        (values, aux), grads = jax.vmap(value_and_jac, in_axes=(None, 0, 0))(u, sc, keys)
+    masked = aux["bad"] | ~jnp.all(jnp.isfinite(grads), axis=-1)
+    grads = jnp.where(masked[:, None], 0.0, grads)
+    if grad.plant_clip > 0:
+        norms = jnp.sqrt(jnp.sum(grads * grads, axis=-1))
+        live = jnp.where(masked, jnp.nan, norms)
+        cap = grad.plant_clip * jnp.nan_to_num(jnp.nanmedian(live))
+        grads = grads * jnp.minimum(1.0, cap / jnp.maximum(norms, 1e-30))[:, None]
+    w = batch_weights(values, loss.cvar_alpha)
+    total = jnp.sum(w * values)
+    g = w @ grads
+    info = {
+        "losses": values,
+        "diverged": aux["diverged"],
+        "masked": masked,
+        "grad_norm": jnp.sqrt(jnp.sum(g * g)),
+    }
+    return total, g, info

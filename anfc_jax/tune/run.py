@@ -1,0 +1,81 @@
+"""`run_tuning`: config in, tuned gains, history, tables and figures out (what `anfc tune` runs).
+
+Output directory: ``manifest.json`` (resolved config, its hash, overrides, package version),
+``checkpoint.npz`` (tuner state, for ``resume``), ``history.csv`` (one row per step),
+``tuned_gains.json`` (`anfc_jax.gains_io` format: `anfc paper --gains FILE` reads it),
+``evaluation.csv`` / ``evaluation.md`` / ``paper_cases.csv`` and ``loss_curve.png`` /
+``gains_history.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import anfc_jax
+from anfc_jax.controllers import Gains
+from anfc_jax.gains_io import save_gains
+from anfc_jax.tune.config import TuneConfig, load_config
+from anfc_jax.tune.evaluate import evaluate_run, plot_history
+from anfc_jax.tune.loop import HISTORY_KEYS, tune
+
+
+def write_history(path: Path, history: list[dict[str, Any]], labels: list[str]) -> None:
+    """history.csv: the HISTORY_KEYS columns, then one column per tuned gains entry."""
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow([*HISTORY_KEYS, *labels])
+        for r in history:
+            w.writerow([r[k] for k in HISTORY_KEYS] + r["values"])
+
+
+def run_tuning(
+    config: str | Path | TuneConfig,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    quiet: bool = False,
+    overrides: list[str] | None = None,
+    evaluate: bool = True,
+) -> dict[str, Any]:
+    """Tune, save the tuned gains and, unless `evaluate` is False, evaluate them.
+
+    Returns:
+      {"gains": tuned gains, "state": final TunerState, "evaluation": summary rows,
+       "paper_cases": paper-case rows}.
+    """
+    cfg = config if isinstance(config, TuneConfig) else load_config(config, overrides)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = {
+        "config": cfg.raw,
+        "config_hash": cfg.hash,
+        "overrides": overrides or [],
+        "version": anfc_jax.__version__,
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
+    state = tune(cfg, out, resume=resume, quiet=quiet)
+    tuned = cfg.space.to_gains(np.asarray(state.u), cfg.start_gains)
+    save_gains(tuned, out / "tuned_gains.json")
+    labels = cfg.space.labels()
+    write_history(out / "history.csv", state.history, labels)
+    result: dict[str, Any] = {"gains": tuned, "state": state, "evaluation": [], "paper_cases": []}
+    if state.history:
+        log = [s.transform == "log" for s in cfg.space.specs for _ in range(s.size)]
+        plot_history(state.history, labels, out, log)
+    if evaluate:
+        sets: dict[str, Any] = {}
+        if cfg["controller"] == "anfc":
+            sets["paper"] = Gains.paper()
+        if cfg["start"] != "paper":
+            sets["start"] = cfg.start_gains
+        sets["tuned"] = tuned
+        if cfg["controller"] == "anfc":
+            sets["working"] = Gains.working()
+        rows, paper = evaluate_run(cfg, sets, out, quiet=quiet)
+        result["evaluation"], result["paper_cases"] = rows, paper
+    return result

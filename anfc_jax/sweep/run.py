@@ -237,6 +237,12 @@ def run_sweep(
     noisy = cfg.space.may_be_noisy
     t0 = time.perf_counter()
     runners, gains, scalars = {}, {}, []
+    if todo and not quiet:
+        print(
+            f"{cfg.name}: {len(todo)} chunk(s) to run; compiling {len(cfg.controllers)} "
+            f"controller(s) for {plan.batch} rows on {len(plan.devices)} device(s) ...",
+            file=sys.stderr,
+        )
     if todo:
         sc, _, keys = cfg.space.sample_with_keys(
             cfg.seed, _chunk_indices(cfg, todo[0], plan.batch)[0]

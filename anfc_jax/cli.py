@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 # Modules that provide subcommands, in the order `anfc --help` lists them.
-SUBCOMMAND_MODULES = ("anfc_jax.study", "anfc_jax.tune.cli", "anfc_jax.sweep.cli")
+SUBCOMMAND_MODULES = ("anfc_jax.study", "anfc_jax.tune.cli", "anfc_jax.sweep.cli", "anfc_jax.bench")
 
 
 def default_cache_dir() -> Path:

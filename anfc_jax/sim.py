@@ -241,6 +241,36 @@ def rollout(
     The controller runs through its scalar fast path (`controllers.anfc.flat_step`), which
     computes the same as its `step`; without noise it reuses the plant's kinematics.
     """
+    return _rollout(
+        sc,
+        gains,
+        key,
+        dt,
+        transient,
+        controller=controller,
+        n_steps=n_steps,
+        integrator=integrator,
+        record=record,
+        noisy=noisy,
+    )
+
+
+def _rollout(
+    sc: Scenario,
+    gains: Any,
+    key: Array,
+    dt: Array,
+    transient: Array,
+    *,
+    controller: str,
+    n_steps: int,
+    integrator: str,
+    record: bool,
+    noisy: bool,
+    remat: bool = False,
+) -> tuple[dict[str, Array], dict[str, Array] | None]:
+    """`rollout`; remat=True wraps the scan body in `jax.checkpoint` (reverse mode then stores
+    only the carry per step and recomputes the step)."""
     impl = _fast(controller)
     dtype = jnp.asarray(sc.radius).dtype
     plant0 = initial_state(sc)
@@ -333,7 +363,8 @@ def rollout(
             }
         return (plant_next, cstate_next, acc_new), out
 
-    (_, _, acc), records = jax.lax.scan(body, (plant0, ctrl0, acc0), jnp.arange(n_steps))
+    step = jax.checkpoint(body) if remat else body
+    (_, _, acc), records = jax.lax.scan(step, (plant0, ctrl0, acc0), jnp.arange(n_steps))
     return finalize_metrics(acc), records
 
 

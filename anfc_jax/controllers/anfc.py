@@ -234,22 +234,38 @@ class FlatState(NamedTuple):
 
 
 class Prepared(NamedTuple):
-    """Gain-derived constants of one rollout (tuples of scalars, indexed by channel/set)."""
+    """Gain-derived constants of one rollout, as a few small arrays (computed once, outside the
+    time loop; `flat_step` slices them inside the loop, where XLA folds each slice into the
+    kernel that uses it: slicing them outside would cost one compiled kernel per scalar)."""
 
-    lam: tuple[Array, ...]
-    K: tuple[Array, ...]
-    Q: tuple[Array, ...]
-    bl_on: tuple[Array, ...]  # boundary layer > 0
-    bl_inv: tuple[Array, ...]  # 1 / boundary layer (1 where it is 0)
-    gamma_dt: tuple[Array, ...]
-    phi_dt: tuple[Array, ...]
-    leak_w_dt: tuple[Array, ...]
-    leak_theta_dt: tuple[Array, ...]
-    w0: tuple[tuple[Array, ...], ...]
-    theta0: tuple[tuple[Array, ...], ...]
-    norm_sets: tuple  # (centres, scales, lo, hi) of ||x||, see fuzzy.membership_scalars
-    s_sets: tuple  # the same per channel of s
-    v_sets: tuple  # the same per channel of xdot_1, xdot_2
+    vec3: Array  # (6, 3): Lambda, K, Q, 1 / boundary layer (1 where 0), dt Gamma, dt leak_w
+    bl_on: Array  # (3,) boundary layer > 0
+    vec2: Array  # (2, 2): dt Phi, dt leak_theta
+    w0: Array  # (3, rules)
+    theta0: Array  # (2, sets)
+    norm_sets: tuple  # (centres, scales, lo, hi) of ||x||: (n,), (n,), (), ()
+    s_sets: tuple  # the same per channel of s: (3, n), (3, n), (3,), (3,)
+    v_sets: tuple  # the same per channel of xdot_1, xdot_2: (2, n), (2, n), (2,), (2,)
+    est: Array  # (5,): low-pass alpha, min_penetration, min_force, k_min, k_max
+
+
+class _View(NamedTuple):
+    """`Prepared` sliced into scalars, indexed by channel / set."""
+
+    lam: tuple
+    K: tuple
+    Q: tuple
+    bl_inv: tuple
+    gamma_dt: tuple
+    leak_w_dt: tuple
+    bl_on: tuple
+    phi_dt: tuple
+    leak_theta_dt: tuple
+    w0: tuple
+    theta0: tuple
+    norm_sets: tuple
+    s_sets: tuple
+    v_sets: tuple
     alpha: Array
     min_penetration: Array
     min_force: Array
@@ -257,57 +273,68 @@ class Prepared(NamedTuple):
     k_max: Array
 
 
-def _scalars(a: Array, shape: tuple[int, ...]) -> tuple:
-    a = jnp.broadcast_to(jnp.asarray(a), shape)
-    if len(shape) == 1:
-        return tuple(a[i] for i in range(shape[0]))
-    return tuple(_scalars(a[i], shape[1:]) for i in range(shape[0]))
+def _rows(a: Array) -> tuple:
+    return tuple(a[i] for i in range(a.shape[0]))
 
 
-def _rows(c: Array, w: Array, shape: tuple[int, int]) -> tuple[list, list]:
-    c, w = jnp.broadcast_to(jnp.asarray(c), shape), jnp.broadcast_to(jnp.asarray(w), shape)
-    return [c[i] for i in range(shape[0])], [w[i] for i in range(shape[0])]
+def _view(p: Prepared) -> _View:
+    def sets(c, h, lo, hi):
+        return (_rows(c), _rows(h), lo, hi)
+
+    def per_channel(st):
+        c, h, lo, hi = st
+        return tuple(sets(c[i], h[i], lo[i], hi[i]) for i in range(c.shape[0]))
+
+    return _View(
+        *(_rows(p.vec3[k]) for k in range(6)),
+        _rows(p.bl_on),
+        _rows(p.vec2[0]),
+        _rows(p.vec2[1]),
+        tuple(_rows(r) for r in _rows(p.w0)),
+        tuple(_rows(r) for r in _rows(p.theta0)),
+        sets(*p.norm_sets),
+        per_channel(p.s_sets),
+        per_channel(p.v_sets),
+        *_rows(p.est),
+    )
 
 
-def _sets(centres: Array, widths: Array) -> tuple:
-    n = jnp.shape(centres)[-1]
-    lo, hi = fuzzy.clip_range(centres, widths)
-    return _scalars(centres, (n,)), _scalars(fuzzy.gaussian_scale(widths), (n,)), lo, hi
+def _sets(centres: Array, widths: Array, shape: tuple[int, ...]) -> tuple:
+    c = jnp.broadcast_to(jnp.asarray(centres), shape)
+    w = jnp.broadcast_to(jnp.asarray(widths), shape)
+    lo, hi = fuzzy.clip_range(c, w)
+    return c, fuzzy.gaussian_scale(w), lo, hi
 
 
 def prepare(gains: Gains, dt: Array) -> Prepared:
     """The gain-derived constants `flat_step` uses, computed once (outside the time loop)."""
     mf, est = gains.memberships, gains.estimator
-    n_norm = jnp.shape(mf.norm_centres)[-1]
     n_s = jnp.shape(mf.s_centres)[-1]
     n_v = jnp.shape(mf.velocity_centres)[-1]
     bl = jnp.broadcast_to(jnp.asarray(gains.boundary_layer), (3,))
     on = bl > 0
+
+    def v3(x):
+        return jnp.broadcast_to(jnp.asarray(x), (3,))
+
+    def v2(x):
+        return jnp.broadcast_to(jnp.asarray(x), (2,))
+
+    vec3 = jnp.stack([v3(gains.Lambda), v3(gains.K), v3(gains.Q), 1.0 / jnp.where(on, bl, 1.0),
+                      dt * v3(gains.Gamma), dt * v3(gains.leak_w)])  # fmt: skip
     return Prepared(
-        lam=_scalars(gains.Lambda, (3,)),
-        K=_scalars(gains.K, (3,)),
-        Q=_scalars(gains.Q, (3,)),
-        bl_on=_scalars(on, (3,)),
-        bl_inv=_scalars(1.0 / jnp.where(on, bl, 1.0), (3,)),
-        gamma_dt=_scalars(dt * jnp.broadcast_to(gains.Gamma, (3,)), (3,)),
-        phi_dt=_scalars(dt * jnp.broadcast_to(gains.Phi, (2,)), (2,)),
-        leak_w_dt=_scalars(dt * jnp.broadcast_to(gains.leak_w, (3,)), (3,)),
-        leak_theta_dt=_scalars(dt * jnp.broadcast_to(gains.leak_theta, (2,)), (2,)),
-        w0=_scalars(gains.w0, (3, n_s * n_norm)),
-        theta0=_scalars(gains.theta0, (2, n_v)),
-        norm_sets=_sets(mf.norm_centres, mf.norm_widths),
-        s_sets=tuple(
-            _sets(c, w) for c, w in zip(*_rows(mf.s_centres, mf.s_widths, (3, n_s)), strict=True)
-        ),
-        v_sets=tuple(
-            _sets(c, w)
-            for c, w in zip(*_rows(mf.velocity_centres, mf.velocity_widths, (2, n_v)), strict=True)
-        ),
-        alpha=dt / (est.time_constant + dt),
-        min_penetration=est.min_penetration,
-        min_force=est.min_force,
-        k_min=est.k_min,
-        k_max=est.k_max,
+        vec3=vec3,
+        bl_on=on,
+        vec2=jnp.stack([dt * v2(gains.Phi), dt * v2(gains.leak_theta)]),
+        w0=jnp.asarray(gains.w0),
+        theta0=jnp.asarray(gains.theta0),
+        norm_sets=_sets(mf.norm_centres, mf.norm_widths, jnp.shape(mf.norm_centres)[-1:]),
+        s_sets=_sets(mf.s_centres, mf.s_widths, (3, n_s)),
+        v_sets=_sets(mf.velocity_centres, mf.velocity_widths, (2, n_v)),
+        est=jnp.stack(
+            [jnp.broadcast_to(dt / (est.time_constant + dt), ()), est.min_penetration,
+             est.min_force, est.k_min, est.k_max]
+        ),  # fmt: skip
     )
 
 
@@ -343,6 +370,8 @@ def flat_step(
     `fastmath.fencer`) marks the values every later kernel of the step reads: the sliding
     vector, the memberships and the Cartesian command.
     """
+    p = c
+    c = _view(p)  # the slices outside the fences fold into the weight-update kernels
     if pre is None:
         kin = kinematics(geometry, *meas.q)
         x1, x2, x3 = tip_position(kin)
@@ -351,7 +380,8 @@ def flat_step(
         kin, (x1, x2, x3), (v1, v2, v3) = pre
     f_e = meas.f_e
 
-    def sliding(x1, x2, x3, v1, v2, v3, f_e, k_hat_old, ref):
+    def sliding(p, x1, x2, x3, v1, v2, v3, f_e, k_hat_old, ref):
+        c = _view(p)  # sliced inside the fence, where it folds into the kernels
         # eq. (10), guarded, optionally low-passed
         k_raw = stiffness_estimate(
             k_hat_old,
@@ -369,36 +399,34 @@ def flat_step(
         s = tuple(e_dot[i] + c.lam[i] * e[i] for i in range(3))
         return s, k_hat, jnp.sqrt(x1 * x1 + x2 * x2 + x3 * x3)
 
-    s, k_hat, norm = fz(sliding, x1, x2, x3, v1, v2, v3, f_e, flat.k_hat, ref)
+    s, k_hat, norm = fz(sliding, p, x1, x2, x3, v1, v2, v3, f_e, flat.k_hat, ref)
 
     # eqs (24)-(30): memberships of ||x||, s_i (table 1) and xdot_1, xdot_2 (table 2), each as
     # (e, inv) with normalised membership e_j * inv; the shifts first, so that no exponential
     # recomputes the logits of its neighbours
-    inputs = (
-        (norm, c.norm_sets),
-        *zip(s, c.s_sets, strict=True),
-        (v1, c.v_sets[0]),
-        (v2, c.v_sets[1]),
-    )
-    xs = tuple(x for x, _ in inputs)
-    sets = tuple(st for _, st in inputs)
-    shifts = fz(
-        lambda xs: tuple(fuzzy.log_membership_max(x, *st) for x, st in zip(xs, sets, strict=True)),
-        xs,
-    )
-    terms = fz(
-        lambda xs, ms: tuple(
+    def membership_inputs(c):
+        return ((norm, c.norm_sets), *zip(s, c.s_sets, strict=True), (v1, c.v_sets[0]),
+                (v2, c.v_sets[1]))  # fmt: skip
+
+    def shifts_of(p, xs):
+        sets = [st for _, st in membership_inputs(_view(p))]
+        return tuple(fuzzy.log_membership_max(x, *st) for x, st in zip(xs, sets, strict=True))
+
+    def terms_of(p, xs, ms):
+        sets = [st for _, st in membership_inputs(_view(p))]
+        return tuple(
             fuzzy.membership_terms(x, *st, shift=m) for x, st, m in zip(xs, sets, ms, strict=True)
-        ),
-        xs,
-        shifts,
-    )
+        )
+
+    xs = (norm, *s, v1, v2)
+    terms = fz(terms_of, p, xs, fz(shifts_of, p, xs))
     (e_n, inv_n), s_terms, xi_terms = terms[0], terms[1:4], terms[4:6]
     n_b = len(e_n)
     n_v = len(xi_terms[0][0])
     th = [flat.theta[i * n_v : (i + 1) * n_v] for i in range(2)]
 
-    def command(s, f_e, w, th):
+    def command(p, s, f_e, w, th):
+        c = _view(p)
         # eq. (25): u_i = sum_(a, b) w_iab p_a n_b, the firing strength of rule (a, b) being
         # the product of the normalised memberships of s_i (outer) and ||x|| (inner)
         f_h = []
@@ -424,7 +452,7 @@ def flat_step(
             f_h.append(u + c.K[i] * s[i] + c.Q[i] * sgn + extra)
         return tuple(f_h), tuple(f_s_hat)
 
-    f_h, f_s_hat = fz(command, s, f_e, flat.w, th)
+    f_h, f_s_hat = fz(command, p, s, f_e, flat.w, th)
     # back from hybrid to Cartesian coordinates: the third channel pushes down (-x3)
     tau = jacobian_transpose_apply(geometry, kin, f_h[0], f_h[1], -f_h[2])
 

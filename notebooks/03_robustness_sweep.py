@@ -33,9 +33,18 @@ ROOT = next(p for p in (Path.cwd(), *Path.cwd().parents) if (p / "sweeps").is_di
 CONFIG = ROOT / "sweeps" / "smoke.toml"
 # where the sweep writes (runs/ is git-ignored); the test suite points ANFC_NB_OUT elsewhere
 OUT = Path(os.environ.get("ANFC_NB_OUT", ROOT / "runs" / "notebooks")) / "03_robustness_sweep"
-# `--set KEY=VALUE` overrides of the config: sizes, durations, the window of the change
+# `--set KEY=VALUE` overrides of the config: sizes, durations, the window of the change (small:
+# the ANFC only, one compilation less)
 OVERRIDES = (
-    ["n=32", "chunk_size=16", "tile=16", "duration=2.0", "transient=0.5", "worst_k=0"]
+    [
+        "n=32",
+        "chunk_size=16",
+        "tile=16",
+        "duration=2.0",
+        "transient=0.5",
+        "worst_k=0",
+        'controllers=["anfc"]',
+    ]
     if SMALL
     else [
         "n=1024",

@@ -29,8 +29,9 @@ ROOT = Path(__file__).resolve().parents[1]
 NB_DIR = ROOT / "notebooks"
 NOTEBOOKS = sorted(NB_DIR.glob("[0-9][0-9]_*.py"))
 # Two lanes run concurrently; within a lane, notebooks run in order (02 reuses 01's compiled
-# six-case batch through the cache). Notebooks not named here join the shorter lane.
-LANES = (("01", "02"), ("04", "03"))
+# six-case batch through the cache); 04 (a gradient through the closed loop) is the longest.
+# Notebooks not named here join the shorter lane.
+LANES = (("01", "02", "03"), ("04",))
 CELL_TIMEOUT_S = 600
 
 PRIVATE_USE = re.compile(

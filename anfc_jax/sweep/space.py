@@ -247,8 +247,12 @@ class ParameterSpace:
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
             raise ValueError(f"seed = {seed!r} must be a non-negative integer")
         idx = _check_indices(indices)
-        w = _derive(jax.random.PRNGKey(int(seed)), jnp.asarray(idx, jnp.uint32), self._tags)
-        return np.asarray(w)
+        # pad to a power of two (>= 64) so that few batch sizes are ever compiled
+        size = max(64, 1 << max(len(idx) - 1, 0).bit_length())
+        padded = np.zeros(size, np.uint32)
+        padded[: len(idx)] = idx
+        w = _derive(jax.random.PRNGKey(int(seed)), jnp.asarray(padded), self._tags)
+        return np.asarray(w)[: len(idx)]
 
     # ------------------------------------------------------------------- validation
 

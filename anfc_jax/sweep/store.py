@@ -56,6 +56,7 @@ def atomic_file(path: Path, tag: str = "") -> Iterator[IO[bytes]]:
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
+            os.fchmod(f.fileno(), 0o666 & ~_umask())  # mkstemp makes 0600; use the usual mode
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
@@ -63,6 +64,12 @@ def atomic_file(path: Path, tag: str = "") -> Iterator[IO[bytes]]:
             os.unlink(tmp)
         raise
     _fsync_dir(path.parent)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def _fsync_dir(d: Path) -> None:

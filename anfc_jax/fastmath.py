@@ -53,6 +53,20 @@ def select(c: Array, x: Any, y: Any) -> Array:
     return jnp.where(c, x, y)
 
 
+def fast_max(a: Array, b: Array) -> Array:
+    """max(a, b) as compare-and-select: two instructions where XLA's NaN-propagating maximum
+    takes several (a NaN in `a` yields `b`; the hot path only compares finite logits)."""
+    return select(a > b, a, b)
+
+
+def tree_reduce(fn: Callable[[Array, Array], Array], xs: list[Array] | tuple[Array, ...]) -> Array:
+    """fn-reduce a list pairwise (depth log2 n instead of n: shorter dependency chains)."""
+    xs = list(xs)
+    while len(xs) > 1:
+        xs = [fn(xs[i], xs[i + 1]) if i + 1 < len(xs) else xs[i] for i in range(0, len(xs), 2)]
+    return xs[0]
+
+
 def clip(x: Array, lo: Any, hi: Any) -> Array:
     """`jnp.clip` as max then min (NaN stays NaN), without a nested jit."""
     return jnp.minimum(jnp.maximum(x, lo), hi)
@@ -67,16 +81,25 @@ def _horner(z: Array, coeffs: tuple[float, ...]) -> Array:
 
 def sincos(x: Array) -> tuple[Array, Array]:
     """(sin x, cos x) for a floating-point array x (rad), in elementwise arithmetic only."""
+    return sincos_reduced(*reduce_pio2(x))
+
+
+def reduce_pio2(x: Array) -> tuple[Array, Array]:
+    """x = r + q pi/2 + 2 pi m with |r| <= pi/4, q in {0, 1, 2, 3} (as floats): (r, q)."""
     x = jnp.asarray(x)
-    f64 = x.dtype == jnp.float64
-    pio2 = _PIO2_F64 if f64 else _PIO2_F32
+    pio2 = _PIO2_F64 if x.dtype == jnp.float64 else _PIO2_F32
     k = jax.lax.round(x * (2.0 / np.pi), jax.lax.RoundingMethod.TO_NEAREST_EVEN)
     r = ((x - k * pio2[0]) - k * pio2[1]) - k * pio2[2]
+    return r, k - 4.0 * jnp.floor(k * 0.25)
+
+
+def sincos_reduced(r: Array, q: Array) -> tuple[Array, Array]:
+    """(sin x, cos x) from `reduce_pio2`'s (r, q)."""
+    f64 = r.dtype == jnp.float64
     z = r * r
     s = r + r * z * _horner(z, _SIN_F64 if f64 else _SIN_F32)
     c = 1.0 - 0.5 * z + z * z * _horner(z, _COS_F64 if f64 else _COS_F32)
-    # quadrant k mod 4: (sin, cos) = (s, c), (c, -s), (-s, -c), (-c, s)
-    q = k - 4.0 * jnp.floor(k * 0.25)
+    # quadrant q: (sin, cos) = (s, c), (c, -s), (-s, -c), (-c, s)
     swap = (q == 1.0) | (q == 3.0)
     sin_x = select(swap, c, s)
     cos_x = select(swap, s, c)

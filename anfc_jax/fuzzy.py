@@ -13,10 +13,10 @@ product of un-normalised memberships.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
+
+from anfc_jax import fastmath
 
 Array = jax.Array
 
@@ -90,17 +90,17 @@ def membership_terms(
     given, is `log_membership_max` of the same x (computed once by the caller).
     """
     logs = log_memberships(x, centres, scales, lo, hi)
-    m = functools.reduce(jnp.maximum, logs) if shift is None else shift
+    m = fastmath.tree_reduce(fastmath.fast_max, logs) if shift is None else shift
     m = jax.lax.stop_gradient(m)  # the softmax does not depend on the shift
     e = tuple(jnp.exp(lj - m) for lj in logs)
-    return e, 1.0 / functools.reduce(jnp.add, e)
+    return e, 1.0 / fastmath.tree_reduce(jnp.add, e)
 
 
 def log_memberships(
     x: Array, centres: tuple[Array, ...], scales: tuple[Array, ...], lo: Array, hi: Array
 ) -> list[Array]:
     """log mu_j(x) for a scalar x clipped to [lo, hi], one entry per set."""
-    x = jnp.minimum(jnp.maximum(x, lo), hi)  # clip, NaN stays NaN
+    x = fastmath.select(x < lo, lo, fastmath.select(x > hi, hi, x))  # clip; NaN stays NaN
     return [-((x - c) ** 2) * h for c, h in zip(centres, scales, strict=True)]
 
 
@@ -108,7 +108,7 @@ def log_membership_max(
     x: Array, centres: tuple[Array, ...], scales: tuple[Array, ...], lo: Array, hi: Array
 ) -> Array:
     """max_j log mu_j(x): the shift that keeps the normalisation finite."""
-    return functools.reduce(jnp.maximum, log_memberships(x, centres, scales, lo, hi))
+    return fastmath.tree_reduce(fastmath.fast_max, log_memberships(x, centres, scales, lo, hi))
 
 
 def membership_scalars(

@@ -222,6 +222,31 @@ def joint_friction_terms(
     return tuple(v[i] * qd + c[i] * smooth_sign(qd, w) for i, qd in enumerate((qd1, qd2, qd3)))
 
 
+def joint_friction_slopes(
+    arm: ArmParams, qd1: Array, qd2: Array, qd3: Array
+) -> tuple[Array, Array, Array]:
+    """dD_i/dqd_i (N m s/rad): viscous + coulomb (1 - tanh^2(qd / width)) / width.
+
+    The semi-implicit integrator treats joint friction linearly implicitly with these slopes: at
+    dt = 1 ms the smoothed Coulomb term is a stiff damper on the light elbow (NOTES point 5).
+    """
+    v, c, w = arm.joint_viscous, arm.joint_coulomb, arm.coulomb_width
+    safe = jnp.where(w > 0, w, 1.0)
+
+    def slope(i: int, qd: Array) -> Array:
+        th = jnp.tanh(qd / safe)
+        return v[i] + jnp.where(w > 0, c[i] * (1.0 - th * th) / safe, 0.0)
+
+    return slope(0, qd1), slope(1, qd2), slope(2, qd3)
+
+
+def damped_mass(m: MassEntries, dt: Array, slopes: tuple[Array, Array, Array]) -> MassEntries:
+    """M + dt diag(slopes): the matrix of a linearly implicit step in the joint friction."""
+    return MassEntries(
+        m.m11 + dt * slopes[0], m.m22 + dt * slopes[1], m.m23, m.m33 + dt * slopes[2]
+    )
+
+
 def solve_mass(m: MassEntries, r1: Array, r2: Array, r3: Array) -> tuple[Array, Array, Array]:
     """M^{-1} r using the block structure: M11 is decoupled, joints 2-3 are a 2x2 block."""
     det = m.m22 * m.m33 - m.m23**2

@@ -24,9 +24,11 @@ import numpy as np
 from anfc_jax._pytree import cast_floats, concrete, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
+    damped_mass,
     inverse_kinematics,
     jacobian_inverse_apply,
     joint_force_balance,
+    joint_friction_slopes,
     kinematics_from_trig,
     mass_entries,
     solve_mass,
@@ -125,10 +127,22 @@ def joint_acceleration(
     return _acceleration(arm, contact(arm, surface, q, qd), qd, tau)
 
 
-def _acceleration(arm: ArmParams, con: tuple, qd: Vec3, tau: Vec3, fz: Any = unfenced) -> Vec3:
+def _acceleration(
+    arm: ArmParams,
+    con: tuple,
+    qd: Vec3,
+    tau: Vec3,
+    fz: Any = unfenced,
+    implicit_dt: Array | None = None,
+) -> Vec3:
+    """qdd; with `implicit_dt`, the joint friction is taken linearly implicitly over that step:
+    (M + dt dD/dqd) qdd = rhs, so that qd + dt qdd is a backward-Euler step in the friction."""
     kin, _, _, f_e, f_s = con
     rhs = fz(lambda *a: joint_force_balance(arm, kin, qd, a, (-f_s[0], -f_s[1], f_e)), *tau)
-    return solve_mass(mass_entries(arm, kin), *rhs)
+    m = mass_entries(arm, kin)
+    if implicit_dt is not None:
+        m = damped_mass(m, implicit_dt, joint_friction_slopes(arm, *qd))
+    return solve_mass(m, *rhs)
 
 
 def _axpy(a: Array, x: Vec3, y: Vec3) -> Vec3:
@@ -155,12 +169,14 @@ def _integrate(
     """`integrate`, reusing `con` = contact(arm, surface, state.q, state.qd) if given."""
     q, qd = state.q, state.qd
 
-    def acc(q, qd, con=None):
+    def acc(q, qd, con=None, implicit_dt=None):
         con = _contact(arm, surface, q, qd, fz) if con is None else con
-        return _acceleration(arm, con, qd, tau, fz)
+        return _acceleration(arm, con, qd, tau, fz, implicit_dt)
 
     if integrator == "semi_implicit_euler":
-        qd_new = _axpy(dt, acc(q, qd, con), qd)
+        # joint friction linearly implicit: the smoothed Coulomb term is a stiff damper on the
+        # light elbow that explicit Euler cannot hold at dt = 1 ms (NOTES point 5)
+        qd_new = _axpy(dt, acc(q, qd, con, implicit_dt=dt), qd)
         return PlantState(q=_axpy(dt, qd_new, q), qd=qd_new)
     if integrator == "rk4":
         a1 = acc(q, qd, con)

@@ -193,14 +193,26 @@ def _matvec_t(J: np.ndarray, f: np.ndarray) -> np.ndarray:
     return (J * f[:, None]).sum(axis=0)
 
 
-def _acceleration(p, q, qd, tau, pre=None):
+def _acceleration(p, q, qd, tau, pre=None, implicit_dt=None):
     """qdd of the arm on the surface (eq. 1 in joint space): M qdd = tau + J^T f_tip - C qd - G - D.
 
-    pre: (kinematics, J, xdot) at (q, qd) if already known."""
+    pre: (kinematics, J, xdot) at (q, qd) if already known. implicit_dt: solve with
+    M + dt dD/dqd instead of M (joint friction linearly implicit over the step)."""
     k, J, v = pre if pre is not None else _kin_jac_vel(p, q, qd)
     f_e, f_s = _surface_forces(p, k["x"], v)
     f_tip = np.stack([-f_s[0], -f_s[1], f_e])
     m, bias = _dynamics_terms(p, k, qd)
+    if implicit_dt is not None:
+        th = np.tanh(qd / p["arm_coulomb_width"])
+        slope = (
+            p["arm_joint_viscous"] + p["arm_joint_coulomb"] * (1 - th**2) / p["arm_coulomb_width"]
+        )
+        m = (
+            m[0] + implicit_dt * slope[0],
+            m[1] + implicit_dt * slope[1],
+            m[2],
+            m[3] + implicit_dt * slope[2],
+        )
     return _solve_mass(m, tau + _matvec_t(J, f_tip) - bias)
 
 
@@ -413,7 +425,7 @@ def simulate(
         else:
             tau = _ctm(p, g, pre_m, qd, f_m, ref)
         if integrator == "semi_implicit_euler":
-            qd_new = qd + dt * _acceleration(pt, q, qd, tau, pre)
+            qd_new = qd + dt * _acceleration(pt, q, qd, tau, pre, implicit_dt=dt)
             q_new = q + dt * qd_new
         elif integrator == "rk4":
             a1 = _acceleration(pt, q, qd, tau, pre)

@@ -42,7 +42,10 @@ def test_cli_writes_gains_tables_and_figures(cli_run, cfg):
     assert rc == 0
     tuned = load_gains(out / "tuned_gains.json")
     assert isinstance(tuned, Gains)
-    assert not np.allclose(tuned.K, Gains.paper().K)  # the tuner moved the gains
+    # the written gains are the best validated parameters the loop ended with
+    with np.load(out / "checkpoint.npz") as z:
+        best = cfg.space.to_gains(jnp.asarray(z["u"]), cfg.start_gains)
+    np.testing.assert_allclose(tuned.Lambda, best.Lambda, rtol=1e-6)
     for name in (
         "evaluation.csv",
         "evaluation.md",
@@ -57,6 +60,7 @@ def test_cli_writes_gains_tables_and_figures(cli_run, cfg):
         hist = list(csv.DictReader(f))
     assert len(hist) == cfg.stages[0].steps
     assert all(np.isfinite(float(r["loss"])) for r in hist)
+    assert hist[0]["K[0]"] != hist[-1]["K[0]"]  # the optimiser moved the gains
     with open(out / "evaluation.csv") as f:
         rows = list(csv.DictReader(f))
     assert {r["gains"] for r in rows} == {"paper", "tuned", "working"}

@@ -1,6 +1,7 @@
-"""The tuning loss: same model as sim.rollout, finite gradients, divergence contained.
+"""The tuning loss: the simulator's model, right gradients, divergence contained.
 
-Everything runs at the smoke config's shapes (6 plants, 0.2 s) so that the compiled loss is
+Everything runs at the smoke config's shapes and settings (the six paper cases, 0.2 s, forward
+mode, no smoothing), so that the compiled loss and the exact-model evaluation are built once and
 shared with tests/test_tune_loop.py.
 """
 
@@ -9,17 +10,16 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from anfc_jax._pytree import cast_floats
 from anfc_jax.controllers import Gains
 from anfc_jax.scenario import PAPER_CASES
-from anfc_jax.tune.closed_loop import closed_loop_metrics
 from anfc_jax.tune.config import load_config
 from anfc_jax.tune.evaluate import batch_metrics
-from anfc_jax.tune.loss import SimSpec, batch_value_and_grad
+from anfc_jax.tune.loss import SimSpec, batch_value_and_grad, smooth_twin, tracking_cost
 from anfc_jax.tune.plants import paper_batch
 
 SMOKE = Path(__file__).resolve().parents[1] / "sweeps" / "tune_smoke.toml"
@@ -43,64 +43,62 @@ def setup(cfg):
         batch.noisy,
     )
     kw = dict(space=cfg.space, loss=cfg.loss, sim=sim, grad=cfg.grad)
-    u = cfg.space.from_gains(cfg.start_gains)
-    return batch, sim, kw, u
+    return batch, sim, kw
 
 
-def test_closed_loop_matches_rollout(cfg, setup):
-    """The checkpointed closed loop is the simulator's model: same metrics as sim.rollout."""
-    batch, sim, _, _ = setup
-    gains = Gains.working()
-    ref = batch_metrics(gains, batch.scenarios, batch.keys, sim=sim)
-
-    @jax.jit
-    def ours(sc, keys):
-        return jax.vmap(
-            lambda s, k: closed_loop_metrics(
-                s,
-                gains,
-                k,
-                sim.dt,
-                sim.transient,
-                controller=sim.controller,
-                n_steps=sim.n_steps,
-                integrator=sim.integrator,
-                noisy=sim.noisy,
-                remat="segment",
-                segment_steps=64,
-            )
-        )(sc, keys)
-
-    got = ours(batch.scenarios, batch.keys)
-    for name in ("rms_position_error", "rms_force_error", "max_force_error", "peak_torque"):
-        np.testing.assert_allclose(got[name], ref[name], rtol=1e-4, err_msg=name)
-    np.testing.assert_array_equal(got["diverged"], ref["diverged"])
-    # the loss terms are the squares of the RMS metrics
-    np.testing.assert_allclose(
-        got["mean_square_force_error"], ref["rms_force_error"] ** 2, rtol=1e-3
-    )
-    np.testing.assert_allclose(
-        got["mean_square_position_error"], ref["rms_position_error"] ** 2, rtol=1e-3
-    )
+def _at(cfg, gains):
+    """(u, base) of the given gains, as the loop builds them."""
+    base = cast_floats(gains, jnp.float32)
+    return cfg.space.from_gains(gains), base
 
 
-def test_gradients_finite_for_every_paper_scenario(setup):
+def test_training_loss_is_the_simulators_cost(cfg, setup):
+    """The checkpointed closed loop is sim.rollout's model: same per-plant cost."""
+    batch, sim, kw = setup
+    assert cfg.loss.smooth_width == 0  # so that training runs the exact model
+    u, base = _at(cfg, Gains.working())
+    _, _, info = batch_value_and_grad(u, base, batch.scenarios, batch.keys, **kw)
+    m = batch_metrics(cfg.space.to_gains(u, base), batch.scenarios, batch.keys, sim=sim)
+    np.testing.assert_allclose(info["losses"], tracking_cost(m, cfg.loss), rtol=2e-4)
+    assert not np.any(np.asarray(m["diverged"]))
+
+
+def test_forward_mode_gradient_matches_finite_differences(cfg, setup):
+    """float32 check of the forward mode (the float64 check of reverse mode is its own file)."""
+    batch, _, kw = setup
+    assert cfg.grad.mode == "forward" and cfg.grad.plant_clip == 0
+    u, base = _at(cfg, Gains.working())
+
+    def loss(v):
+        return float(batch_value_and_grad(v, base, batch.scenarios, batch.keys, **kw)[0])
+
+    _, g, _ = batch_value_and_grad(u, base, batch.scenarios, batch.keys, **kw)
+    d = np.random.default_rng(1).normal(size=u.shape).astype(np.float32)
+    d /= np.linalg.norm(d)
+    h = 1e-2  # float32: truncation ~1e-3 relative, rounding ~eps * L / h ~ 1e-4
+    fd = (loss(u + h * d) - loss(u - h * d)) / (2 * h)
+    exact = float(np.dot(np.asarray(g), d))
+    assert abs(fd - exact) < 1e-2 * abs(exact), (fd, exact)
+
+
+def test_gradients_finite_for_every_paper_scenario(cfg, setup):
     """From the printed gains: every paper case gives a finite, non-zero gradient."""
-    batch, _, kw, u = setup
-    loss, g, info = batch_value_and_grad(u, Gains.paper(), batch.scenarios, batch.keys, **kw)
+    batch, _, kw = setup
+    u, base = _at(cfg, cfg.start_gains)
+    loss, g, info = batch_value_and_grad(u, base, batch.scenarios, batch.keys, **kw)
     assert np.isfinite(float(loss))
-    assert not np.any(np.asarray(info["diverged"])), dict(
-        zip(PAPER_CASES, info["diverged"], strict=True)
-    )
+    div = np.asarray(info["diverged"])
+    assert not np.any(div), dict(zip(PAPER_CASES, div, strict=True))
     assert not np.any(np.asarray(info["masked"]))
     assert np.all(np.isfinite(np.asarray(g))) and float(jnp.linalg.norm(g)) > 0
 
 
 def test_diverging_plant_is_contained(cfg, setup):
     """A plant that blows up costs the penalty, its gradient is dropped, the rest survive."""
-    batch, _, kw, u = setup
+    batch, _, kw = setup
+    u, base = _at(cfg, cfg.start_gains)
     sc = batch.scenarios
-    # the mass case with a 50x surface stiffness step at 0.1 s: the paper gains cannot hold it
+    # the mass case with a 50x surface stiffness step at 0.1 s: the printed gains cannot hold it
     stiff = np.asarray(sc.stiffness_factor).copy()
     stiff[2] = 50.0
     change = np.asarray(sc.change_time).copy()
@@ -110,7 +108,7 @@ def test_diverging_plant_is_contained(cfg, setup):
         stiffness_factor=jnp.asarray(stiff, jnp.float32),
         change_time=jnp.asarray(change, jnp.float32),
     )
-    loss, g, info = batch_value_and_grad(u, Gains.paper(), bad, batch.keys, **kw)
+    loss, g, info = batch_value_and_grad(u, base, bad, batch.keys, **kw)
     div = np.asarray(info["diverged"])
     assert div[2] and div.sum() == 1
     assert np.asarray(info["masked"])[2]
@@ -118,3 +116,10 @@ def test_diverging_plant_is_contained(cfg, setup):
     assert losses[2] == cfg.loss.divergence_penalty
     np.testing.assert_allclose(float(loss), losses.mean(), rtol=1e-6)
     assert np.all(np.isfinite(np.asarray(g))) and float(jnp.linalg.norm(g)) > 0
+
+
+def test_smooth_twin_widens_only_the_boundary_layer():
+    g = smooth_twin(Gains.paper(), 0.005)
+    np.testing.assert_allclose(g.boundary_layer, [0.005] * 3)
+    np.testing.assert_array_equal(g.K, Gains.paper().K)
+    np.testing.assert_array_equal(smooth_twin(Gains.paper(), 0.0).boundary_layer, [0.0] * 3)

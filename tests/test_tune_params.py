@@ -146,3 +146,9 @@ def test_spec_validation():
         LossSpec(smooth_width=-1.0)
     with pytest.raises(ValueError, match="grad.mode"):
         GradSpec(mode="sideways")
+
+
+def test_hash_ignores_only_the_evaluation_settings():
+    base = load_config(SMOKE)
+    assert load_config(SMOKE, ["evaluate.seed=7"]).hash == base.hash
+    assert load_config(SMOKE, ["loss.force_weight=5.0"]).hash != base.hash

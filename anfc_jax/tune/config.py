@@ -90,8 +90,10 @@ class TuneConfig:
 
     @property
     def hash(self) -> str:
-        """sha256 of the resolved config (a resumed run must have the same)."""
-        text = json.dumps(self.raw, sort_keys=True, default=str)
+        """sha256 of everything that shapes the training (all but ``[evaluate]``): a resumed run
+        must have the same, and a finished run can be resumed to re-evaluate it differently."""
+        train = {k: v for k, v in self.raw.items() if k != "evaluate"}
+        text = json.dumps(train, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()
 
 

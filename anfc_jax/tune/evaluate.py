@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anfc_jax._pytree import cast_floats
 from anfc_jax.sim import rollout
 from anfc_jax.tune.loss import LossSpec, SimSpec, tracking_cost
 
@@ -107,9 +108,7 @@ def evaluate_run(
     out = Path(out)
     ev = cfg["evaluate"]
     dtype = jnp.float64 if cfg["dtype"] == "float64" else jnp.float32
-    cast = {
-        k: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), g) for k, g in gains_sets.items()
-    }
+    cast = {k: cast_floats(g, dtype) for k, g in gains_sets.items()}
     rows, paper_rows = [], []
     for duration in ev["durations"]:
         sets = {"heldout": plant_batch(cfg, "heldout", duration)}

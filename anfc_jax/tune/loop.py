@@ -14,6 +14,7 @@ exactly where the last checkpoint left it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import io
 import json
 import math
@@ -29,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from anfc_jax._pytree import cast_floats
 from anfc_jax.tune.config import Stage, TuneConfig
 from anfc_jax.tune.evaluate import batch_cost
 from anfc_jax.tune.loss import SimSpec, batch_value_and_grad
@@ -94,6 +96,18 @@ def make_optimizer(cfg: TuneConfig, stage: Stage) -> optax.GradientTransformatio
     return optax.apply_if_finite(inner, o["max_consecutive_errors"])
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _step(
+    opt: optax.GradientTransformation,
+    project: Callable[[Any], Any],
+    u: Any,
+    opt_state: Any,
+    grad: Any,
+) -> tuple[Any, Any]:
+    updates, opt_state = opt.update(grad, opt_state, u)
+    return project(optax.apply_updates(u, updates)), opt_state
+
+
 def apply_update(
     opt: optax.GradientTransformation,
     project: Callable[[Any], Any],
@@ -102,8 +116,7 @@ def apply_update(
     grad: Any,
 ) -> tuple[Any, Any, bool]:
     """One optimiser step and projection; returns (u, state, skipped) (skipped: non-finite)."""
-    updates, opt_state = opt.update(grad, opt_state, u)
-    u_new = project(optax.apply_updates(u, updates))
+    u_new, opt_state = _step(opt, project, u, opt_state, grad)
     return u_new, opt_state, not bool(opt_state.last_finite)
 
 
@@ -188,7 +201,6 @@ def tune(
     resume: bool = False,
     quiet: bool = False,
     value_and_grad: Callable[..., Any] | None = None,
-    stop_after: int | None = None,
 ) -> TunerState:
     """Run (or resume) the tuning loop of `cfg` in directory `out`; returns the final state.
 
@@ -197,14 +209,13 @@ def tune(
       resume: continue from out/checkpoint.npz (it must exist and match the config).
       quiet: no progress bar or stage summaries.
       value_and_grad: replaces `batch_value_and_grad` (same signature; for tests).
-      stop_after: stop after this many steps in all (for tests of resume), checkpointing first.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     vg = value_and_grad or batch_value_and_grad
     space, start = cfg.space, cfg.start_gains
     dtype = jnp.float64 if cfg["dtype"] == "float64" else jnp.float32
-    base = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), start)
+    base = cast_floats(start, dtype)
     project = jax.jit(space.project)
     if resume:
         if not (out / CHECKPOINT).exists():
@@ -306,9 +317,6 @@ def tune(
                     break
                 if state.step % loop["checkpoint_every"] == 0:
                     save_checkpoint(out, state, cfg.hash)
-                if stop_after is not None and state.step >= stop_after:
-                    save_checkpoint(out, state, cfg.hash)
-                    return state
             state.stages.append(
                 {
                     "stage": state.stage,

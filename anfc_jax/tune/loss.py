@@ -89,15 +89,16 @@ class GradSpec:
       segment_steps: steps per checkpointed (or truncated) segment.
       truncate: cut the state's gradient at segment boundaries (truncated BPTT).
       plant_clip: clip each plant's gradient norm to this multiple of the batch median before
-        averaging (0: off), so that a plant whose loss is chaotic (gradients of 1e9 where the
-        others have 1e3) cannot steer the step alone.
+        averaging (0: off, the exact gradient of the loss), so that a plant whose loss is
+        chaotic (gradients of 1e9 where the others have 1e3) cannot steer the step alone; the
+        step is then a robust estimate, not the loss's gradient.
     """
 
     mode: str = "reverse"
     remat: str = "segment"
     segment_steps: int = 100
     truncate: bool = False
-    plant_clip: float = 1.0
+    plant_clip: float = 0.0
 
     def __post_init__(self) -> None:
         if self.mode not in GRAD_MODES:

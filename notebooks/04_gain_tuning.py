@@ -14,15 +14,18 @@
 # %% [markdown]
 # # 04 - Tuning the gains by gradient descent through the closed loop
 #
-# The paper's printed gains (`anfc.Gains.paper()`) diverge in every case within about a
-# second. Since the whole closed loop is differentiable, the gains can be *tuned*: a loss
-# (weighted mean-square position and force error over a batch of plant variations) is
-# differentiated with respect to the gains through thousands of time steps and minimised with
-# optax, over a curriculum of growing horizons.
+# The whole closed loop is differentiable, so the gains can be *tuned*: a loss (weighted
+# mean-square position and force error over a batch of plant variations) is differentiated
+# with respect to the gains through every time step and minimised with optax, over a
+# curriculum of horizons.
 #
-# This notebook tunes on a small batch with `sweeps/tune_smoke.toml` (what
-# `anfc tune sweeps/tune_smoke.toml --out DIR` runs), draws the loss curve, and compares the
-# gains before and after on held-out plants the tuner never saw.
+# This notebook tunes the working preset for robustness: on a small batch of plants whose
+# stiffness, masses, noise and change time vary (`sweeps/tune_smoke.toml`, edited below; the
+# same as `anfc tune CONFIG --out DIR`), then draws the loss curve and compares the gains
+# before and after on held-out plants the tuner never saw. Tuning from the paper's printed
+# gains, which diverge within about a second, needs the long curriculum of
+# `sweeps/tune_paper_start.toml` (up to 10 s, 64 plants): a short run on a small batch does
+# not get far, since most plants diverge and a diverged plant has no gradient.
 
 # %% tags=["parameters"]
 # Parameters. The test suite sets ANFC_NB_SMALL=1 to run this notebook quickly.
@@ -34,29 +37,28 @@ ROOT = next(p for p in (Path.cwd(), *Path.cwd().parents) if (p / "sweeps").is_di
 CONFIG = ROOT / "sweeps" / "tune_smoke.toml"
 # where the run writes (runs/ is git-ignored); the test suite points ANFC_NB_OUT elsewhere
 OUT = Path(os.environ.get("ANFC_NB_OUT", ROOT / "runs" / "notebooks")) / "04_gain_tuning"
-# edits of the config (the same as `--set KEY=VALUE` overrides): a few steps when small; else
-# 16 plants and a curriculum of three horizons up to 1 s, with the change inside the horizon
+# edits of the config (like `--set KEY=VALUE` overrides): start from the working preset; a
+# few steps when small, else 16 plants over a 1 s horizon with the change inside it
 if SMALL:
     EDITS = {
+        "start": "working",
         "stages": [{"duration": 0.2, "steps": 3, "transient": 0.05}],
         "loop": {"validate_every": 3},
         "evaluate": {"paper_cases": False},
     }
 else:
     EDITS = {
-        "batch": {"train": 16, "validation": 8, "heldout": 32, "scale_change_time": True},
+        "start": "working",
+        "batch": {"train": 16, "validation": 8, "heldout": 32},
         "space": {"change_time": {"dist": "uniform", "low": 0.3, "high": 0.7}},
-        "stages": [
-            {"duration": 0.2, "steps": 30, "transient": 0.05, "learning_rate": 0.1},
-            {"duration": 0.5, "steps": 30, "transient": 0.1},
-            {"duration": 1.0, "steps": 20, "transient": 0.2},
-        ],
+        "stages": [{"duration": 1.0, "steps": 30, "transient": 0.2, "learning_rate": 0.02}],
         "loop": {"validate_every": 5},
         "evaluate": {"durations": [1.0], "transient": 0.2, "paper_cases": False},
     }
 
 # %%
 # ruff: noqa: E402 (the imports follow the parameters cell)
+import dataclasses
 import shutil
 import time
 import tomllib
@@ -120,7 +122,7 @@ print(f"stages: {[(s.duration, s.steps) for s in cfg.stages]} (horizon s, steps)
 # `run_tuning` runs the optax loop (clipped Adam, a step with a non-finite gradient is
 # skipped, the parameters are projected back into their box), validates on its own plants
 # with the exact model every few steps, checkpoints (`resume=True` continues a killed run),
-# then evaluates the start, tuned and working gains on the held-out plants and writes
+# then evaluates the printed, start, tuned and working gains on the held-out plants and writes
 # `tuned_gains.json`, which `anfc paper --gains` and a sweep's `controllers.NAME.gains` read.
 
 # %%
@@ -159,6 +161,15 @@ axes[1].legend(fontsize=6, ncol=3)
 fig.tight_layout()
 plt.show()
 history.drop(columns=["learning_rate"]).tail()
+
+# %% [markdown]
+# Each stage first validates its starting point and hands the best *validated* parameters on
+# (to the next stage, and at the end to `tuned_gains.json`), so a run that never beats its
+# start on the validation plants returns the start: the three steps of the small run
+# (`ANFC_NB_SMALL=1`) are a check of the pipeline and usually do.
+
+# %%
+pd.DataFrame(result["state"].stages)
 
 # %% [markdown]
 # ## Before and after
@@ -215,7 +226,7 @@ sim = tune.SimSpec(
 keys = jnp.asarray(cfg.plants.keys(batch["heldout_seed"], idx), jnp.uint32)
 metrics = {
     label: tune.batch_metrics(as_dtype(g), as_dtype(sc), keys, sim=sim)
-    for label, g in {"start": start, "tuned": tuned, "working": anfc.Gains.working()}.items()
+    for label, g in {"start": start, "tuned": tuned}.items()
 }
 per_plant = pd.DataFrame(sampled)
 for label, m in metrics.items():
@@ -227,19 +238,20 @@ per_plant.round(4)
 # %%
 fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
 for ax, (col, unit) in zip(axes, (("pos", "mm"), ("force", "N")), strict=True):
-    before = per_plant[f"start {col} ({unit})"].replace(np.inf, np.nan)
-    for label in ("tuned", "working"):
-        ax.scatter(before, per_plant[f"{label} {col} ({unit})"], label=label, s=18)
-    top = np.nanmax(per_plant.filter(like=f" {col} ").replace(np.inf, np.nan).to_numpy())
+    xy = per_plant[[f"start {col} ({unit})", f"tuned {col} ({unit})"]].replace(np.inf, np.nan)
+    ax.scatter(xy.iloc[:, 0], xy.iloc[:, 1], s=18, label="held-out plant")
+    top = 1.05 * np.nanmax(xy.to_numpy())
     ax.plot([0, top], [0, top], "k--", lw=0.8, label="no change")
     ax.set(
-        xlabel=f"start gains: RMS {col} error ({unit})",
-        ylabel=f"RMS {col} error ({unit})",
+        xlabel=f"start: RMS {col} error ({unit})",
+        ylabel=f"tuned: RMS {col} error ({unit})",
         title=f"held-out plants, {horizon:g} s (below the diagonal: better)",
     )
     ax.legend(fontsize=8)
 fig.tight_layout()
 plt.show()
+better = (per_plant["tuned pos (mm)"] < per_plant["start pos (mm)"]).mean()
+print(f"tuned gains better on position for {better:.0%} of the held-out plants")
 
 # %% [markdown]
 # ## Using the tuned gains
@@ -250,13 +262,22 @@ plt.show()
 # anfc paper --gains runs/notebooks/04_gain_tuning/tuned_gains.json --out anfc-paper-tuned
 # ```
 #
-# or in Python `anfc_jax.gains_io.load_gains(path)` (below), then `anfc.simulate(sc, gains=...)`. A
-# real tuning run uses a longer curriculum up to the full 10 s horizon and more plants:
-# `sweeps/tune_paper_start.toml` (from the printed gains) and `sweeps/tune_ctm.toml`
-# (computed torque); see `anfc tune --help`.
+# or in Python `anfc_jax.gains_io.load_gains(path)`, then `anfc.simulate(sc, gains=...)`
+# (below: the paper's mass case, over a longer horizon than the tuning one, where the tuned
+# gains may or may not keep their edge). A real tuning run uses a curriculum up to the full
+# 10 s and more plants: `sweeps/tune_paper_start.toml` (from the printed gains) and
+# `sweeps/tune_ctm.toml` (computed torque); see `anfc tune --help`.
 
 # %%
 loaded = load_gains(OUT / "tuned_gains.json")
-print(
-    type(loaded).__name__, {k: np.round(np.asarray(getattr(loaded, k)), 3) for k in ("K", "Lambda")}
-)
+case = dataclasses.replace(anfc.paper_scenario("mass"), change_time=1.0 if SMALL else 5.0)
+duration, window = (2.0, 0.5) if SMALL else (10.0, 2.0)
+rows = {}
+for label, gains in {"working": anfc.Gains.working(), "tuned": loaded}.items():
+    r = anfc.simulate(case, gains=gains, duration=duration, transient=window)
+    rows[label] = {
+        "RMS pos (mm)": 1e3 * float(r.metrics["rms_position_error"]),
+        "RMS force (N)": float(r.metrics["rms_force_error"]),
+        "diverged": bool(r.metrics["diverged"]),
+    }
+pd.DataFrame(rows).transpose().rename_axis(f"paper case 'mass', {duration:g} s")

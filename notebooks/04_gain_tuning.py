@@ -52,6 +52,9 @@ else:
         "batch": {"train": 16, "validation": 8, "heldout": 32},
         "space": {"change_time": {"dist": "uniform", "low": 0.3, "high": 0.7}},
         "stages": [{"duration": 1.0, "steps": 30, "transient": 0.2, "learning_rate": 0.02}],
+        # reverse mode through checkpointed segments for the longer horizon, smoothed sgn(s)
+        "grad": {"mode": "reverse", "remat": "segment", "segment_steps": 50},
+        "loss": {"smooth_width": 0.005},
         "loop": {"validate_every": 5},
         "evaluate": {"durations": [1.0], "transient": 0.2, "paper_cases": False},
     }

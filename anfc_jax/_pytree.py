@@ -113,7 +113,9 @@ def check_range(
         bad = a[~ok] if a.ndim else a
         lo_s = "-inf" if lo is None else f"{lo:g}"
         hi_s = "inf" if hi is None else f"{hi:g}"
-        rng = f"{'(' if lo_open or lo is None else '['}{lo_s}, {hi_s}{')' if hi_open or hi is None else ']'}"
+        left = "(" if lo_open or lo is None else "["
+        right = ")" if hi_open or hi is None else "]"
+        rng = f"{left}{lo_s}, {hi_s}{right}"
         raise ValueError(f"{owner}.{name} = {np.ravel(bad)[0]:g} is out of range: allowed {rng}")
 
 

@@ -332,8 +332,13 @@ def prepare(gains: Gains, dt: Array) -> Prepared:
         s_sets=_sets(mf.s_centres, mf.s_widths, (3, n_s)),
         v_sets=_sets(mf.velocity_centres, mf.velocity_widths, (2, n_v)),
         est=jnp.stack(
-            [jnp.broadcast_to(dt / (est.time_constant + dt), ()), est.min_penetration,
-             est.min_force, est.k_min, est.k_max]
+            [
+                jnp.broadcast_to(dt / (est.time_constant + dt), ()),
+                est.min_penetration,
+                est.min_force,
+                est.k_min,
+                est.k_max,
+            ]
         ),  # fmt: skip
     )
 

@@ -2,8 +2,9 @@
 and forward mode, against the forward pass, at 2 s and 10 s horizons.
 
 Each (mode, horizon) runs in its own subprocess, so that its peak RSS is its own. For each it
-reports: compile time, the median wall time of 3 calls after a warm-up, the ratio to the forward
-pass (the same loss without a gradient) at the same horizon, XLA's compiled memory figure
+reports: compile time, the best of 3 calls after a warm-up (wall and process CPU time), each
+interleaved with a call of the forward pass (the same loss without a gradient, compiled in the
+same process), so the ratio holds on a shared machine; XLA's compiled memory figure
 (`compiled.memory_analysis()`: temp + arguments + outputs) and the process's peak RSS.
 
     .venv/bin/python benchmarks/tune_bench.py                   # batch 64, writes tune_bench.json
@@ -16,7 +17,6 @@ import argparse
 import json
 import platform
 import resource
-import statistics
 import subprocess
 import sys
 import time
@@ -40,6 +40,7 @@ def one(mode: str, horizon: float, batch: int, segment: int) -> dict:
     import jax
     import jax.numpy as jnp
 
+    from anfc_jax._pytree import cast_floats
     from anfc_jax.tune.config import load_config
     from anfc_jax.tune.loss import GradSpec, SimSpec, batch_value_and_grad, plant_loss
     from anfc_jax.tune.plants import plant_batch
@@ -48,13 +49,16 @@ def one(mode: str, horizon: float, batch: int, segment: int) -> dict:
     plants = plant_batch(cfg, "train", horizon)
     sim = SimSpec(n_steps=int(round(horizon / cfg["dt"])), transient=0.0, noisy=plants.noisy)
     u = cfg.space.from_gains(cfg.start_gains)
-    base = jax.tree_util.tree_map(jnp.asarray, cfg.start_gains)
-    if MODES[mode] is None:
-        grad = GradSpec(remat="none")
-        per = functools.partial(plant_loss, space=cfg.space, loss=cfg.loss, sim=sim, grad=grad)
+    base = cast_floats(cfg.start_gains, jnp.float32)
+    per = functools.partial(
+        plant_loss, space=cfg.space, loss=cfg.loss, sim=sim, grad=GradSpec(remat="none")
+    )
 
-        def fn(u_, base_, sc, keys):
-            return jnp.mean(jax.vmap(lambda s, k: per(u_, base_, s, k)[0])(sc, keys))
+    def forward(u_, base_, sc, keys):
+        return jnp.mean(jax.vmap(lambda s, k: per(u_, base_, s, k)[0])(sc, keys))
+
+    if MODES[mode] is None:
+        fn = forward
     else:
         m, remat = MODES[mode]
         grad = GradSpec(mode=m, remat=remat, segment_steps=segment)
@@ -65,13 +69,21 @@ def one(mode: str, horizon: float, batch: int, segment: int) -> dict:
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args))
-    times = []
-    for _ in range(3):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t)
     mem = compiled.memory_analysis()
+    fwd = compiled if MODES[mode] is None else jax.jit(forward).lower(*args).compile()
+    jax.block_until_ready(compiled(*args))
+    jax.block_until_ready(fwd(*args))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+    def timed(f):
+        w, c = time.perf_counter(), time.process_time()
+        jax.block_until_ready(f(*args))
+        return time.perf_counter() - w, time.process_time() - c
+
+    # interleaved, best of 3: the machine is shared, the ratio is what matters
+    runs = [(timed(fwd), timed(compiled)) for _ in range(3)]
+    f_wall, f_cpu = min(r[0][0] for r in runs), min(r[0][1] for r in runs)
+    m_wall, m_cpu = min(r[1][0] for r in runs), min(r[1][1] for r in runs)
     xla = mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes
     return {
         "mode": mode,
@@ -81,10 +93,15 @@ def one(mode: str, horizon: float, batch: int, segment: int) -> dict:
         "segment_steps": segment if mode == "reverse_segment" else None,
         "n_params": cfg.space.size,
         "compile_s": compile_s,
-        "wall_s": statistics.median(times),
+        "wall_s": m_wall,
+        "cpu_s": m_cpu,
+        "forward_wall_s": f_wall,
+        "forward_cpu_s": f_cpu,
+        "ratio_wall": m_wall / f_wall,
+        "ratio_cpu": m_cpu / f_cpu,
         "xla_bytes": int(xla),
         "xla_temp_bytes": int(mem.temp_size_in_bytes),
-        "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+        "peak_rss_bytes": rss,
     }
 
 
@@ -123,29 +140,21 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(row)
             print(
                 f"{mode:16s} {horizon:5.1f} s  compile {row['compile_s']:6.1f} s  "
-                f"run {row['wall_s']:7.3f} s  XLA {row['xla_bytes'] / 2**20:8.1f} MiB  "
+                f"run {row['wall_s']:7.3f} s  x forward {row['ratio_wall']:5.2f} "
+                f"(CPU {row['ratio_cpu']:5.2f})  XLA {row['xla_bytes'] / 2**20:8.1f} MiB  "
                 f"RSS {row['peak_rss_bytes'] / 2**20:8.1f} MiB",
                 flush=True,
             )
-    for row in rows:
-        base = [
-            r
-            for r in rows
-            if r["mode"] == "loss"
-            and r["horizon_s"] == row["horizon_s"]
-            and r["batch"] == row["batch"]
-        ]
-        row["ratio_to_forward"] = row["wall_s"] / base[0]["wall_s"] if base else None
     print()
     print(
-        "| mode | horizon (s) | batch | run (s) | x forward | XLA memory (MiB) | peak RSS (MiB) "
-        "| compile (s) |"
+        "| mode | horizon (s) | batch | run (s) | forward (s) | x forward (wall) | x forward (CPU) "
+        "| XLA memory (MiB) | peak RSS (MiB) | compile (s) |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        ratio = f"{r['ratio_to_forward']:.2f}" if r["ratio_to_forward"] else "-"
         print(
-            f"| {r['mode']} | {r['horizon_s']:g} | {r['batch']} | {r['wall_s']:.3f} | {ratio} "
+            f"| {r['mode']} | {r['horizon_s']:g} | {r['batch']} | {r['wall_s']:.3f} "
+            f"| {r['forward_wall_s']:.3f} | {r['ratio_wall']:.2f} | {r['ratio_cpu']:.2f} "
             f"| {r['xla_bytes'] / 2**20:.1f} | {r['peak_rss_bytes'] / 2**20:.0f} "
             f"| {r['compile_s']:.1f} |"
         )

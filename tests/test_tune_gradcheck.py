@@ -90,4 +90,4 @@ def test_reverse_gradient_matches_central_differences(check):
     assert best < 1e-6, rel
     assert rel[1e-1] > 100 * best and rel[1e-9] > 100 * best  # both failure regimes visible
     for name, (exact, fd) in check["coords"].items():  # single gains, at h = 1e-6
-        assert abs(fd - exact) <= 1e-5 * abs(exact) + 1e-9, (name, exact, fd)
+        assert abs(fd - exact) <= 1e-6 * check["grad_norm"], (name, exact, fd)

@@ -117,6 +117,28 @@ def _plan(args: argparse.Namespace) -> list[dict[str, Any]]:
                      "steps": steps_for(b, dtype, i, args.budget)}
                     for c in ctrls for i in integs for b in batches if b % n == 0
                 ]  # fmt: skip
+                head = ("anfc", "float32", "semi_implicit_euler", 4096)
+                if (
+                    not q
+                    and args.steps is None
+                    and (dtype == "float32")
+                    and 4096 % n == 0
+                    and head[0] in ctrls
+                    and head[2] in integs
+                    and 4096 in batches
+                ):
+                    # the headline configuration once more with sensor noise, a key per scenario
+                    rows.append(
+                        {
+                            "controller": "anfc",
+                            "dtype": dtype,
+                            "integrator": head[2],
+                            "batch": 4096,
+                            "devices": n,
+                            "noise": "keys",
+                            "steps": steps_for(4096, dtype, head[2], args.budget),
+                        }
+                    )
                 if rows:
                     specs.append({"kind": "throughput", "rows": rows, "devices": n, **common})
     if "numpy" in sections:
@@ -145,8 +167,11 @@ def _run_spec(spec: dict[str, Any]) -> list[dict[str, Any]]:
     env = dict(os.environ)
     n = spec.get("devices", 1)
     if n > 1 and bench_worker.platform() == "cpu":
-        flag = f"--xla_force_host_platform_device_count={n}"
-        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + flag).strip()
+        # one forced host device per core, each running its kernels on its own thread: XLA's
+        # intra-op thread pool is shared by all host devices, and its 2-way splitting of the
+        # big kernels would make the devices wait for each other's threads
+        flags = f"--xla_force_host_platform_device_count={n} --xla_cpu_multi_thread_eigen=false"
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + flags).strip()
     rows_spec = spec.get("rows", [])
     if any(r["dtype"] == "float64" for r in rows_spec) or spec.get("x64"):
         env["JAX_ENABLE_X64"] = "1"
@@ -187,7 +212,7 @@ def _speedups(rows: list[dict[str, Any]]) -> None:
     }  # fmt: skip
     for r in rows:
         key = (r.get("controller"), r.get("dtype"), r.get("integrator"), r.get("batch"))
-        if r["kind"] == "throughput" and key in ref and ref[key]:
+        if r["kind"] == "throughput" and not r.get("noise") and key in ref and ref[key]:
             r["vs_numpy"] = r["steps_per_s"] / ref[key]
 
 

@@ -268,7 +268,8 @@ def cache(spec: dict[str, Any]) -> list[dict[str, Any]]:
     times = []
     for _ in range(2):
         t0 = time.perf_counter()
-        run_paper_study(None, figures=False, verbose=False, duration=duration, dt=spec["dt"])
+        run_paper_study(None, figures=False, verbose=False, duration=duration, dt=spec["dt"],
+                        transient=min(2.0, duration / 4))  # fmt: skip
         times.append(time.perf_counter() - t0)
     first, steady = times
     label = spec["label"]

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.extend.core as jax_core
 import jax.numpy as jnp
 import numpy as np
 
@@ -117,12 +118,19 @@ def fence(on: Array, fn: Callable[..., Any], *args: Any) -> Any:
     fusion boundary, so `fence` runs fn inside `lax.cond(on, ...)`. `on` must be true at run time
     (e.g. `dt > 0`) and not batched; when it is batched the cond becomes a select: same result.
     """
-    out_shape = jax.eval_shape(fn, *args)
+    # trace fn once; the branch replays its jaxpr (primitives only, far cheaper to re-trace
+    # than fn's numpy-level code), and the false branch needs only the output shapes
+    closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(*args)
+    out_tree = jax.tree_util.tree_structure(out_shape)
+    replay = jax_core.jaxpr_as_fun(closed)
+
+    def true_branch(*a: Any) -> Any:
+        return jax.tree_util.tree_unflatten(out_tree, replay(*jax.tree_util.tree_leaves(a)))
 
     def zeros(*_: Any) -> Any:
         return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)
 
-    return jax.lax.cond(on, fn, zeros, *args)
+    return jax.lax.cond(on, true_branch, zeros, *args)
 
 
 def unfenced(fn: Callable[..., Any], *args: Any) -> Any:

@@ -138,10 +138,17 @@ def _acceleration(
     """qdd; with `implicit_dt`, the joint friction is taken linearly implicitly over that step:
     (M + dt dD/dqd) qdd = rhs, so that qd + dt qdd is a backward-Euler step in the friction."""
     kin, _, _, f_e, f_s = con
-    rhs = fz(lambda *a: joint_force_balance(arm, kin, qd, a, (-f_s[0], -f_s[1], f_e)), *tau)
+
+    def balance(*tau):
+        rhs = joint_force_balance(arm, kin, qd, tau, (-f_s[0], -f_s[1], f_e))
+        # the slopes share tanh(qd / width) with the friction in the balance: one fence
+        slopes = None if implicit_dt is None else joint_friction_slopes(arm, *qd)
+        return rhs, slopes
+
+    rhs, slopes = fz(balance, *tau)
     m = mass_entries(arm, kin)
     if implicit_dt is not None:
-        m = damped_mass(m, implicit_dt, joint_friction_slopes(arm, *qd))
+        m = damped_mass(m, implicit_dt, slopes)
     return solve_mass(m, *rhs)
 
 
@@ -286,13 +293,34 @@ def _rollout(
     remat: bool = False,
 ) -> tuple[dict[str, Array], dict[str, Array] | None]:
     """`rollout`; remat=True wraps the scan body in `jax.checkpoint` (reverse mode then stores
-    only the carry per step and recomputes the step)."""
+    only the carry per step and recomputes the step).
+
+    A stacked scenario (leading batch axis B on every field) runs natively batched for the
+    built-in controllers: every per-scenario scalar is then a (B,) array, every per-scenario
+    vector (3, B) (the batch moved last), so the same elementwise code runs without `vmap`
+    (which would re-trace the whole step through its batching rules). `key` is then shared
+    (shape (2,)) or one per scenario ((B, 2)). Outputs have the batch axis first either way.
+    """
     impl = _fast(controller)
+    bshape = () if batch_size(sc) is None else (batch_size(sc),)
+    if bshape and isinstance(impl, _Generic):
+        fn = functools.partial(
+            _rollout, controller=controller, n_steps=n_steps, integrator=integrator,
+            record=record, noisy=noisy, remat=remat,
+        )  # fmt: skip
+        key_axis = 0 if jnp.ndim(key) == 2 else None
+        return jax.vmap(fn, in_axes=(0, None, key_axis, None, None))(sc, gains, key, dt, transient)
+    if bshape:
+        sc = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1) if a.ndim > 1 else a, sc)
     dtype = jnp.asarray(sc.radius).dtype
-    plant0 = initial_state(sc)
+
+    def batched(tree: Any) -> Any:
+        return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, bshape), tree)
+
+    plant0 = batched(initial_state(sc))
     consts = impl.prepare(gains, dt)
-    ctrl0 = impl.flat_init(sc.arm, gains)
-    acc0 = init_metrics(dtype)
+    ctrl0 = batched(impl.flat_init(sc.arm, gains))
+    acc0 = batched(init_metrics(dtype))
     n_w = int(np.shape(getattr(gains, "w0", np.zeros((3, 9))))[-1])
     n_t = int(np.shape(getattr(gains, "theta0", np.zeros((2, 7))))[-1])
     fz = fencer(jnp.asarray(dt) > 0)  # dt > 0 always (checked): a run-time-true predicate
@@ -307,7 +335,7 @@ def _rollout(
 
         # sensing, eq. (10)'s inputs with optional noise from an explicit key
         if noisy:
-            n = jax.random.normal(jax.random.fold_in(key, i), (4,), dtype)
+            n = _noise(key, i, dtype)
             sq = sc.noise * sc.angle_noise_scale
             q_meas = tuple(plant.q[j] + sq * n[j] for j in range(3))
             f_meas = f_e + sc.noise * sc.force * n[3]
@@ -357,31 +385,48 @@ def _rollout(
             nan = jnp.asarray(jnp.nan, dtype)
 
             def live(a):
-                return jnp.where(acc_new.alive, a, nan)
+                alive = acc_new.alive.reshape(bshape + (1,) * (jnp.ndim(a) - len(bshape)))
+                return jnp.where(alive, a, nan)
+
+            def stack(xs):
+                return jnp.stack(xs, axis=-1)
 
             s_cart = (cmd.s[0], cmd.s[1], -cmd.s[2])
             w, theta = impl.flat_weights(cstate, n_w, n_t)
             out = {
-                "x": live(jnp.stack(x)),
-                "x_des": jnp.stack((ref.x_d[0], ref.x_d[1], -ref.f_d / surf_t.stiffness)),
+                "x": live(stack(x)),
+                "x_des": stack((ref.x_d[0], ref.x_d[1], -ref.f_d / surf_t.stiffness)),
                 "f_e": live(f_e),
-                "tau": live(jnp.stack(cmd.tau)),
-                "x_meas": live(jnp.stack(pre[1])),
+                "tau": live(stack(cmd.tau)),
+                "x_meas": live(stack(pre[1])),
                 "f_meas": live(f_meas),
-                "f_s": live(jnp.stack(f_s)),
-                "f_s_hat": live(jnp.stack(cmd.f_s_hat)),
+                "f_s": live(stack(f_s)),
+                "f_s_hat": live(stack(cmd.f_s_hat)),
                 "k_hat": live(cmd.k_hat),
                 "stiffness": surf_t.stiffness,
-                "s": live(jnp.stack(cmd.s)),
-                "w": live(jnp.zeros((3, n_w), dtype) if w is None else w),
-                "theta": live(jnp.zeros((2, n_t), dtype) if theta is None else theta),
+                "s": live(stack(cmd.s)),
+                "w": live(jnp.zeros(bshape + (3, n_w), dtype) if w is None else w),
+                "theta": live(jnp.zeros(bshape + (2, n_t), dtype) if theta is None else theta),
                 "V_s": live(cartesian_energy(arm_t, kin, s_cart)),
             }
         return (plant_next, cstate_next, acc_new), out
 
     step = jax.checkpoint(body) if remat else body
     (_, _, acc), records = jax.lax.scan(step, (plant0, ctrl0, acc0), jnp.arange(n_steps))
+    if bshape and records is not None:  # (T, B, ...) -> (B, T, ...)
+        records = jax.tree_util.tree_map(lambda r: jnp.moveaxis(r, 0, 1), records)
     return finalize_metrics(acc), records
+
+
+def _noise(key: Array, i: Array, dtype: Any) -> tuple[Array, ...]:
+    """The step's four standard normal sensor-noise samples (q1, q2, q3, f_e): from
+    fold_in(key, i), one draw for a shared key (2,), one per scenario for keys (B, 2)."""
+
+    def draw(k: Array) -> Array:
+        return jax.random.normal(jax.random.fold_in(k, i), (4,), dtype)
+
+    n = draw(key) if jnp.ndim(key) == 1 else jax.vmap(draw)(key).T
+    return tuple(n[j] for j in range(4))
 
 
 # ------------------------------------------------------------------------ public entry
@@ -428,59 +473,48 @@ def _check_inputs(
 
 
 @functools.partial(
-    jax.jit, static_argnames=("controller", "n_steps", "integrator", "record", "noisy", "batched")
+    jax.jit, static_argnames=("controller", "n_steps", "integrator", "record", "noisy", "dtype")
 )
-def _run(sc, gains, key, dt, transient, *, controller, n_steps, integrator, record, noisy, batched):
-    fn = functools.partial(
-        rollout,
-        controller=controller,
-        n_steps=n_steps,
-        integrator=integrator,
-        record=record,
-        noisy=noisy,
-    )
-    if batched is None:
-        return fn(sc, gains, key, dt, transient)
-    key_axis = 0 if batched == "keys" else None
-    return jax.vmap(fn, in_axes=(0, None, key_axis, None, None))(sc, gains, key, dt, transient)
+def _run(sc, gains, key, dt, transient, *, controller, n_steps, integrator, record, noisy, dtype):
+    # cast inside the jit: eager casts would each compile a tiny computation on first use
+    dt_ = jnp.float64 if dtype == "float64" else jnp.float32
+    sc, gains = cast_floats(sc, dt_), cast_floats(gains, dt_)
+    dt, transient = jnp.asarray(dt, dt_), jnp.asarray(transient, dt_)
+    metrics, records = rollout(
+        sc, gains, key, dt, transient, controller=controller, n_steps=n_steps,
+        integrator=integrator, record=record, noisy=noisy,
+    )  # fmt: skip
+    if records is None:
+        return metrics, None, None
+    return metrics, records, _derived(records, sc, gains, dt, n_steps, controller)
 
 
-def _finish(
-    records: dict[str, Array],
-    metrics: dict[str, Array],
-    sc: Scenario,
-    gains: Any,
-    dt: float,
-    n_steps: int,
-    controller: str,
-) -> Trajectory:
+def _derived(records: dict[str, Array], sc: Scenario, gains: Any, dt: Array, n_steps: int,
+             controller: str) -> dict[str, Array]:  # fmt: skip
+    """The Trajectory series computed from the records (in the jit)."""
     dtype = records["f_e"].dtype
-    t = jnp.arange(n_steps, dtype=dtype) * dt
     V = records["V_s"]
-    V_dot = jnp.gradient(V, dt, axis=-1)
     s = records["s"]
     if controller == "anfc":
         sKs = -jnp.sum(jnp.asarray(gains.K) * s * s, axis=-1)
     else:
         sKs = jnp.zeros_like(V)
     force = jnp.asarray(sc.force)[..., None]
-    return Trajectory(
-        t=t,
-        f_des=jnp.broadcast_to(force, records["f_e"].shape),
-        V_s_dot=V_dot,
-        sKs=sKs,
-        metrics=metrics,
-        **{k: v for k, v in records.items() if k != "V_s"},
-        V_s=V,
-    )
+    return {
+        "t": jnp.arange(n_steps, dtype=dtype) * dt,
+        "f_des": jnp.broadcast_to(force, records["f_e"].shape),
+        "V_s_dot": jnp.gradient(V, dt, axis=-1),
+        "sKs": sKs,
+    }
 
 
-def _prepare(sc: Scenario, gains: Any, key: Array | None, dtype: str) -> tuple[Any, Any, Array]:
-    dt_ = jnp.float64 if dtype == "float64" else jnp.float32
-    sc = cast_floats(sc, dt_)
-    gains = cast_floats(gains, dt_)
-    key = jax.random.PRNGKey(0) if key is None else key
-    return sc, gains, key
+def _finish(records: dict[str, Array], metrics: dict[str, Array], derived: dict[str, Array]
+            ) -> Trajectory:  # fmt: skip
+    return Trajectory(metrics=metrics, **derived, **records)
+
+
+def _prepare(key: Array | None) -> Array:
+    return jax.random.PRNGKey(0) if key is None else key
 
 
 def _is_noisy(sc: Scenario) -> bool:
@@ -514,23 +548,13 @@ def simulate(
     if batch_size(sc) is not None:
         raise ValueError("simulate takes one scenario; use simulate_batch for a stack")
     gains, n_steps = _check_inputs(controller, gains, dt, duration, integrator, dtype, transient)
-    sc_c, gains_c, key = _prepare(sc, gains, key, dtype)
-    metrics, records = _run(
-        sc_c,
-        gains_c,
-        key,
-        dt,
-        transient,
-        controller=controller,
-        n_steps=n_steps,
-        integrator=integrator,
-        record=record,
-        noisy=_is_noisy(sc),
-        batched=None,
-    )
+    metrics, records, derived = _run(
+        sc, gains, _prepare(key), dt, transient, controller=controller, n_steps=n_steps,
+        integrator=integrator, record=record, noisy=_is_noisy(sc), dtype=dtype,
+    )  # fmt: skip
     if not record:
         return _metrics_only(metrics)
-    return _finish(records, metrics, sc_c, gains_c, dt, n_steps, controller)
+    return _finish(records, metrics, derived)
 
 
 def simulate_batch(
@@ -546,7 +570,7 @@ def simulate_batch(
     transient: float = 2.0,
     record: bool = True,
 ) -> Trajectory:
-    """Run a stack of scenarios (see `stack_scenarios`) with one compiled `vmap`.
+    """Run a stack of scenarios (see `stack_scenarios`) in one compiled, natively batched loop.
 
     A single `key` is shared by every member (so the result equals a loop of `simulate` calls
     with that key); pass keys of shape (B, 2) (e.g. `jax.random.split(key, B)`) for independent
@@ -555,24 +579,13 @@ def simulate_batch(
     if batch_size(batch) is None:
         raise ValueError("simulate_batch takes a stacked scenario; see stack_scenarios")
     gains, n_steps = _check_inputs(controller, gains, dt, duration, integrator, dtype, transient)
-    sc_c, gains_c, key = _prepare(batch, gains, key, dtype)
-    batched = "keys" if jnp.ndim(key) == 2 else "shared"
-    metrics, records = _run(
-        sc_c,
-        gains_c,
-        key,
-        dt,
-        transient,
-        controller=controller,
-        n_steps=n_steps,
-        integrator=integrator,
-        record=record,
-        noisy=_is_noisy(batch),
-        batched=batched,
-    )
+    metrics, records, derived = _run(
+        batch, gains, _prepare(key), dt, transient, controller=controller, n_steps=n_steps,
+        integrator=integrator, record=record, noisy=_is_noisy(batch), dtype=dtype,
+    )  # fmt: skip
     if not record:
         return _metrics_only(metrics)
-    return _finish(records, metrics, sc_c, gains_c, dt, n_steps, controller)
+    return _finish(records, metrics, derived)
 
 
 def _metrics_only(metrics: dict[str, Array]) -> Trajectory:

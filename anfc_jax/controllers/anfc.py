@@ -461,24 +461,32 @@ def flat_step(
     # back from hybrid to Cartesian coordinates: the third channel pushes down (-x3)
     tau = jacobian_transpose_apply(geometry, kin, f_h[0], f_h[1], -f_h[2])
 
-    # eq. (46), integrated over this step (explicit Euler), with optional sigma-leakage
+    # eq. (46), integrated over this step (explicit Euler), with optional sigma-leakage; the
+    # per-row factors dt Gamma_i s_i p_a (and dt Phi_i s_i f_e / sum) are computed once
+    def rates(p, s, f_e):
+        c = _view(p)
+        ga = []
+        for i in range(3):
+            e_s, inv_s = s_terms[i]
+            g = c.gamma_dt[i] * s[i] * (inv_s * inv_n)
+            ga.append(tuple(g * e_a for e_a in e_s))
+        gv = tuple(c.phi_dt[i] * (s[i] * f_e) * xi_terms[i][1] for i in range(2))
+        return tuple(ga), gv
+
+    ga, gv = fz(rates, p, s, f_e)
     w_new = []
     for i in range(3):
-        e_s, inv_s = s_terms[i]
-        n_r = len(e_s) * n_b
-        g = c.gamma_dt[i] * s[i] * (inv_s * inv_n)
-        for a, e_a in enumerate(e_s):
-            ga = g * e_a
+        n_r = len(ga[i]) * n_b
+        for a, ga_ia in enumerate(ga[i]):
             for b in range(n_b):
                 r = a * n_b + b
                 w = flat.w[i * n_r + r]
-                w_new.append(w + (ga * e_n[b] - c.leak_w_dt[i] * (w - c.w0[i][r])))
+                w_new.append(w + (ga_ia * e_n[b] - c.leak_w_dt[i] * (w - c.w0[i][r])))
     theta_new = []
     for i in range(2):
-        e_v, inv_v = xi_terms[i]
-        g = c.phi_dt[i] * (s[i] * f_e) * inv_v
+        e_v = xi_terms[i][0]
         for j in range(n_v):
             t = th[i][j]
-            theta_new.append(t + (g * e_v[j] - c.leak_theta_dt[i] * (t - c.theta0[i][j])))
+            theta_new.append(t + (gv[i] * e_v[j] - c.leak_theta_dt[i] * (t - c.theta0[i][j])))
     new = FlatState(w=tuple(w_new), theta=tuple(theta_new), k_hat=k_hat)
     return Command(tau=tau, s=s, k_hat=k_hat, f_s_hat=f_s_hat), new

@@ -35,6 +35,27 @@ def enable_compilation_cache(cache_dir: Path | None) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+# Subcommands whose batches are sharded over every local device: on CPU they get one forced
+# host device per core by default (see `configure_host_devices`).
+SHARDED_COMMANDS = ("sweep",)
+
+
+def configure_host_devices(n: int) -> bool:
+    """Split the CPU backend into n host devices, each running its kernels on one thread.
+
+    Must run before JAX initialises its backends. One device per core roughly doubles a sharded
+    sweep's throughput on 2 cores against one device with XLA's intra-op threads (see
+    benchmarks/RESULTS.md). No-op (returns False) when n < 2 or XLA_FLAGS already sets a device
+    count; only the CPU backend is affected (GPU and TPU devices are not).
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if n < 2 or "xla_force_host_platform_device_count" in flags:
+        return False
+    extra = f"--xla_force_host_platform_device_count={n} --xla_cpu_multi_thread_eigen=false"
+    os.environ["XLA_FLAGS"] = (flags + " " + extra).strip()
+    return True
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="anfc",
@@ -56,6 +77,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--x64", action="store_true", help="enable 64-bit JAX (needed for --dtype float64)"
     )
+    parser.add_argument(
+        "--host-devices",
+        type=int,
+        default=None,
+        metavar="N",
+        help="CPU only: run as N host devices, one thread each (default: one per core for "
+        f"{', '.join(SHARDED_COMMANDS)}, else 1); ignored if XLA_FLAGS sets a device count",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in SUBCOMMAND_MODULES:
         importlib.import_module(name).register(sub)
@@ -65,6 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `anfc` console script."""
     args = build_parser().parse_args(argv)
+    if args.host_devices is not None and args.host_devices < 1:
+        raise SystemExit(f"anfc: error: --host-devices = {args.host_devices}: allowed >= 1")
+    n_host = args.host_devices
+    if n_host is None:
+        n_host = (os.cpu_count() or 1) if args.command in SHARDED_COMMANDS else 1
+    configure_host_devices(n_host)
     import jax
 
     if args.x64 or getattr(args, "dtype", None) == "float64":

@@ -77,3 +77,20 @@ def test_paper_command_rejects_bad_gains_file(tmp_path):
     bad.write_text(json.dumps({"controller": "anfc", "Kay": [1, 2, 3]}))
     with pytest.raises(ValueError, match="gains.Kay"):
         cli.main(["--no-cache", "paper", "--out", str(tmp_path / "o"), "--gains", str(bad)])
+
+
+def test_host_devices_flag_is_set_once_and_respects_the_user(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
+    assert cli.configure_host_devices(4)
+    import os
+
+    flags = os.environ["XLA_FLAGS"]
+    assert flags.startswith("--xla_dump_to=/tmp/x ")
+    assert "--xla_force_host_platform_device_count=4" in flags
+    assert "--xla_cpu_multi_thread_eigen=false" in flags
+    assert not cli.configure_host_devices(2)  # the device count already set wins
+    assert os.environ["XLA_FLAGS"] == flags
+    monkeypatch.delenv("XLA_FLAGS")
+    assert not cli.configure_host_devices(1) and "XLA_FLAGS" not in os.environ
+    with pytest.raises(SystemExit, match="--host-devices"):
+        cli.main(["--host-devices", "0", "paper"])

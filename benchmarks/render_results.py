@@ -1,0 +1,97 @@
+"""Render an `anfc bench --json` file as the Markdown tables of benchmarks/RESULTS.md.
+
+    python benchmarks/render_results.py benchmarks/results.json > /tmp/tables.md
+
+Throughput in millions of closed-loop scenario-steps per second (batch x steps / median wall s).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def _m(v: float | None) -> str:
+    return "" if v is None else f"{v / 1e6:.3g}"
+
+
+def throughput_table(rows: list[dict[str, Any]]) -> str:
+    """One row per (controller, dtype, integrator, batch): 1 device, all devices, NumPy."""
+    tp = [r for r in rows if r["kind"] == "throughput" and not r.get("noise")]
+    npy = {(r["controller"], r["dtype"], r["integrator"], r["batch"]): r["steps_per_s"]
+           for r in rows if r["kind"] == "numpy" and "steps_per_s" in r}  # fmt: skip
+    n_all = max((r["devices"] for r in tp), default=1)
+    keys = sorted({(r["controller"], r["dtype"], r["integrator"], r["batch"]) for r in tp},
+                  key=lambda k: (k[0], k[1], k[2] != "semi_implicit_euler", k[3]))  # fmt: skip
+    by = {(r["controller"], r["dtype"], r["integrator"], r["batch"], r["devices"]): r for r in tp}
+    out = [
+        f"| controller | dtype | integrator | batch | steps | 1 device (M/s) | {n_all} devices "
+        "(M/s) | NumPy (M/s) | JAX best / NumPy | compile 1 dev (s) | flops / step | "
+        "transc. / step | bytes / step |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for k in keys:
+        one, alln = by.get(k + (1,)), by.get(k + (n_all,))
+        ref = one or alln
+        best = max(r["steps_per_s"] for r in (one, alln) if r)
+        ratio = f"{best / npy[k]:.1f}x" if k in npy else ""
+        out.append(
+            f"| {k[0]} | {k[1]} | {k[2].replace('semi_implicit_euler', 'semi-implicit Euler')} "
+            f"| {k[3]} | {ref['steps']} | {_m(one and one['steps_per_s'])} | "
+            f"{_m(alln and alln['steps_per_s'])} | {_m(npy.get(k))} | {ratio} | "
+            f"{one['compile_s']:.1f} | {ref.get('flops_per_step', 0):.0f} | "
+            f"{ref.get('transcendentals_per_step', 0):.0f} | {ref.get('bytes_per_step', 0):.0f} |"
+            if one
+            else f"| {k[0]} | {k[1]} | {k[2]} | {k[3]} | {ref['steps']} | | "
+            f"{_m(alln['steps_per_s'])} | {_m(npy.get(k))} | {ratio} | | | | |"
+        )
+    noisy = [r for r in rows if r["kind"] == "throughput" and r.get("noise")]
+    if noisy:
+        head = "With sensor noise drawn from a key per scenario (the headline configuration):"
+        out += ["", head, "", "| devices | batch | steps | M/s |", "|---|---|---|---|"]
+        out += [f"| {r['devices']} | {r['batch']} | {r['steps']} | {_m(r['steps_per_s'])} |"
+                for r in noisy]  # fmt: skip
+    return "\n".join(out)
+
+
+def other_tables(rows: list[dict[str, Any]]) -> str:
+    out = []
+    grad = [r for r in rows if r["kind"] == "grad"]
+    if grad:
+        out += ["| gradient (batch, steps) | wall s | / forward | compile s |", "|---|---|---|---|"]
+        out += [f"| {r['detail'].split(':')[0]} ({r['batch']}, {r['steps']}) | {r['wall_s']:.2f} | "
+                f"{r['ratio_to_forward']:.2f} | {r['compile_s']:.1f} |" for r in grad]  # fmt: skip
+        out.append("")
+    mem = [r for r in rows if r["kind"] == "memory"]
+    if mem:
+        out += ["| memory (batch 64) | steps | XLA temp (MB) | RSS peak (MB) | RSS growth in "
+                "the run (MB) | wall s |", "|---|---|---|---|---|---|"]  # fmt: skip
+        out += [f"| {r['mode']} | {r['steps']} | {r['xla_temp_mb']:.1f} | {r['rss_peak_mb']:.0f} | "
+                f"{r['rss_peak_mb'] - r['rss_before_mb']:.1f} | {r['wall_s']:.2f} |"
+                for r in mem]  # fmt: skip
+        out.append("")
+    cache = [r for r in rows if r["kind"] == "cache"]
+    if cache:
+        out += ["| paper run (6 cases x 2 controllers) | first call s | steady s | compile or "
+                "cache load s | import s |", "|---|---|---|---|---|"]  # fmt: skip
+        for r, label in zip(cache, ("cold cache", "warm cache"), strict=False):
+            out.append(f"| {label} | {r['first_s']:.2f} | {r['steady_s']:.2f} | "
+                       f"{r['compile_s']:.2f} | {r['import_s']:.2f} |")  # fmt: skip
+    return "\n".join(out)
+
+
+def main(argv: list[str]) -> int:
+    doc = json.loads(Path(argv[0]).read_text())
+    m = doc["machine"]
+    print(f"Machine: {m['cpu']}, {m['cores']} cores, {m['platform']}, JAX {m['jax']}.\n")
+    print(f"Command: `{doc['command']}`\n")
+    print(throughput_table(doc["rows"]))
+    print()
+    print(other_tables(doc["rows"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -7,8 +7,8 @@ Sections (each row of the one table says which):
   batch over every device with a `NamedSharding` (on CPU: forced host devices, one per core);
 - numpy: the independent NumPy reference of `benchmarks/numpy_reference.py` on the same batches,
   and each JAX row's speed-up over it;
-- grad: value-and-grad time over forward time of a tuning loss (mean squared errors), with and
-  without `jax.checkpoint` on the scan body;
+- grad: value-and-grad time over forward time of a tuning loss (mean squared errors), without
+  checkpointing, with `jax.checkpoint` on each step and on 100-step segments;
 - memory: peak RSS and XLA's own figure (`compiled.memory_analysis()`) for the forward pass and
   the gradient at two horizons;
 - cache: cold compile and warm start of the paper run (`anfc paper`'s simulations) with JAX's
@@ -155,7 +155,7 @@ def _plan(args: argparse.Namespace) -> list[dict[str, Any]]:
     if "memory" in sections:
         horizons = [args.steps] if args.steps else [int(round(h / args.dt)) for h in (2.0, 10.0)]
         for steps in horizons:
-            for mode in ("forward", "grad", "grad_remat"):
+            for mode in ("forward", "grad", "grad_remat", "grad_segment"):
                 specs.append({"kind": "memory", "mode": mode, "batch": args.memory_batch,
                               "steps": steps, **common})  # fmt: skip
     if "cache" in sections:

@@ -186,10 +186,12 @@ def grad(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
     out, fwd_wall = [], None
     for label, fn in (
-        ("forward", jax.jit(functools.partial(loss, remat=False))),
-        ("value_and_grad", jax.jit(jax.value_and_grad(functools.partial(loss, remat=False)))),
+        ("forward", jax.jit(functools.partial(loss, remat="none"))),
+        ("value_and_grad", jax.jit(jax.value_and_grad(functools.partial(loss, remat="none")))),
         ("value_and_grad, checkpointed step",
-         jax.jit(jax.value_and_grad(functools.partial(loss, remat=True)))),
+         jax.jit(jax.value_and_grad(functools.partial(loss, remat="step")))),
+        ("value_and_grad, checkpointed 100-step segments",
+         jax.jit(jax.value_and_grad(functools.partial(loss, remat="segment")))),
     ):  # fmt: skip
         t0 = time.perf_counter()
         compiled = fn.lower(gains).compile()
@@ -220,7 +222,8 @@ def memory(spec: dict[str, Any]) -> list[dict[str, Any]]:
     transient = jnp.float32(min(0.5, steps * spec["dt"] / 4))
 
     def loss(g):
-        f = _rollout_fn("anfc", "semi_implicit_euler", steps, remat=mode == "grad_remat")
+        remat = {"grad_remat": "step", "grad_segment": "segment"}.get(mode, "none")
+        f = _rollout_fn("anfc", "semi_implicit_euler", steps, remat=remat)
         m, _ = f(sc, g, key, dt, transient)
         return jnp.mean(m["rms_position_error"] ** 2 * 1e6 + m["rms_force_error"] ** 2)
 

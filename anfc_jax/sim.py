@@ -48,6 +48,7 @@ Array = jax.Array
 Vec3 = tuple[Array, Array, Array]
 
 INTEGRATORS = ("semi_implicit_euler", "rk4")
+REMATS = ("none", "step", "segment")
 DTYPES = ("float32", "float64")
 
 # Runaway limits that flag a divergence (besides any non-finite value).
@@ -258,11 +259,17 @@ def rollout(
     integrator: str,
     record: bool,
     noisy: bool,
+    remat: str = "none",
+    segment_steps: int = 100,
 ) -> tuple[dict[str, Array], dict[str, Array] | None]:
     """The closed loop over n_steps (pure; jit/vmap/grad it). Returns (metrics, records).
 
     The controller runs through its scalar fast path (`controllers.anfc.flat_step`), which
     computes the same as its `step`; without noise it reuses the plant's kinematics.
+    `remat` sets what reverse mode stores: "none" (every step's residuals: memory linear in
+    n_steps), "step" (`jax.checkpoint` on each step: only the carry per step, still linear) or
+    "segment" (`jax.checkpoint` on segments of `segment_steps` steps: the carry at segment
+    boundaries plus one segment's residuals, O(n_steps / S + S)). The values are the same.
     """
     return _rollout(
         sc,
@@ -275,6 +282,8 @@ def rollout(
         integrator=integrator,
         record=record,
         noisy=noisy,
+        remat=remat,
+        segment_steps=segment_steps,
     )
 
 
@@ -290,10 +299,10 @@ def _rollout(
     integrator: str,
     record: bool,
     noisy: bool,
-    remat: bool = False,
+    remat: str = "none",
+    segment_steps: int = 100,
 ) -> tuple[dict[str, Array], dict[str, Array] | None]:
-    """`rollout`; remat=True wraps the scan body in `jax.checkpoint` (reverse mode then stores
-    only the carry per step and recomputes the step).
+    """`rollout` (see there for `remat` and `segment_steps`).
 
     A stacked scenario (leading batch axis B on every field) runs natively batched for the
     built-in controllers: every per-scenario scalar is then a (B,) array, every per-scenario
@@ -301,12 +310,16 @@ def _rollout(
     (which would re-trace the whole step through its batching rules). `key` is then shared
     (shape (2,)) or one per scenario ((B, 2)). Outputs have the batch axis first either way.
     """
+    if remat not in REMATS:
+        raise ValueError(f"remat {remat!r} is unknown: allowed {', '.join(REMATS)}")
+    if int(segment_steps) < 1:
+        raise ValueError(f"segment_steps = {segment_steps} is out of range: allowed >= 1")
     impl = _fast(controller)
     bshape = () if batch_size(sc) is None else (batch_size(sc),)
     if bshape and isinstance(impl, _Generic):
         fn = functools.partial(
             _rollout, controller=controller, n_steps=n_steps, integrator=integrator,
-            record=record, noisy=noisy, remat=remat,
+            record=record, noisy=noisy, remat=remat, segment_steps=segment_steps,
         )  # fmt: skip
         key_axis = 0 if jnp.ndim(key) == 2 else None
         return jax.vmap(fn, in_axes=(0, None, key_axis, None, None))(sc, gains, key, dt, transient)
@@ -314,7 +327,9 @@ def _rollout(
         sc = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1) if a.ndim > 1 else a, sc)
     dtype = jnp.asarray(sc.radius).dtype
 
-    def batched(tree: Any) -> Any:
+    def batched(tree: Any) -> Any:  # per-scenario scalars -> (B,); unbatched: as they are
+        if not bshape:
+            return tree
         return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, bshape), tree)
 
     plant0 = batched(initial_state(sc))
@@ -411,8 +426,29 @@ def _rollout(
             }
         return (plant_next, cstate_next, acc_new), out
 
-    step = jax.checkpoint(body) if remat else body
-    (_, _, acc), records = jax.lax.scan(step, (plant0, ctrl0, acc0), jnp.arange(n_steps))
+    carry0 = (plant0, ctrl0, acc0)
+    if remat == "segment" and n_steps > segment_steps:
+        # an outer scan over checkpointed segments of an inner scan, then the remainder
+        seg = int(segment_steps)
+        n_seg, tail = divmod(n_steps, seg)
+
+        @jax.checkpoint
+        def segment(carry, start):
+            return jax.lax.scan(body, carry, start + jnp.arange(seg))
+
+        carry, records = jax.lax.scan(segment, carry0, jnp.arange(n_seg) * seg)
+        if records is not None:  # (n_seg, seg, ...) -> (n_seg * seg, ...)
+            records = jax.tree_util.tree_map(lambda r: r.reshape((-1,) + r.shape[2:]), records)
+        if tail:
+            carry, rest = jax.lax.scan(body, carry, n_seg * seg + jnp.arange(tail))
+            if records is not None:
+                records = jax.tree_util.tree_map(
+                    lambda a, b: jnp.concatenate([a, b]), records, rest
+                )
+        acc = carry[2]
+    else:
+        step = jax.checkpoint(body) if remat == "step" else body
+        (_, _, acc), records = jax.lax.scan(step, carry0, jnp.arange(n_steps))
     if bshape and records is not None:  # (T, B, ...) -> (B, T, ...)
         records = jax.tree_util.tree_map(lambda r: jnp.moveaxis(r, 0, 1), records)
     return finalize_metrics(acc), records

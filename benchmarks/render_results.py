@@ -74,8 +74,8 @@ def other_tables(rows: list[dict[str, Any]]) -> str:
         out.append("")
     cache = [r for r in rows if r["kind"] == "cache"]
     if cache:
-        out += ["| paper run (6 cases x 2 controllers) | first call s | steady s | compile or "
-                "cache load s | import s |", "|---|---|---|---|---|"]  # fmt: skip
+        out += ["| paper run (6 cases; ANFC both presets, CTM) | first call s | steady s | "
+                "compile or cache load s | import s |", "|---|---|---|---|---|"]  # fmt: skip
         for r, label in zip(cache, ("cold cache", "warm cache"), strict=False):
             out.append(f"| {label} | {r['first_s']:.2f} | {r['steady_s']:.2f} | "
                        f"{r['compile_s']:.2f} | {r['import_s']:.2f} |")  # fmt: skip
@@ -86,7 +86,8 @@ def main(argv: list[str]) -> int:
     doc = json.loads(Path(argv[0]).read_text())
     m = doc["machine"]
     print(f"Machine: {m['cpu']}, {m['cores']} cores, {m['platform']}, JAX {m['jax']}.\n")
-    print(f"Command: `{doc['command']}`\n")
+    cmds = doc["command"] if isinstance(doc["command"], list) else [doc["command"]]
+    print("Command(s): " + "; ".join(f"`{c}`" for c in cmds) + "\n")
     print(throughput_table(doc["rows"]))
     print()
     print(other_tables(doc["rows"]))

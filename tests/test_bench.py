@@ -41,7 +41,7 @@ def test_default_plan_covers_the_whole_matrix(monkeypatch):
     assert all(100 <= r["steps"] < 10_000 for r in big)
     memory = [s for s in specs if s["kind"] == "memory"]
     assert {(s["mode"], s["steps"]) for s in memory} == {
-        (m, n) for m in ("forward", "grad", "grad_remat") for n in (2000, 10_000)
+        (m, n) for m in ("forward", "grad", "grad_remat", "grad_segment") for n in (2000, 10_000)
     }
 
 

@@ -166,7 +166,7 @@ def test_gradient_with_respect_to_gains():
 
     sc = anfc.paper_scenario("mass")
 
-    def loss(g):
+    def loss(g, remat="none"):
         m, _ = rollout(
             sc,
             g,
@@ -178,11 +178,22 @@ def test_gradient_with_respect_to_gains():
             integrator="semi_implicit_euler",
             record=False,
             noisy=False,
+            remat=remat,
+            segment_steps=64,  # 4 checkpointed segments and a 44-step remainder
         )
         return m["rms_position_error"] ** 2 + 1e-4 * m["rms_force_error"] ** 2
 
     vg = jax.jit(jax.value_and_grad(loss))
     value, grads = vg(anfc.Gains.working())
+    # checkpointed segments recompute the same forward pass: same value, same gradient
+    value_seg, grads_seg = jax.jit(jax.value_and_grad(lambda g: loss(g, "segment")))(
+        anfc.Gains.working()
+    )
+    assert float(value_seg) == pytest.approx(float(value), rel=1e-6)
+    leaves_seg, leaves = jax.tree_util.tree_leaves(grads_seg), jax.tree_util.tree_leaves(grads)
+    for a, b in zip(leaves_seg, leaves, strict=True):
+        b = np.asarray(b)  # float32 rounding: relative to each leaf's largest entry
+        np.testing.assert_allclose(np.asarray(a), b, rtol=1e-3, atol=1e-4 * np.abs(b).max())
     assert isinstance(grads, anfc.Gains)
     leaves = jax.tree_util.tree_leaves(grads)
     assert all(np.all(np.isfinite(np.asarray(v))) for v in leaves)
@@ -221,3 +232,31 @@ def test_bad_input_raises_value_error_naming_the_field(make, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")) as err:
         make()
     assert "allowed" in str(err.value) or "must be" in str(err.value)
+
+
+def test_a_registered_controller_runs_through_the_generic_path(monkeypatch):
+    """A user's `Controller(init, step)` (here the ANFC's plain, array-valued step) runs in the
+    same loop through `vmap`; it agrees with the built-in scalar fast path."""
+    from anfc_jax.controllers import ANFC, CONTROLLERS
+    from anfc_jax.sim import rollout
+
+    monkeypatch.setitem(CONTROLLERS, "anfc_plain", ANFC)
+    batch = anfc.stack_scenarios([anfc.paper_scenario(c) for c in ("nominal", "mass")])
+    batch = dataclasses.replace(batch, change_time=jnp.asarray([0.1, 0.1]))
+
+    def run(controller):
+        m, rec = jax.jit(
+            lambda sc: rollout(sc, anfc.Gains.working(), jax.random.PRNGKey(0), 1e-3, 0.05,
+                               controller=controller, n_steps=250,
+                               integrator="semi_implicit_euler", record=True, noisy=False)
+        )(batch)  # fmt: skip
+        return m, rec
+
+    m_plain, rec_plain = run("anfc_plain")
+    m_fast, rec_fast = run("anfc")
+    assert rec_plain["tau"].shape == rec_fast["tau"].shape == (2, 250, 3)
+    assert not bool(jnp.any(m_plain["diverged"]))
+    np.testing.assert_allclose(rec_plain["tau"], rec_fast["tau"], rtol=2e-3, atol=1e-3)
+    np.testing.assert_allclose(rec_plain["w"], rec_fast["w"], rtol=2e-3, atol=1e-4)
+    for k in ("rms_position_error", "rms_force_error"):
+        np.testing.assert_allclose(m_plain[k], m_fast[k], rtol=1e-3)

@@ -24,8 +24,12 @@ def default_cache_dir() -> Path:
 
 
 def enable_compilation_cache(cache_dir: Path | None) -> None:
-    """Turn on JAX's persistent compilation cache so a second run does not compile again."""
+    """Turn on JAX's persistent compilation cache so a second run does not compile again, and
+    the cache of exported closed-loop programs (`anfc_jax.export_cache`, in `cache_dir/exports`)
+    so that it does not trace and lower them again either."""
     import jax
+
+    from anfc_jax import export_cache
 
     if cache_dir is None:
         return
@@ -33,6 +37,7 @@ def enable_compilation_cache(cache_dir: Path | None) -> None:
     jax.config.update("jax_compilation_cache_dir", str(cache_dir))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    export_cache.enable(cache_dir / "exports")
 
 
 # Subcommands whose batches are sharded over every local device: on CPU they get one forced

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anfc_jax import export_cache
 from anfc_jax._pytree import cast_floats, concrete, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
@@ -584,9 +585,10 @@ def simulate(
     if batch_size(sc) is not None:
         raise ValueError("simulate takes one scenario; use simulate_batch for a stack")
     gains, n_steps = _check_inputs(controller, gains, dt, duration, integrator, dtype, transient)
-    metrics, records, derived = _run(
-        sc, gains, _prepare(key), dt, transient, controller=controller, n_steps=n_steps,
-        integrator=integrator, record=record, noisy=_is_noisy(sc), dtype=dtype,
+    metrics, records, derived = export_cache.cached_call(
+        _run, (sc, gains, _prepare(key), dt, transient),
+        dict(controller=controller, n_steps=n_steps, integrator=integrator, record=record,
+             noisy=_is_noisy(sc), dtype=dtype),
     )  # fmt: skip
     if not record:
         return _metrics_only(metrics)
@@ -615,9 +617,10 @@ def simulate_batch(
     if batch_size(batch) is None:
         raise ValueError("simulate_batch takes a stacked scenario; see stack_scenarios")
     gains, n_steps = _check_inputs(controller, gains, dt, duration, integrator, dtype, transient)
-    metrics, records, derived = _run(
-        batch, gains, _prepare(key), dt, transient, controller=controller, n_steps=n_steps,
-        integrator=integrator, record=record, noisy=_is_noisy(batch), dtype=dtype,
+    metrics, records, derived = export_cache.cached_call(
+        _run, (batch, gains, _prepare(key), dt, transient),
+        dict(controller=controller, n_steps=n_steps, integrator=integrator, record=record,
+             noisy=_is_noisy(batch), dtype=dtype),
     )  # fmt: skip
     if not record:
         return _metrics_only(metrics)

@@ -25,3 +25,12 @@ def paper_runs(paper_batch) -> dict[str, anfc.Trajectory]:
         "anfc": anfc.simulate_batch(paper_batch, "anfc", key=key),
         "ctm": anfc.simulate_batch(paper_batch, "ctm", key=key),
     }
+
+
+@pytest.fixture(autouse=True)
+def _export_cache_off_after_each_test():
+    """`anfc ...` commands run in-process turn on the export cache: keep it to that test."""
+    from anfc_jax import export_cache
+
+    yield
+    export_cache.enable(None)

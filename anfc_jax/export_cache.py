@@ -1,0 +1,114 @@
+"""A persistent cache of exported closed-loop programs: a warm start skips tracing and lowering.
+
+JAX's persistent compilation cache is keyed on the lowered program, so a new process still
+traces and lowers the whole unrolled closed-loop step (about 1.3 s for the paper run) before it
+can load the compiled executable. This cache keeps the lowered program itself, serialised with
+`jax.export`, keyed on everything that determines it: the static arguments, the argument tree,
+every leaf's shape and dtype, the backend, 64-bit mode, and the contents of this package's
+source files and the JAX version (any code change starts a new entry). A hit deserialises the
+program and compiles it, which the compilation cache then serves.
+
+Off unless `enable(directory)` is called (the `anfc` command does, next to the compilation
+cache). Calls with traced arguments (under `jit`, `grad`, `vmap`) bypass it, so `simulate` stays
+differentiable; so do calls when `flatbuffers` (needed by `jax.export` serialisation) is missing.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+_DIR: Path | None = None
+_LOADED: dict[str, Callable[..., Any]] = {}
+
+
+def enable(directory: Path | None) -> None:
+    """Keep exported programs in `directory` (None turns the cache off)."""
+    global _DIR
+    if directory is not None:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+    _DIR = directory
+
+
+def directory() -> Path | None:
+    """The cache directory, or None when the cache is off."""
+    return _DIR
+
+
+@functools.lru_cache(maxsize=1)
+def _source_digest() -> str:
+    h = hashlib.sha256(jax.__version__.encode())
+    root = Path(__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def _serialisation_available() -> bool:
+    try:
+        import flatbuffers  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def cached_call(fn: Callable[..., Any], args: tuple, statics: dict[str, Any]) -> Any:
+    """fn(*args, **statics), through the cache when it is on and every argument is concrete.
+
+    fn must be a pure (jittable) function of the array leaves of `args`; `statics` are hashable
+    static arguments. The result is the same as calling fn directly.
+    """
+    if _DIR is None:
+        return fn(*args, **statics)
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    if any(isinstance(x, jax.core.Tracer) for x in leaves) or not _serialisation_available():
+        return fn(*args, **statics)
+    arrays = [jnp.asarray(x) for x in leaves]
+    if any(jax.dtypes.issubdtype(a.dtype, jax.dtypes.extended) for a in arrays):
+        return fn(*args, **statics)  # typed PRNG keys: not handled here
+    signature = repr((
+        getattr(fn, "__qualname__", repr(fn)), sorted(statics.items()), str(treedef),
+        [(a.shape, str(a.dtype), bool(a.weak_type)) for a in arrays],
+        jax.default_backend(), bool(jax.config.jax_enable_x64), _source_digest(),
+    ))  # fmt: skip
+    key = hashlib.sha256(signature.encode()).hexdigest()[:40]
+    call = _LOADED.get(key)
+    if call is None:
+        call = jax.jit(_exported(fn, treedef, arrays, statics, _DIR / f"{key}.jaxexport").call)
+        _LOADED[key] = call
+    return call(*arrays)
+
+
+def _exported(fn: Callable[..., Any], treedef: Any, arrays: list, statics: dict[str, Any],
+              path: Path) -> Any:  # fmt: skip
+    if path.exists():
+        try:
+            return jax.export.deserialize(bytearray(path.read_bytes()))
+        except Exception:  # noqa: BLE001 (a torn or stale file: export it again)
+            pass
+
+    def flat(*xs: Any) -> Any:
+        return fn(*jax.tree_util.tree_unflatten(treedef, xs), **statics)
+
+    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in arrays]
+    exp = jax.export.export(jax.jit(flat))(*specs)
+    tmp = None
+    try:  # atomically: a reader sees the whole file or none (a failed write only costs speed)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+        with os.fdopen(fd, "wb") as f:
+            f.write(exp.serialize())
+        os.replace(tmp, path)
+    except OSError:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+    return exp

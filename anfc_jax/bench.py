@@ -202,6 +202,15 @@ def _run_cache(spec: dict[str, Any], env: dict[str, str]) -> list[dict[str, Any]
                 raise RuntimeError(f"bench cache worker failed:\n{(out.stderr or '')[-2000:]}")
             runs.append(json.loads(lines[-1][len(bench_worker.MARK) :])[0])
     cold, warm = runs
+    # `import anfc_jax` (and jax) in a fresh interpreter: the worker imports it before timing
+    code = ("import time; t = time.perf_counter(); import anfc_jax.study; "
+            "print(time.perf_counter() - t)")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=False)  # fmt: skip
+    t_import = float(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else float("nan")
+    for r in (cold, warm):
+        r["import_s"] = t_import
+        r["detail"] = r["detail"].removesuffix(")") + f"; import {t_import:.2f} s)"
     return [cold, {**warm, "compile_s": warm["first_s"] - warm["steady_s"]}]
 
 

@@ -261,12 +261,10 @@ def memory(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def cache(spec: dict[str, Any]) -> list[dict[str, Any]]:
-    t0 = time.perf_counter()
     from anfc_jax.cli import enable_compilation_cache
     from anfc_jax.study import run_paper_study
 
     enable_compilation_cache(Path(spec["cache_dir"]))
-    t_import = time.perf_counter() - t0
     duration = spec["steps"] * spec["dt"]
     times = []
     for _ in range(2):
@@ -276,13 +274,13 @@ def cache(spec: dict[str, Any]) -> list[dict[str, Any]]:
         times.append(time.perf_counter() - t0)
     first, steady = times
     label = spec["label"]
-    what = "compile" if label == "cold" else "trace, lower and load from the cache"
+    what = "compile" if label == "cold" else "load the exported programs and executables"
     return [{"kind": "cache", "controller": "anfc+ctm", "dtype": "float32",
              "integrator": "semi_implicit_euler", "batch": 6, "devices": 1,
              "steps": spec["steps"], "compile_s": first - steady, "first_s": first,
-             "steady_s": steady, "import_s": t_import,
+             "steady_s": steady,
              "detail": f"{label} cache: paper run first call {first:.2f} s, steady {steady:.2f} s "
-                       f"({what} {first - steady:.2f} s; import {t_import:.2f} s)"}]  # fmt: skip
+                       f"({what} {first - steady:.2f} s)"}]  # fmt: skip
 
 
 def main(argv: list[str]) -> int:

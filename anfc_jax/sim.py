@@ -50,6 +50,14 @@ Vec3 = tuple[Array, Array, Array]
 
 INTEGRATORS = ("semi_implicit_euler", "rk4")
 REMATS = ("none", "step", "segment")
+# The differentiable loss terms of `_rollout(..., loss_terms=True)`: mean squared position error
+# (m^2), force error (N^2), joint torque (N^2 m^2) and contact gap (N^2) over the window.
+LOSS_TERMS = (
+    "mean_square_position_error",
+    "mean_square_force_error",
+    "mean_square_torque",
+    "mean_square_contact_gap",
+)
 DTYPES = ("float32", "float64")
 
 # Runaway limits that flag a divergence (besides any non-finite value).
@@ -302,8 +310,16 @@ def _rollout(
     noisy: bool,
     remat: str = "none",
     segment_steps: int = 100,
+    loss_terms: bool = False,
+    truncate: bool = False,
 ) -> tuple[dict[str, Array], dict[str, Array] | None]:
     """`rollout` (see there for `remat` and `segment_steps`).
+
+    For gradient-based tuning (`anfc_jax.tune.closed_loop_metrics`): `loss_terms=True` adds the
+    differentiable loss terms `LOSS_TERMS` to the metrics (means over the metrics window; the
+    error metrics themselves then carry no gradient: their sqrt has an infinite derivative at
+    zero error); `truncate=True` cuts the plant and controller state from the gradient at the
+    start of every segment of `segment_steps` steps (truncated backpropagation through time).
 
     A stacked scenario (leading batch axis B on every field) runs natively batched for the
     built-in controllers: every per-scenario scalar is then a (B,) array, every per-scenario
@@ -321,6 +337,7 @@ def _rollout(
         fn = functools.partial(
             _rollout, controller=controller, n_steps=n_steps, integrator=integrator,
             record=record, noisy=noisy, remat=remat, segment_steps=segment_steps,
+            loss_terms=loss_terms, truncate=truncate,
         )  # fmt: skip
         key_axis = 0 if jnp.ndim(key) == 2 else None
         return jax.vmap(fn, in_axes=(0, None, key_axis, None, None))(sc, gains, key, dt, transient)
@@ -337,13 +354,15 @@ def _rollout(
     consts = impl.prepare(gains, dt)
     ctrl0 = batched(impl.flat_init(sc.arm, gains))
     acc0 = batched(init_metrics(dtype))
+    zero = jnp.zeros((), dtype)
+    extra0 = batched((zero,) * len(LOSS_TERMS)) if loss_terms else ()
     n_w = int(np.shape(getattr(gains, "w0", np.zeros((3, 9))))[-1])
     n_t = int(np.shape(getattr(gains, "theta0", np.zeros((2, 7))))[-1])
     fz = fencer(jnp.asarray(dt) > 0)  # dt > 0 always (checked): a run-time-true predicate
     generic = isinstance(impl, _Generic)
 
     def body(carry, i):
-        plant, cstate, acc = carry
+        plant, cstate, acc, extra = carry
         t = i.astype(dtype) * dt
         arm_t, surf_t = sc.plant_at(t)
         con = _contact(arm_t, surf_t, plant.q, plant.qd, fz)
@@ -392,9 +411,23 @@ def _rollout(
         plant_next = jax.tree_util.tree_map(lambda a, b: select(keep, a, b), plant_new, plant)
         cstate_next = jax.tree_util.tree_map(lambda a, b: select(keep, a, b), cstate_new, cstate)
 
-        pos_err = jnp.sqrt((x[0] - ref.x_d[0]) ** 2 + (x[1] - ref.x_d[1]) ** 2)
+        pos_sq = (x[0] - ref.x_d[0]) ** 2 + (x[1] - ref.x_d[1]) ** 2
         force_err = f_e - ref.f_d
-        acc_new = update_metrics(acc, t, transient, pos_err, force_err, f_e > 0, tau_max, ok)
+        pos_err = jnp.sqrt(jax.lax.stop_gradient(pos_sq) if loss_terms else pos_sq)
+        metric_force_err = jax.lax.stop_gradient(force_err) if loss_terms else force_err
+        acc_new = update_metrics(acc, t, transient, pos_err, metric_force_err, f_e > 0, tau_max, ok)
+        extra_new = extra
+        if loss_terms:
+            # the loss sums over the same window; `where`, not a product, so that a diverged
+            # step's non-finite values never reach them. The gap k_e max(0, x3) is a smooth
+            # stand-in for contact loss (the normal force is exactly 0 off the surface)
+            counted = acc_new.alive & (t >= transient)
+            tau_sq = cmd.tau[0] ** 2 + cmd.tau[1] ** 2 + cmd.tau[2] ** 2
+            gap = surf_t.stiffness * jnp.maximum(x[2], 0.0)
+            terms = (pos_sq, force_err * force_err, tau_sq, gap * gap)
+            extra_new = tuple(
+                e + select(counted, v, jnp.zeros_like(v)) for e, v in zip(extra, terms, strict=True)
+            )
 
         out = None
         if record:
@@ -425,34 +458,43 @@ def _rollout(
                 "theta": live(jnp.zeros(bshape + (2, n_t), dtype) if theta is None else theta),
                 "V_s": live(cartesian_energy(arm_t, kin, s_cart)),
             }
-        return (plant_next, cstate_next, acc_new), out
+        return (plant_next, cstate_next, acc_new, extra_new), out
 
-    carry0 = (plant0, ctrl0, acc0)
-    if remat == "segment" and n_steps > segment_steps:
-        # an outer scan over checkpointed segments of an inner scan, then the remainder
+    carry0 = (plant0, ctrl0, acc0, extra0)
+    step = jax.checkpoint(body) if remat == "step" else body
+
+    def segment(carry, start, length):
+        if truncate:
+            plant, cstate, acc, extra = carry
+            carry = (jax.lax.stop_gradient(plant), jax.lax.stop_gradient(cstate), acc, extra)
+        return jax.lax.scan(step, carry, start + jnp.arange(length))
+
+    if (remat == "segment" or truncate) and n_steps > segment_steps:
+        # an outer scan over (checkpointed) segments of an inner scan, then the remainder
         seg = int(segment_steps)
         n_seg, tail = divmod(n_steps, seg)
-
-        @jax.checkpoint
-        def segment(carry, start):
-            return jax.lax.scan(body, carry, start + jnp.arange(seg))
-
-        carry, records = jax.lax.scan(segment, carry0, jnp.arange(n_seg) * seg)
+        outer = functools.partial(segment, length=seg)
+        if remat == "segment":
+            outer = jax.checkpoint(outer)
+        carry, records = jax.lax.scan(outer, carry0, jnp.arange(n_seg) * seg)
         if records is not None:  # (n_seg, seg, ...) -> (n_seg * seg, ...)
             records = jax.tree_util.tree_map(lambda r: r.reshape((-1,) + r.shape[2:]), records)
         if tail:
-            carry, rest = jax.lax.scan(body, carry, n_seg * seg + jnp.arange(tail))
+            carry, rest = segment(carry, n_seg * seg, tail)
             if records is not None:
                 records = jax.tree_util.tree_map(
                     lambda a, b: jnp.concatenate([a, b]), records, rest
                 )
-        acc = carry[2]
     else:
-        step = jax.checkpoint(body) if remat == "step" else body
-        (_, _, acc), records = jax.lax.scan(step, carry0, jnp.arange(n_steps))
+        carry, records = jax.lax.scan(step, carry0, jnp.arange(n_steps))
+    acc, extra = carry[2], carry[3]
     if bshape and records is not None:  # (T, B, ...) -> (B, T, ...)
         records = jax.tree_util.tree_map(lambda r: jnp.moveaxis(r, 0, 1), records)
-    return finalize_metrics(acc), records
+    metrics = finalize_metrics(acc)
+    n_window = jnp.maximum(acc.n_window, 1.0)
+    for name, total in zip(LOSS_TERMS if loss_terms else (), extra, strict=True):
+        metrics[name] = total / n_window
+    return metrics, records
 
 
 def _noise(key: Array, i: Array, dtype: Any) -> tuple[Array, ...]:

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from anfc_jax import bench_worker
+from anfc_jax.cli import host_device_flags
 
 SECTIONS = ("throughput", "numpy", "grad", "memory", "cache")
 COLUMNS = ("kind", "controller", "dtype", "integrator", "batch", "devices", "steps",
@@ -167,11 +168,8 @@ def _run_spec(spec: dict[str, Any]) -> list[dict[str, Any]]:
     env = dict(os.environ)
     n = spec.get("devices", 1)
     if n > 1 and bench_worker.platform() == "cpu":
-        # one forced host device per core, each running its kernels on its own thread: XLA's
-        # intra-op thread pool is shared by all host devices, and its 2-way splitting of the
-        # big kernels would make the devices wait for each other's threads
-        flags = f"--xla_force_host_platform_device_count={n} --xla_cpu_multi_thread_eigen=false"
-        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + flags).strip()
+        # one forced host device per core, one thread each; appended, so the row's count wins
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + host_device_flags(n)).strip()
     rows_spec = spec.get("rows", [])
     if any(r["dtype"] == "float64" for r in rows_spec) or spec.get("x64"):
         env["JAX_ENABLE_X64"] = "1"

@@ -92,7 +92,7 @@ def _rollout_fn(controller: str, integrator: str, steps: int, noisy: bool = Fals
 
     from anfc_jax import sim
 
-    fn = functools.partial(sim._rollout, controller=controller, n_steps=steps,
+    fn = functools.partial(sim.rollout, controller=controller, n_steps=steps,
                            integrator=integrator, record=False, noisy=noisy, **kw)  # fmt: skip
     return jax.vmap(fn, in_axes=(0, None, 0 if noisy else None, None, None))
 

@@ -45,6 +45,13 @@ def enable_compilation_cache(cache_dir: Path | None) -> None:
 SHARDED_COMMANDS = ("sweep",)
 
 
+def host_device_flags(n: int) -> str:
+    """The XLA_FLAGS that split the CPU into n host devices, each running its kernels on its own
+    thread (XLA's intra-op thread pool is shared by all host devices, and its splitting of the
+    big kernels would make the devices wait for each other's threads)."""
+    return f"--xla_force_host_platform_device_count={n} --xla_cpu_multi_thread_eigen=false"
+
+
 def configure_host_devices(n: int) -> bool:
     """Split the CPU backend into n host devices, each running its kernels on one thread.
 
@@ -56,8 +63,7 @@ def configure_host_devices(n: int) -> bool:
     flags = os.environ.get("XLA_FLAGS", "")
     if n < 2 or "xla_force_host_platform_device_count" in flags:
         return False
-    extra = f"--xla_force_host_platform_device_count={n} --xla_cpu_multi_thread_eigen=false"
-    os.environ["XLA_FLAGS"] = (flags + " " + extra).strip()
+    os.environ["XLA_FLAGS"] = (flags + " " + host_device_flags(n)).strip()
     return True
 
 

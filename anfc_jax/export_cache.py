@@ -54,6 +54,7 @@ def _source_digest() -> str:
     return h.hexdigest()
 
 
+@functools.lru_cache(maxsize=1)
 def _serialisation_available() -> bool:
     try:
         import flatbuffers  # noqa: F401

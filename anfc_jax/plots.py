@@ -130,32 +130,31 @@ PANELS = (
 )
 
 
+def file_subplots(*args: Any, figsize: tuple[float, float], **kw: Any) -> tuple[Any, Any]:
+    """(figure, axes) like `plt.subplots`, for a figure that is only saved to a file: a bare
+    `matplotlib.figure.Figure`, outside pyplot, so no backend is switched (an inline notebook
+    keeps its backend) and nothing needs closing."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*args, **kw)
+
+
 def scenario_figure(traj: Trajectory, title: str, path: str | Path) -> Path:
     """All panels for one rollout in one 3x3 PNG at `path`."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 3, figsize=(15, 11))
+    fig, axes = file_subplots(3, 3, figsize=(15, 11))
     for ax, panel in zip(axes.flat, PANELS, strict=True):
         panel(ax, traj)
     fig.suptitle(title)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=90)
-    plt.close(fig)
     return path
 
 
 def comparison_figure(trajs: dict[str, Trajectory], case: str, path: str | Path) -> Path:
     """Position and force error over time of several controllers on one case."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4))
+    fig, (a1, a2) = file_subplots(1, 2, figsize=(12, 4))
     for label, traj in trajs.items():
         d = _np(traj)
         err = np.hypot(d["x"][:, 0] - d["x_des"][:, 0], d["x"][:, 1] - d["x_des"][:, 1])
@@ -167,5 +166,4 @@ def comparison_figure(trajs: dict[str, Trajectory], case: str, path: str | Path)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=90)
-    plt.close(fig)
     return path

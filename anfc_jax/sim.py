@@ -50,7 +50,7 @@ Vec3 = tuple[Array, Array, Array]
 
 INTEGRATORS = ("semi_implicit_euler", "rk4")
 REMATS = ("none", "step", "segment")
-# The differentiable loss terms of `_rollout(..., loss_terms=True)`: mean squared position error
+# The differentiable loss terms of `rollout(..., loss_terms=True)`: mean squared position error
 # (m^2), force error (N^2), joint torque (N^2 m^2) and contact gap (N^2) over the window.
 LOSS_TERMS = (
     "mean_square_position_error",
@@ -270,6 +270,8 @@ def rollout(
     noisy: bool,
     remat: str = "none",
     segment_steps: int = 100,
+    loss_terms: bool = False,
+    truncate: bool = False,
 ) -> tuple[dict[str, Array], dict[str, Array] | None]:
     """The closed loop over n_steps (pure; jit/vmap/grad it). Returns (metrics, records).
 
@@ -279,41 +281,6 @@ def rollout(
     n_steps), "step" (`jax.checkpoint` on each step: only the carry per step, still linear) or
     "segment" (`jax.checkpoint` on segments of `segment_steps` steps: the carry at segment
     boundaries plus one segment's residuals, O(n_steps / S + S)). The values are the same.
-    """
-    return _rollout(
-        sc,
-        gains,
-        key,
-        dt,
-        transient,
-        controller=controller,
-        n_steps=n_steps,
-        integrator=integrator,
-        record=record,
-        noisy=noisy,
-        remat=remat,
-        segment_steps=segment_steps,
-    )
-
-
-def _rollout(
-    sc: Scenario,
-    gains: Any,
-    key: Array,
-    dt: Array,
-    transient: Array,
-    *,
-    controller: str,
-    n_steps: int,
-    integrator: str,
-    record: bool,
-    noisy: bool,
-    remat: str = "none",
-    segment_steps: int = 100,
-    loss_terms: bool = False,
-    truncate: bool = False,
-) -> tuple[dict[str, Array], dict[str, Array] | None]:
-    """`rollout` (see there for `remat` and `segment_steps`).
 
     For gradient-based tuning (`anfc_jax.tune.closed_loop_metrics`): `loss_terms=True` adds the
     differentiable loss terms `LOSS_TERMS` to the metrics (means over the metrics window; the
@@ -335,7 +302,7 @@ def _rollout(
     bshape = () if batch_size(sc) is None else (batch_size(sc),)
     if bshape and isinstance(impl, _Generic):
         fn = functools.partial(
-            _rollout, controller=controller, n_steps=n_steps, integrator=integrator,
+            rollout, controller=controller, n_steps=n_steps, integrator=integrator,
             record=record, noisy=noisy, remat=remat, segment_steps=segment_steps,
             loss_terms=loss_terms, truncate=truncate,
         )  # fmt: skip

@@ -26,7 +26,7 @@ BATCH, STEPS = 4096, 2000
 def measure(label: str) -> None:
     sc, gains = _batch(BATCH, "float32"), _gains("anfc", "float32")
     args = (sc, gains, jax.random.PRNGKey(0), jnp.float32(1e-3), jnp.float32(0.5))
-    fn = functools.partial(sim._rollout, controller="anfc", n_steps=STEPS,
+    fn = functools.partial(sim.rollout, controller="anfc", n_steps=STEPS,
                            integrator="semi_implicit_euler", record=False, noisy=False)  # fmt: skip
     compiled = jax.jit(fn).lower(*args).compile()
     jax.block_until_ready(compiled(*args))

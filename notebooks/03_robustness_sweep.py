@@ -67,27 +67,13 @@ import time
 
 import jax
 import jax.numpy as jnp
-import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
-from IPython import get_ipython
 from IPython.display import Image, Markdown, display
 
 import anfc_jax as anfc
 from anfc_jax import plots, sweep
-
-BACKEND = matplotlib.get_backend()
-
-
-def restore_backend() -> None:
-    """Undo the report writer's switch to matplotlib's file-only "Agg" backend."""
-    ip = get_ipython()
-    if ip is not None and "inline" in BACKEND:
-        ip.run_line_magic("matplotlib", "inline")
-    else:
-        plt.switch_backend(BACKEND)
-
 
 # %% [markdown]
 # ## The config
@@ -121,7 +107,6 @@ except ValueError as err:
 shutil.rmtree(OUT, ignore_errors=True)  # start afresh (or pass resume=True to continue)
 t0 = time.perf_counter()
 table = sweep.run_sweep(CONFIG, OUT, overrides=OVERRIDES)
-restore_backend()  # the report writer switched matplotlib to Agg
 print(f"sweep done in {time.perf_counter() - t0:.1f} s")
 summary = json.loads((OUT / "summary.json").read_text())
 {k: summary[k] for k in ("rows", "compile_s", "run_s", "scenario_steps_per_s")}
@@ -165,7 +150,6 @@ per_controller.round(3)
 
 # %%
 report = sweep.write_report(OUT)
-restore_backend()  # the report writer switched matplotlib to Agg
 text = report.read_text()
 display(Markdown(text.split("## Error distributions")[0]))
 for png in sorted(report.parent.glob("*.png")):

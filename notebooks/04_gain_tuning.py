@@ -68,27 +68,13 @@ import tomllib
 
 import jax
 import jax.numpy as jnp
-import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
-from IPython import get_ipython
 
 import anfc_jax as anfc
 from anfc_jax import tune
 from anfc_jax.gains_io import load_gains
-
-BACKEND = matplotlib.get_backend()
-
-
-def restore_backend() -> None:
-    """Undo the run's switch to matplotlib's file-only "Agg" backend (for its PNG figures)."""
-    ip = get_ipython()
-    if ip is not None and "inline" in BACKEND:
-        ip.run_line_magic("matplotlib", "inline")
-    else:
-        plt.switch_backend(BACKEND)
-
 
 # %% [markdown]
 # ## The config
@@ -132,7 +118,6 @@ print(f"stages: {[(s.duration, s.steps) for s in cfg.stages]} (horizon s, steps)
 shutil.rmtree(OUT, ignore_errors=True)  # start afresh (or pass resume=True to continue)
 t0 = time.perf_counter()
 result = tune.run_tuning(cfg, OUT, quiet=True)
-restore_backend()  # the run's figures switched matplotlib to Agg
 print(f"tuned in {time.perf_counter() - t0:.1f} s (compilation included)")
 print(sorted(p.name for p in OUT.iterdir()))
 tuned = result["gains"]

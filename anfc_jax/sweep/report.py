@@ -113,13 +113,12 @@ def influence(
 def _plots(table, factors, controllers, success, ok, infl, out: Path) -> list[str]:
     import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from anfc_jax.plots import file_subplots
 
     made = []
     colors = {c: f"C{i}" for i, c in enumerate(controllers)}
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    fig, axes = file_subplots(1, 2, figsize=(10, 4))
     for ax, (m, title, unit, scale) in zip(axes, ERRORS, strict=True):
         for c in controllers:
             v = np.sort(table[m][table["controller"] == c]) * scale
@@ -137,11 +136,10 @@ def _plots(table, factors, controllers, success, ok, infl, out: Path) -> list[st
         ax.legend()
     fig.tight_layout()
     fig.savefig(out / "ecdf.png", dpi=110)
-    plt.close(fig)
     made.append("ecdf.png")
 
     if factors:
-        fig, axes = plt.subplots(len(factors), 2, figsize=(10, 2.8 * len(factors)), squeeze=False)
+        fig, axes = file_subplots(len(factors), 2, figsize=(10, 2.8 * len(factors)), squeeze=False)
         for i, f in enumerate(factors):
             codes, labels, centres = _bins(table[f])
             x = centres if centres is not None else np.arange(len(labels))
@@ -168,14 +166,13 @@ def _plots(table, factors, controllers, success, ok, infl, out: Path) -> list[st
         fig.suptitle("binned medians (lines) and quartiles (bands)")
         fig.tight_layout()
         fig.savefig(out / "factors.png", dpi=100)
-        plt.close(fig)
         made.append("factors.png")
 
     if len(factors) >= 2:
         f1, f2 = sorted(factors, key=lambda f: -infl[f])[:2]
         c1, l1, _ = _bins(table[f1])
         c2, l2, _ = _bins(table[f2])
-        fig, axes = plt.subplots(
+        fig, axes = file_subplots(
             1, len(controllers), figsize=(5 * len(controllers), 4.2), squeeze=False
         )
         for ax, c in zip(axes[0], controllers, strict=True):
@@ -196,7 +193,6 @@ def _plots(table, factors, controllers, success, ok, infl, out: Path) -> list[st
             fig.colorbar(im, ax=ax)
         fig.tight_layout()
         fig.savefig(out / "failure_map.png", dpi=110)
-        plt.close(fig)
         made.append("failure_map.png")
     return made
 

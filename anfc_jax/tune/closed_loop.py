@@ -1,6 +1,6 @@
 """The closed loop of `anfc_jax.sim.rollout` with the loss terms and gradient controls tuning needs.
 
-`closed_loop_metrics` runs the simulator's own loop (`sim._rollout`, with the controllers'
+`closed_loop_metrics` runs the simulator's own loop (`sim.rollout`, with the controllers'
 scalar fast path) and chooses what reverse mode stores:
 - ``remat="none"``: every step's residuals, O(T) memory;
 - ``remat="step"``: `jax.checkpoint` on the step, so only the per-step carry is stored;
@@ -25,7 +25,7 @@ from typing import Any
 import jax
 
 from anfc_jax.scenario import Scenario
-from anfc_jax.sim import LOSS_TERMS, REMATS, _rollout
+from anfc_jax.sim import LOSS_TERMS, REMATS, rollout
 
 Array = jax.Array
 
@@ -54,7 +54,7 @@ def closed_loop_metrics(
     ``mean_square_contact_gap`` (N^2), each a mean over the steps with t >= transient before any
     divergence (finite even when the run diverged: check ``diverged``).
     """
-    metrics, _ = _rollout(
+    metrics, _ = rollout(
         sc, gains, key, dt, transient, controller=controller, n_steps=n_steps,
         integrator=integrator, record=False, noisy=noisy, remat=remat,
         segment_steps=segment_steps, loss_terms=True, truncate=truncate,

@@ -176,17 +176,14 @@ def plot_history(
     history: list[dict[str, Any]], labels: list[str], out: str | Path, log_scale: list[bool]
 ) -> None:
     """loss_curve.png (training and validation loss per step) and gains_history.png."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from anfc_jax.plots import file_subplots
 
     out = Path(out)
     step = np.array([r["step"] for r in history])
     loss = np.array([r["loss"] for r in history])
     val = np.array([r["validation"] for r in history])
     stage = np.array([r["stage"] for r in history])
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = file_subplots(figsize=(8, 4))
     ax.semilogy(step, loss, lw=1, label="training loss (smooth model)")
     has = np.isfinite(val)
     ax.semilogy(step[has], val[has], "o", ms=3, label="validation cost (exact model)")
@@ -197,7 +194,6 @@ def plot_history(
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / "loss_curve.png", dpi=120)
-    plt.close(fig)
 
     u = np.array([r["values"] for r in history])
     names = sorted(
@@ -205,7 +201,7 @@ def plot_history(
     )
     ncol = min(3, len(names))
     nrow = -(-len(names) // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4 * ncol, 2.6 * nrow), squeeze=False)
+    fig, axes = file_subplots(nrow, ncol, figsize=(4 * ncol, 2.6 * nrow), squeeze=False)
     for ax, name in zip(axes.flat, names, strict=False):
         cols = [j for j, lab in enumerate(labels) if lab.split("[")[0] == name]
         for j in cols:
@@ -220,4 +216,3 @@ def plot_history(
     fig.supxlabel("optimiser step")
     fig.tight_layout()
     fig.savefig(out / "gains_history.png", dpi=120)
-    plt.close(fig)

@@ -23,6 +23,8 @@ Keys (defaults in brackets; every unknown key is refused, naming it)::
     rms_force_error = 1.0          #   N   [defaults: these two]
     rms_position_error = 0.01      #   m
     [space]                        # see anfc_jax.sweep.space
+    design = "random"              # or sobol, halton, lhs, saltelli, importance (a table with
+                                   #   options: see anfc_jax.sweep.design) ["random"]
     "surface.stiffness" = { dist = "uniform", low = 2000.0, high = 20000.0 }
 
 `tile`: the compiled per-device computation always has `tile` rows, so each row's floating-
@@ -48,6 +50,7 @@ from typing import Any
 
 from anfc_jax.gains_io import gains_to_dict, load_gains
 from anfc_jax.metrics import METRIC_NAMES
+from anfc_jax.sweep.design import check_size
 from anfc_jax.sweep.space import ParameterSpace
 
 INTEGRATORS = ("semi_implicit_euler", "rk4")
@@ -316,9 +319,10 @@ def load_config(
     if not isinstance(c["space"], Mapping):
         raise ValueError("config.space must be a table")
     try:
-        space = ParameterSpace.from_dict(c["space"])
+        space = ParameterSpace.from_dict(c["space"], n=n)
     except ValueError as e:
         raise ValueError(f"config.{e}") from None
+    check_size(space.design, n, len(space.random_names))
     canonical = {
         "name": name,
         "description": c["description"],

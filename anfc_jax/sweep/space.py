@@ -29,11 +29,17 @@ Grids form a full factorial: with grid sizes s_1..s_k (G = prod s_j), scenario i
 cell ``i % G`` (row-major, the last grid fastest), so any prefix of G consecutive indices covers
 the grid once; random names are drawn independently on top.
 
-Determinism: scenario i's key is ``fold_in(PRNGKey(seed), i)``; each name draws 53 random bits
-from ``fold_in(key_i, crc32(name))`` and its sensor-noise key is ``fold_in(key_i,
-crc32("__noise__"))``. Only integer bits come from JAX; the transforms (uniform, log, inverse
-normal CDF) run elementwise in float64 numpy / Python, so a scenario's values depend only on
-(seed, i, its spec), never on the batch, chunk size, device or process count.
+A design (``design = "sobol"``, or a table ``design = { kind = ..., ... }``; default
+``"random"``) chooses the unit-cube point each scenario's distributed names map from: independent
+random bits (below), a scrambled Sobol' or Halton sequence, a Latin hypercube, the Saltelli design
+of Sobol' indices, or an importance-sampling proposal (see `anfc_jax.sweep.design`).
+
+Determinism: scenario i's key is ``fold_in(PRNGKey(seed), i)``; with the random design each name
+draws 53 random bits from ``fold_in(key_i, crc32(name))``, and its sensor-noise key is
+``fold_in(key_i, crc32("__noise__"))``. Only integer bits come from JAX; the transforms
+(uniform, log, inverse normal CDF) run elementwise in float64 numpy / Python, so a scenario's
+values depend only on (seed, i, its spec), never on the batch, chunk size, device or process
+count.
 
 Validation happens at parse time (`from_dict`), naming the key: unknown names or spec keys,
 bad distributions, and supports that leave a field's physical range (probed by building the
@@ -55,13 +61,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax.scenario import Scenario, paper_scenario
+from anfc_jax.sweep.design import DESIGNS, Design, parse_design
 from anfc_jax.sweep.dists import DISTRIBUTIONS, Dist, parse_spec, transform, unit_uniforms
 
-__all__ = ["DISTRIBUTIONS", "Dist", "ParameterSpace", "allowed_names"]
+__all__ = ["DESIGNS", "DISTRIBUTIONS", "Design", "Dist", "ParameterSpace", "allowed_names"]
 
 _SUB = ("arm", "surface")
 _COUPLED = ("radius", "arm.l2", "arm.l3")  # the reach constraint couples these
 _NOISE_TAG = zlib.crc32(b"__noise__")
+_PICK_TAG = zlib.crc32(b"__component__")  # importance design: mixture component of a row
+_DISTRIBUTED = ("uniform", "loguniform", "normal", "choice")
 # The fields a paper case sets (see `anfc_jax.scenario.paper_scenario`).
 _CASE_FIELDS = (
     "stiffness_factor",
@@ -115,15 +124,23 @@ def _derive(seed_key: jax.Array, idx: jax.Array, tags: tuple[int, ...]) -> jax.A
 class ParameterSpace:
     """A parsed, validated parameter space over a base Scenario (see module docstring)."""
 
-    def __init__(self, dists: dict[str, Dist], base: Scenario) -> None:
+    def __init__(
+        self,
+        dists: dict[str, Dist],
+        base: Scenario,
+        design: Design | None = None,
+        n: int | None = None,
+    ) -> None:
         self.dists = dists
         self.base = base
+        self.design = Design() if design is None else design
+        self.n = n
         self._grid_names = tuple(n for n, d in dists.items() if d.kind == "grid")
         self._grid_shape = tuple(len(dists[n].params["values"]) for n in self._grid_names)
-        self._random_names = tuple(
-            n for n, d in dists.items() if d.kind in ("uniform", "loguniform", "normal", "choice")
-        )
+        self._random_names = tuple(n for n, d in dists.items() if d.kind in _DISTRIBUTED)
         self._tags = tuple(zlib.crc32(n.encode()) for n in self._random_names)
+        if self.design.kind == "importance":
+            self._tags = (*self._tags, _PICK_TAG)
         if len(set(self._tags) | {_NOISE_TAG}) != len(self._tags) + 1:  # pragma: no cover
             raise ValueError("space: two names hash to the same stream; rename one")
         self._validate_supports()
@@ -131,16 +148,22 @@ class ParameterSpace:
     # ------------------------------------------------------------------ construction
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any], base: Scenario | None = None) -> ParameterSpace:
+    def from_dict(
+        cls, d: Mapping[str, Any], base: Scenario | None = None, n: int | None = None
+    ) -> ParameterSpace:
         """Parse and validate a space table; raises ValueError naming the offending key.
 
         Args:
-          d: name -> spec (see module docstring), dotted names or nested tables.
+          d: name -> spec (see module docstring), dotted names or nested tables, and optionally
+            ``design`` (see `anfc_jax.sweep.design`).
           base: the scenario every unvaried field comes from (default `Scenario()`).
+          n: the sweep's number of scenarios (the Latin hypercube design needs it).
         """
         if not isinstance(d, Mapping):
             raise ValueError(f"space must be a table, got {type(d).__name__}")
         base = Scenario() if base is None else base
+        d = dict(d)
+        design_spec = d.pop("design", None)
         flat = _flatten(d, allowed_names(base))
         dists = {n: parse_spec(n, s) for n, s in flat.items()}
         if "case" in dists:
@@ -150,7 +173,10 @@ class ParameterSpace:
                     f"space['case'] sets {', '.join(_CASE_FIELDS)}; it cannot be combined with "
                     f"space[{clash[0]!r}]"
                 )
-        return cls(dists, base)
+        random_names = tuple(n for n, s in dists.items() if s.kind in _DISTRIBUTED)
+        has_grid = any(s.kind == "grid" for s in dists.values())
+        design = parse_design(design_spec, random_names, has_grid)
+        return cls(dists, base, design, n)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -167,15 +193,37 @@ class ParameterSpace:
         """Number of grid cells G (1 without grids)."""
         return int(np.prod(self._grid_shape)) if self._grid_shape else 1
 
+    @property
+    def random_names(self) -> tuple[str, ...]:
+        """The names drawn from a distribution: the design's coordinates, in this order."""
+        return self._random_names
+
     def to_dict(self) -> dict[str, Any]:
-        """The canonical spec of every name (for manifests)."""
-        return {n: d.to_dict() for n, d in self.dists.items()}
+        """The canonical spec of every name, and the design unless random (for manifests)."""
+        out: dict[str, Any] = {n: d.to_dict() for n, d in self.dists.items()}
+        if self.design != Design():
+            out["design"] = self.design.to_dict()
+        return out
+
+    def unit_points(self, seed: int, indices: np.ndarray) -> np.ndarray:
+        """(B, d) float64 unit-cube points of the rows, one column per `random_names` entry."""
+        idx = _check_indices(indices)
+        if self.design.is_random:
+            return self._from_words(self._words(seed, idx))
+        return self.design.unit_points(seed, idx, len(self._random_names), self.n)
+
+    def _from_words(self, words: np.ndarray) -> np.ndarray:
+        u = unit_uniforms(words)
+        if self.design.kind == "importance":
+            u = self.design.proposal_points(u[:, :-1], u[:, -1], self._random_names)
+        return u
 
     # --------------------------------------------------------------------- sampling
 
     def keys(self, seed: int, indices: np.ndarray) -> np.ndarray:
         """Sensor-noise PRNG keys, (B, 2) uint32: fold_in(fold_in(PRNGKey(seed), i), tag)."""
-        return self._words(seed, indices)[:, -1]
+        idx = self.design.noise_indices(_check_indices(indices), len(self._random_names))
+        return self._words(seed, idx)[:, -1]
 
     def sample(self, seed: int, indices: np.ndarray) -> tuple[Scenario, dict[str, np.ndarray]]:
         """Scenarios `indices` of the sweep with this `seed`.
@@ -192,8 +240,11 @@ class ParameterSpace:
     ) -> tuple[Scenario, dict[str, np.ndarray], np.ndarray]:
         """`sample` and `keys` in one pass: (Scenario, values, (B, 2) uint32 noise keys)."""
         idx = _check_indices(indices)
-        words = self._words(seed, idx)
-        u = unit_uniforms(words)
+        if self.design.is_random:  # one pass over the JAX bits: points and noise keys
+            words = self._words(seed, idx)
+            u, keys = self._from_words(words), words[:, -1]
+        else:
+            u, keys = self.unit_points(seed, idx), self.keys(seed, idx)
         values: dict[str, np.ndarray] = {}
         cell = idx % self.grid_size
         grid_pos = np.unravel_index(cell, self._grid_shape) if self._grid_shape else ()
@@ -209,7 +260,7 @@ class ParameterSpace:
             sc = self.build(values, len(idx))
         except ValueError as e:
             raise ValueError(f"space: a sampled scenario is not physical: {e}") from None
-        return sc, values, words[:, -1]
+        return sc, values, keys
 
     @property
     def may_be_noisy(self) -> bool:

@@ -1,0 +1,95 @@
+"""`anfc falsify CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...] [--margin]`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXAMPLE = """example:
+  anfc falsify sweeps/falsify_smoke.toml --out runs/falsify_smoke
+  anfc falsify sweeps/falsify_ctm_50pct.toml --out runs/margin_ctm --margin
+  anfc --host-devices 2 falsify sweeps/falsify_working.toml --out runs/fw --set falsify.trials=5
+"""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the `falsify` subcommand."""
+    p = subparsers.add_parser(
+        "falsify",
+        help="search a box of plants for the worst spec violation (or the robustness margin)",
+        description=(
+            "Run seeded trials of each search method on a box of plant variations and write "
+            "the worst plants, their time series and a report to DIR; with --margin, bisect on "
+            "the box scale around the nominal plant instead."
+        ),
+        epilog=EXAMPLE,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "config", type=Path, help="falsify config (TOML), e.g. sweeps/falsify_smoke.toml"
+    )
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--resume", action="store_true", help="continue the search in DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config value (dotted key, TOML value), e.g. --set falsify.budget=100",
+    )
+    p.add_argument(
+        "--margin",
+        action="store_true",
+        help="find the robustness margin (bisection on the box scale) instead; writes "
+        "DIR/margin.json and the witness",
+    )
+    p.set_defaults(run=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import jax
+
+    from anfc_jax.falsify.config import load_config
+
+    try:
+        cfg = load_config(args.config, args.overrides)
+        if cfg.sweep.dtype == "float64":
+            jax.config.update("jax_enable_x64", True)
+        if args.margin:
+            from anfc_jax.falsify.margin import robustness_margin
+
+            if (args.out / "margin.json").exists() and not args.resume:
+                raise ValueError(
+                    f"{args.out} already holds a margin: pass --resume to compute it again, "
+                    "or choose a new --out"
+                )
+            res = robustness_margin(cfg, args.out, quiet=args.quiet)
+        else:
+            from anfc_jax.falsify.run import find_worst
+
+            summary = find_worst(cfg, args.out, resume=args.resume, quiet=args.quiet)
+    except (ValueError, ImportError) as e:
+        print(f"anfc falsify: error: {e}", file=sys.stderr)
+        return 2
+    if args.margin:
+        fail = res["alpha_fail"]
+        print(
+            f"margin: alpha = {res['alpha_margin']:.4g} (first violation found at "
+            f"{'none up to alpha_max' if fail is None else f'alpha = {fail:.4g}'})"
+        )
+        print(f"note: {res['note']}")
+        print(f"results: {args.out / 'margin.json'}")
+        return 0
+    if not args.quiet:
+        for m, s in summary["methods"].items():
+            med = s["median_sims_to_falsify"]
+            print(
+                f"{m:>9}: falsified {100 * s['falsification_rate']:5.1f}% of trials, median "
+                f"{'-' if med is None else f'{med:.0f}'} sims to the first violation, worst rho "
+                f"{s['worst_value']:.3g}"
+            )
+    print(f"report: {args.out / 'report.md'}")
+    return 0

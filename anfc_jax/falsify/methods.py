@@ -230,7 +230,8 @@ def run_gradient(ev: Evaluator, logs: list[TrialLog], rngs: list[np.random.Gener
                                              _split(m, [k] * len(logs)), strict=True)):  # fmt: skip
             log.add(u[i * k : (i + 1) * k], r, mm, "gradient", g_cost)
         updates, state = opt.update(g * mask, state, u)
-        u = np.clip(np.asarray(optax.apply_updates(u, updates)), 0.0, 1.0)
+        # applied in float64 on the host, black-box coordinates exactly unchanged
+        u = np.clip(u + np.asarray(updates, np.float64) * mask, 0.0, 1.0)
     # the last step's points were never evaluated: spend what is left on them
     asks = [u[i * k : (i + 1) * k] if _room(log, budget, 1.0) >= k else np.zeros((0, d))
             for i, log in enumerate(logs)]  # fmt: skip

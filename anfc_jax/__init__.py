@@ -1,8 +1,15 @@
 """anfc-jax: differentiable, batched simulation of an adaptive neuro-fuzzy hybrid
 position/force controller for a 3-DoF arm on a surface of unknown stiffness and friction.
 
-The flat public API; see README.md and docs/ARCHITECTURE.md.
+The flat public API; see README.md and docs/ARCHITECTURE.md. Importing it turns on XLA:CPU
+multi-output fusion for the process unless `ANFC_XLA_FUSION=0` (see `anfc_jax.xla_flags`).
 """
+
+from anfc_jax import xla_flags
+
+xla_flags.configure()
+
+# ruff: noqa: E402 (the flag goes into XLA_FLAGS before anything can start a JAX backend)
 
 from anfc_jax.arm import (
     ArmParams,

@@ -10,6 +10,8 @@ import os
 import sys
 from pathlib import Path
 
+from anfc_jax import xla_flags
+
 # Modules that provide subcommands, in the order `anfc --help` lists them.
 SUBCOMMAND_MODULES = (
     "anfc_jax.study",
@@ -95,6 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--x64", action="store_true", help="enable 64-bit JAX (needed for --dtype float64)"
     )
     parser.add_argument(
+        "--no-fusion",
+        action="store_true",
+        help="turn off XLA:CPU multi-output fusion (on by default; see anfc_jax.xla_flags)",
+    )
+    parser.add_argument(
         "--host-devices",
         type=int,
         default=None,
@@ -117,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     if n_host is None:
         n_host = (os.cpu_count() or 1) if args.command in SHARDED_COMMANDS else 1
     configure_host_devices(n_host)
+    xla_flags.configure(False if args.no_fusion else None)
     import jax
 
     if args.x64 or getattr(args, "dtype", None) == "float64":

@@ -4,8 +4,9 @@ JAX's persistent compilation cache is keyed on the lowered program, so a new pro
 traces and lowers the whole unrolled closed-loop step (about 1.3 s for the paper run) before it
 can load the compiled executable. This cache keeps the lowered program itself, serialised with
 `jax.export`, keyed on everything that determines it: the static arguments, the argument tree,
-every leaf's shape and dtype, the backend, 64-bit mode, and the contents of this package's
-source files and the JAX version (any code change starts a new entry). A hit deserialises the
+every leaf's shape, dtype and device count, the backend, 64-bit mode, XLA:CPU multi-output
+fusion on or off (`anfc_jax.xla_flags`), and the contents of this package's source files and
+the JAX version (any code change starts a new entry). A hit deserialises the
 program and compiles it, which the compilation cache then serves.
 
 Off unless `enable(directory)` is called (the `anfc` command does, next to the compilation
@@ -25,6 +26,8 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+
+from anfc_jax import xla_flags
 
 _DIR: Path | None = None
 _LOADED: dict[str, Callable[..., Any]] = {}
@@ -79,8 +82,9 @@ def cached_call(fn: Callable[..., Any], args: tuple, statics: dict[str, Any]) ->
         return fn(*args, **statics)  # typed PRNG keys: not handled here
     signature = repr((
         getattr(fn, "__qualname__", repr(fn)), sorted(statics.items()), str(treedef),
-        [(a.shape, str(a.dtype), bool(a.weak_type)) for a in arrays],
-        jax.default_backend(), bool(jax.config.jax_enable_x64), _source_digest(),
+        [(a.shape, str(a.dtype), bool(a.weak_type), len(a.devices())) for a in arrays],
+        jax.default_backend(), bool(jax.config.jax_enable_x64), xla_flags.fusion_enabled(),
+        _source_digest(),
     ))  # fmt: skip
     key = hashlib.sha256(signature.encode()).hexdigest()[:40]
     call = _LOADED.get(key)
@@ -101,7 +105,8 @@ def _exported(fn: Callable[..., Any], treedef: Any, arrays: list, statics: dict[
     def flat(*xs: Any) -> Any:
         return fn(*jax.tree_util.tree_unflatten(treedef, xs), **statics)
 
-    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in arrays]
+    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type, sharding=a.sharding)
+             for a in arrays]  # fmt: skip
     exp = jax.export.export(jax.jit(flat))(*specs)
     tmp = None
     try:  # atomically: a reader sees the whole file or none (a failed write only costs speed)

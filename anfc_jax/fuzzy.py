@@ -13,10 +13,10 @@ product of un-normalised memberships.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
-
-from anfc_jax import fastmath
 
 Array = jax.Array
 
@@ -54,66 +54,21 @@ def defuzzify(weights: Array, firing: Array) -> Array:
     return jnp.sum(weights * firing, axis=-1)
 
 
-# ------------------------------------------------------------- scalar-wise forms (fast path)
+# ------------------------------------------------------------- scalar-wise form (fast path)
 #
-# The closed loop calls these on scalars (one per scenario), so that under `vmap` every value is
-# one (B,) array and the step is purely elementwise over the batch (no tiny (B, 3, 9) arrays).
-# They compute the same quantities as the array forms above, up to float rounding.
+# The closed loop calls this on scalars (one per scenario, or one (B,) array for a stacked
+# batch), so that the step is purely elementwise over the batch (no tiny (B, 3, 9) arrays). It
+# computes the same as `normalised_memberships`, up to float rounding.
 
 
-def gaussian_scale(widths: Array) -> Array:
-    """1 / (2 sigma^2) for each set (last axis): log mu_j(x) = -(x - c_j)^2 * scale_j."""
-    widths = jnp.asarray(widths)
-    return 0.5 / (widths * widths)
-
-
-def clip_range(centres: Array, widths: Array) -> tuple[Array, Array]:
-    """The interval `gaussian_log_membership` clips its input to (last axis: the sets)."""
-    reach = 1e3 * jnp.max(widths, axis=-1)
-    return jnp.min(centres, axis=-1) - reach, jnp.max(centres, axis=-1) + reach
-
-
-def membership_terms(
-    x: Array,
-    centres: tuple[Array, ...],
-    scales: tuple[Array, ...],
-    lo: Array,
-    hi: Array,
-    shift: Array | None = None,
-) -> tuple[tuple[Array, ...], Array]:
-    """Un-normalised Gaussian memberships of a scalar x and their normaliser (eq. 25).
-
-    Returns (e, inv) with e_j = mu_j(x) / mu_max(x) and inv = 1 / sum_j e_j, so that the
-    normalised membership is e_j * inv: the softmax of log-memberships of
-    `normalised_memberships`, in scalars. `centres` and `scales` (see `gaussian_scale`) are
-    tuples of scalars, one per set; x is clipped to [lo, hi] (see `clip_range`). `shift`, if
-    given, is `log_membership_max` of the same x (computed once by the caller).
-    """
-    logs = log_memberships(x, centres, scales, lo, hi)
-    m = fastmath.tree_reduce(fastmath.fast_max, logs) if shift is None else shift
-    m = jax.lax.stop_gradient(m)  # the softmax does not depend on the shift
-    e = tuple(jnp.exp(lj - m) for lj in logs)
-    return e, 1.0 / fastmath.tree_reduce(jnp.add, e)
-
-
-def log_memberships(
-    x: Array, centres: tuple[Array, ...], scales: tuple[Array, ...], lo: Array, hi: Array
-) -> list[Array]:
-    """log mu_j(x) for a scalar x clipped to [lo, hi], one entry per set."""
-    x = fastmath.select(x < lo, lo, fastmath.select(x > hi, hi, x))  # clip; NaN stays NaN
-    return [-((x - c) ** 2) * h for c, h in zip(centres, scales, strict=True)]
-
-
-def log_membership_max(
-    x: Array, centres: tuple[Array, ...], scales: tuple[Array, ...], lo: Array, hi: Array
-) -> Array:
-    """max_j log mu_j(x): the shift that keeps the normalisation finite."""
-    return fastmath.tree_reduce(fastmath.fast_max, log_memberships(x, centres, scales, lo, hi))
-
-
-def membership_scalars(
-    x: Array, centres: tuple[Array, ...], scales: tuple[Array, ...], lo: Array, hi: Array
-) -> tuple[Array, ...]:
-    """Normalised Gaussian memberships of a scalar x, one entry per set (eq. 25)."""
-    e, inv = membership_terms(x, centres, scales, lo, hi)
-    return tuple(ej * inv for ej in e)
+def memberships_of_scalar(x: Array, centres: Array, widths: Array) -> tuple[Array, ...]:
+    """Normalised Gaussian memberships of a scalar x (eq. 25), one per set of the 1-D
+    `centres`, `widths`: the softmax of the log-memberships, x clipped as in
+    `gaussian_log_membership`."""
+    reach = 1e3 * jnp.max(widths)
+    x = jnp.clip(x, jnp.min(centres) - reach, jnp.max(centres) + reach)
+    logs = [-0.5 * ((x - centres[j]) / widths[j]) ** 2 for j in range(centres.shape[-1])]
+    shift = jax.lax.stop_gradient(functools.reduce(jnp.maximum, logs))  # softmax is shift-free
+    e = [jnp.exp(log - shift) for log in logs]
+    inv = 1.0 / sum(e)
+    return tuple(e_j * inv for e_j in e)

@@ -20,6 +20,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from anfc_jax import export_cache
 from anfc_jax._pytree import cast_floats, concrete, pytree_dataclass
@@ -30,7 +31,7 @@ from anfc_jax.arm import (
     jacobian_inverse_apply,
     joint_force_balance,
     joint_friction_slopes,
-    kinematics_from_trig,
+    kinematics,
     mass_entries,
     solve_mass,
     tip_position,
@@ -39,7 +40,6 @@ from anfc_jax.arm import (
 from anfc_jax.controllers import CONTROLLERS, CtmGains, Gains, Measurement
 from anfc_jax.controllers import anfc as _anfc
 from anfc_jax.controllers import ctm as _ctm
-from anfc_jax.fastmath import fencer, select, sincos, unfenced
 from anfc_jax.metrics import finalize_metrics, init_metrics, update_metrics
 from anfc_jax.reference import circle_reference
 from anfc_jax.scenario import Scenario, batch_size
@@ -114,15 +114,9 @@ class Trajectory:
 def contact(
     arm: ArmParams, surface: SurfaceParams, q: Vec3, qd: Vec3
 ) -> tuple[Any, Vec3, Vec3, Array, tuple[Array, Array]]:
-    """Kinematics, tip position (m) and velocity (m/s), normal force f_e (N), friction f_s (N)."""
-    return _contact(arm, surface, q, qd)
-
-
-def _contact(
-    arm: ArmParams, surface: SurfaceParams, q: Vec3, qd: Vec3, fz: Any = unfenced
-) -> tuple[Any, Vec3, Vec3, Array, tuple[Array, Array]]:
-    trig = fz(lambda q: tuple(x for qi in q for x in reversed(sincos(qi))), q)  # c1, s1, ...
-    kin = kinematics_from_trig(arm, *trig)
+    """Kinematics, tip position (m) and velocity (m/s), normal force f_e (N, eq. 8) and surface
+    friction f_s (N, eq. 9) at joint angles q (rad) and rates qd (rad/s)."""
+    kin = kinematics(arm, *q)
     x = tip_position(kin)
     v = tip_velocity(arm, kin, *qd)
     f_e = normal_force(surface, x[2], v[2])
@@ -138,27 +132,15 @@ def joint_acceleration(
 
 
 def _acceleration(
-    arm: ArmParams,
-    con: tuple,
-    qd: Vec3,
-    tau: Vec3,
-    fz: Any = unfenced,
-    implicit_dt: Array | None = None,
+    arm: ArmParams, con: tuple, qd: Vec3, tau: Vec3, implicit_dt: Array | None = None
 ) -> Vec3:
     """qdd; with `implicit_dt`, the joint friction is taken linearly implicitly over that step:
     (M + dt dD/dqd) qdd = rhs, so that qd + dt qdd is a backward-Euler step in the friction."""
     kin, _, _, f_e, f_s = con
-
-    def balance(*tau):
-        rhs = joint_force_balance(arm, kin, qd, tau, (-f_s[0], -f_s[1], f_e))
-        # the slopes share tanh(qd / width) with the friction in the balance: one fence
-        slopes = None if implicit_dt is None else joint_friction_slopes(arm, *qd)
-        return rhs, slopes
-
-    rhs, slopes = fz(balance, *tau)
+    rhs = joint_force_balance(arm, kin, qd, tau, (-f_s[0], -f_s[1], f_e))
     m = mass_entries(arm, kin)
     if implicit_dt is not None:
-        m = damped_mass(m, implicit_dt, slopes)
+        m = damped_mass(m, implicit_dt, joint_friction_slopes(arm, *qd))
     return solve_mass(m, *rhs)
 
 
@@ -167,13 +149,6 @@ def _axpy(a: Array, x: Vec3, y: Vec3) -> Vec3:
 
 
 def integrate(
-    integrator: str, arm: ArmParams, surface: SurfaceParams, state: PlantState, tau: Vec3, dt: Array
-) -> PlantState:
-    """One step of the plant with torques held constant (zero-order hold)."""
-    return _integrate(integrator, arm, surface, state, tau, dt)
-
-
-def _integrate(
     integrator: str,
     arm: ArmParams,
     surface: SurfaceParams,
@@ -181,14 +156,14 @@ def _integrate(
     tau: Vec3,
     dt: Array,
     con: tuple | None = None,
-    fz: Any = unfenced,
 ) -> PlantState:
-    """`integrate`, reusing `con` = contact(arm, surface, state.q, state.qd) if given."""
+    """One step of the plant with torques held constant (zero-order hold); `con`, if given, is
+    `contact(arm, surface, state.q, state.qd)`, already computed by the caller."""
     q, qd = state.q, state.qd
 
     def acc(q, qd, con=None, implicit_dt=None):
-        con = _contact(arm, surface, q, qd, fz) if con is None else con
-        return _acceleration(arm, con, qd, tau, fz, implicit_dt)
+        con = contact(arm, surface, q, qd) if con is None else con
+        return _acceleration(arm, con, qd, tau, implicit_dt)
 
     if integrator == "semi_implicit_euler":
         # joint friction linearly implicit: the smoothed Coulomb term is a stiff damper on the
@@ -235,14 +210,11 @@ class _Generic:
     def __init__(self, ctrl: Any) -> None:
         self.ctrl = ctrl
 
-    def prepare(self, gains: Any, dt: Array) -> tuple:
-        return (gains, dt)
-
     def flat_init(self, model: ArmParams, gains: Any) -> Any:
         return self.ctrl.init(model, gains)
 
-    def flat_step(self, state, meas, ref, c, model, pre=None):  # noqa: ANN001, ANN201
-        return self.ctrl.step(state, meas, ref, *c)
+    def flat_step(self, state, meas, ref, gains, dt, model, pre=None):  # noqa: ANN001, ANN201
+        return self.ctrl.step(state, meas, ref, gains, dt)
 
     def flat_weights(self, state: Any, n_w: int, n_t: int) -> tuple[Any, Any]:
         return getattr(state, "w", None), getattr(state, "theta", None)
@@ -254,6 +226,114 @@ def _fast(controller: str) -> Any:
     if controller == "ctm":
         return _ctm
     return _Generic(CONTROLLERS[controller])
+
+
+def sense(
+    sc: Scenario, plant: PlantState, con: tuple, key: Array, i: Array, noisy: bool
+) -> tuple[Measurement, tuple]:
+    """What the sensors report at step i, and the controller's kinematics of it.
+
+    Joint angles with Gaussian noise of standard deviation noise * angle_noise_scale (rad) and
+    the normal force with noise * force (N), drawn from `key` folded with i; joint rates exact.
+    Without noise the controller's kinematics (kin, x, xdot) are the plant's `con`.
+    """
+    kin, x, v, f_e, _ = con
+    if not noisy:
+        return Measurement(q=plant.q, qd=plant.qd, f_e=f_e), (kin, x, v)
+    n = _noise(key, i, jnp.asarray(f_e).dtype)
+    q_meas = tuple(plant.q[j] + sc.noise * sc.angle_noise_scale * n[j] for j in range(3))
+    f_meas = f_e + sc.noise * sc.force * n[3]
+    kin_m = kinematics(sc.arm, *q_meas)
+    pre = (kin_m, tip_position(kin_m), tip_velocity(sc.arm, kin_m, *plant.qd))
+    return Measurement(q=q_meas, qd=plant.qd, f_e=f_meas), pre
+
+
+def runaway_check(tau: Vec3, qd: Vec3, x3: Array) -> tuple[Array, Array]:
+    """(ok, max |tau|): False once the torque, a joint rate or the penetration runs away
+    (`RUNAWAY`). NaN fails every comparison, and the bounds on the torque and the joint rates
+    imply that every new plant and built-in controller state value is finite, so those state
+    leaves need not be scanned one by one."""
+    tau_max = functools.reduce(jnp.maximum, [jnp.abs(a) for a in tau])
+    rate = functools.reduce(jnp.maximum, [jnp.abs(a) for a in qd])
+    ok = (
+        (rate < RUNAWAY["joint_rate"])
+        & (-x3 < RUNAWAY["penetration"])
+        & (tau_max < RUNAWAY["torque"])
+    )
+    return ok, tau_max
+
+
+def _loss_step(extra: tuple, counted: Array, pos_sq: Array, force_err: Array, tau: Vec3,
+               x3: Array, stiffness: Array) -> tuple:  # fmt: skip
+    """Add one step to the `LOSS_TERMS` sums; `where`, not a product, so that a diverged step's
+    non-finite values never reach them. The gap k_e max(0, x3) is a smooth stand-in for contact
+    loss (the normal force is exactly 0 off the surface)."""
+    tau_sq = tau[0] ** 2 + tau[1] ** 2 + tau[2] ** 2
+    gap = stiffness * jnp.maximum(x3, 0.0)
+    terms = (pos_sq, force_err * force_err, tau_sq, gap * gap)
+    return tuple(e + jnp.where(counted, v, 0.0) for e, v in zip(extra, terms, strict=True))
+
+
+def _record_step(impl: Any, cstate: Any, cmd: Any, con: tuple, pre: tuple, meas: Measurement,
+                 ref: Any, arm_t: ArmParams, surf_t: SurfaceParams, alive: Array,
+                 bshape: tuple, n_w: int, n_t: int) -> dict[str, Array]:  # fmt: skip
+    """One step of the recorded series (see `Trajectory`); NaN from a divergence on."""
+    kin, x, _, f_e, f_s = con
+    dtype = jnp.asarray(f_e).dtype
+
+    def live(a):
+        return jnp.where(alive.reshape(bshape + (1,) * (jnp.ndim(a) - len(bshape))), a, jnp.nan)
+
+    def stack(xs):
+        return jnp.stack(xs, axis=-1)
+
+    w, theta = impl.flat_weights(cstate, n_w, n_t)
+    return {
+        "x": live(stack(x)),
+        "x_des": stack((ref.x_d[0], ref.x_d[1], -ref.f_d / surf_t.stiffness)),
+        "f_e": live(f_e),
+        "tau": live(stack(cmd.tau)),
+        "x_meas": live(stack(pre[1])),
+        "f_meas": live(meas.f_e),
+        "f_s": live(stack(f_s)),
+        "f_s_hat": live(stack(cmd.f_s_hat)),
+        "k_hat": live(cmd.k_hat),
+        "stiffness": surf_t.stiffness,
+        "s": live(stack(cmd.s)),
+        "w": live(jnp.zeros(bshape + (3, n_w), dtype) if w is None else w),
+        "theta": live(jnp.zeros(bshape + (2, n_t), dtype) if theta is None else theta),
+        "V_s": live(cartesian_energy(arm_t, kin, (cmd.s[0], cmd.s[1], -cmd.s[2]))),
+    }
+
+
+def _scan_steps(step: Any, carry0: Any, n_steps: int, remat: str, segment_steps: int,
+                truncate: bool) -> tuple[Any, Any]:  # fmt: skip
+    """`lax.scan` of `step` over n_steps, flat or in (checkpointed, truncated) segments."""
+    if remat == "step":
+        step = jax.checkpoint(step)
+    if not ((remat == "segment" or truncate) and n_steps > segment_steps):
+        return jax.lax.scan(step, carry0, jnp.arange(n_steps))
+
+    def segment(carry, start, length):
+        if truncate:  # truncated backpropagation: the plant and controller state cut
+            plant, cstate, acc, extra = carry
+            carry = (jax.lax.stop_gradient(plant), jax.lax.stop_gradient(cstate), acc, extra)
+        return jax.lax.scan(step, carry, start + jnp.arange(length))
+
+    # an outer scan over (checkpointed) segments of an inner scan, then the remainder
+    seg = int(segment_steps)
+    n_seg, tail = divmod(n_steps, seg)
+    outer = functools.partial(segment, length=seg)
+    if remat == "segment":
+        outer = jax.checkpoint(outer)
+    carry, records = jax.lax.scan(outer, carry0, jnp.arange(n_seg) * seg)
+    if records is not None:  # (n_seg, seg, ...) -> (n_seg * seg, ...)
+        records = jax.tree_util.tree_map(lambda r: r.reshape((-1,) + r.shape[2:]), records)
+    if tail:
+        carry, rest = segment(carry, n_seg * seg, tail)
+        if records is not None:
+            records = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), records, rest)
+    return carry, records
 
 
 def rollout(
@@ -275,8 +355,10 @@ def rollout(
 ) -> tuple[dict[str, Array], dict[str, Array] | None]:
     """The closed loop over n_steps (pure; jit/vmap/grad it). Returns (metrics, records).
 
-    The controller runs through its scalar fast path (`controllers.anfc.flat_step`), which
-    computes the same as its `step`; without noise it reuses the plant's kinematics.
+    Each step: `sense`, the controller's scalar fast path (`controllers.anfc.flat_step`, the
+    same as its `step`), `integrate`, `runaway_check` (the state is frozen from a divergence
+    on), the in-scan metrics and, optionally, the loss terms and the recorded series.
+
     `remat` sets what reverse mode stores: "none" (every step's residuals: memory linear in
     n_steps), "step" (`jax.checkpoint` on each step: only the carry per step, still linear) or
     "segment" (`jax.checkpoint` on segments of `segment_steps` steps: the carry at segment
@@ -299,8 +381,9 @@ def rollout(
     if int(segment_steps) < 1:
         raise ValueError(f"segment_steps = {segment_steps} is out of range: allowed >= 1")
     impl = _fast(controller)
+    generic = isinstance(impl, _Generic)
     bshape = () if batch_size(sc) is None else (batch_size(sc),)
-    if bshape and isinstance(impl, _Generic):
+    if bshape and generic:
         fn = functools.partial(
             rollout, controller=controller, n_steps=n_steps, integrator=integrator,
             record=record, noisy=noisy, remat=remat, segment_steps=segment_steps,
@@ -317,143 +400,49 @@ def rollout(
             return tree
         return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, bshape), tree)
 
-    plant0 = batched(initial_state(sc))
-    consts = impl.prepare(gains, dt)
-    ctrl0 = batched(impl.flat_init(sc.arm, gains))
-    acc0 = batched(init_metrics(dtype))
-    zero = jnp.zeros((), dtype)
-    extra0 = batched((zero,) * len(LOSS_TERMS)) if loss_terms else ()
     n_w = int(np.shape(getattr(gains, "w0", np.zeros((3, 9))))[-1])
     n_t = int(np.shape(getattr(gains, "theta0", np.zeros((2, 7))))[-1])
-    fz = fencer(jnp.asarray(dt) > 0)  # dt > 0 always (checked): a run-time-true predicate
-    generic = isinstance(impl, _Generic)
+    extra0 = batched((jnp.zeros((), dtype),) * len(LOSS_TERMS)) if loss_terms else ()
+    carry0 = (batched(initial_state(sc)), batched(impl.flat_init(sc.arm, gains)),
+              batched(init_metrics(dtype)), extra0)  # fmt: skip
 
-    def body(carry, i):
+    def step(carry, i):
         plant, cstate, acc, extra = carry
         t = i.astype(dtype) * dt
         arm_t, surf_t = sc.plant_at(t)
-        con = _contact(arm_t, surf_t, plant.q, plant.qd, fz)
-        kin, x, v, f_e, f_s = con
+        con = contact(arm_t, surf_t, plant.q, plant.qd)
+        x, f_e = con[1], con[3]
+        meas, pre = sense(sc, plant, con, key, i, noisy)
+        ref = circle_reference(t, sc.radius, sc.angular_speed, sc.ramp_time, sc.force)
+        cmd, cstate_new = impl.flat_step(cstate, meas, ref, gains, dt, sc.arm, pre)
+        plant_new = integrate(integrator, arm_t, surf_t, plant, cmd.tau, dt, con)
 
-        # sensing, eq. (10)'s inputs with optional noise from an explicit key
-        if noisy:
-            n = _noise(key, i, dtype)
-            sq = sc.noise * sc.angle_noise_scale
-            q_meas = tuple(plant.q[j] + sq * n[j] for j in range(3))
-            f_meas = f_e + sc.noise * sc.force * n[3]
-            trig = fz(lambda q: tuple(y for qi in q for y in reversed(sincos(qi))), q_meas)
-            kin_m = kinematics_from_trig(sc.arm, *trig)
-            pre = (kin_m, tip_position(kin_m), tip_velocity(sc.arm, kin_m, *plant.qd))
-        else:
-            q_meas, f_meas = plant.q, f_e
-            pre = (kin, x, v)  # the controller's kinematics are the plant's
-        meas = Measurement(q=q_meas, qd=plant.qd, f_e=f_meas)
-        ref = fz(circle_reference, t, sc.radius, sc.angular_speed, sc.ramp_time, sc.force)
-
-        if generic:
-            cmd, cstate_new = impl.flat_step(cstate, meas, ref, consts, sc.arm, pre)
-        else:
-            cmd, cstate_new = impl.flat_step(cstate, meas, ref, consts, sc.arm, pre, fz)
-        plant_new = _integrate(integrator, arm_t, surf_t, plant, cmd.tau, dt, con, fz)
-
-        def check(tau, qd_new, x3):
-            # divergence: runaway or non-finite; for the built-in controllers the bounds on the
-            # torque and the joint rates imply that every new state value is finite (NaN fails
-            # every comparison), so their state leaves need not be scanned one by one
-            tau_max = functools.reduce(jnp.maximum, [jnp.abs(a) for a in tau])
-            rate = functools.reduce(jnp.maximum, [jnp.abs(a) for a in qd_new])
-            ok = (
-                (rate < RUNAWAY["joint_rate"])
-                & (-x3 < RUNAWAY["penetration"])
-                & (tau_max < RUNAWAY["torque"])
-            )
-            return ok, ok & acc.alive, tau_max
-
-        ok, keep, tau_max = fz(check, cmd.tau, plant_new.qd, x[2])
-        if generic:
+        ok, tau_max = runaway_check(cmd.tau, plant_new.qd, x[2])
+        if generic:  # a user's controller state may go non-finite on its own
             leaves = jax.tree_util.tree_leaves((plant_new, cstate_new))
-            finite = functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a)) for a in leaves])
-            ok, keep = ok & finite, keep & finite
-        # freeze the state from the divergence on
-        plant_next = jax.tree_util.tree_map(lambda a, b: select(keep, a, b), plant_new, plant)
-        cstate_next = jax.tree_util.tree_map(lambda a, b: select(keep, a, b), cstate_new, cstate)
+            ok = ok & functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a)) for a in leaves])
+        keep = ok & acc.alive  # freeze the state from the divergence on
+        plant_next = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), plant_new, plant)
+        cstate_next = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), cstate_new, cstate)
 
         pos_sq = (x[0] - ref.x_d[0]) ** 2 + (x[1] - ref.x_d[1]) ** 2
         force_err = f_e - ref.f_d
-        pos_err = jnp.sqrt(jax.lax.stop_gradient(pos_sq) if loss_terms else pos_sq)
-        metric_force_err = jax.lax.stop_gradient(force_err) if loss_terms else force_err
-        acc_new = update_metrics(acc, t, transient, pos_err, metric_force_err, f_e > 0, tau_max, ok)
-        extra_new = extra
+        if loss_terms:  # the loss terms carry the gradient, the metrics none
+            pos_sq_m, force_err_m = jax.lax.stop_gradient((pos_sq, force_err))
+        else:
+            pos_sq_m, force_err_m = pos_sq, force_err
+        acc_new = update_metrics(acc, t, transient, jnp.sqrt(pos_sq_m), force_err_m, f_e > 0,
+                                 tau_max, ok)  # fmt: skip
         if loss_terms:
-            # the loss sums over the same window; `where`, not a product, so that a diverged
-            # step's non-finite values never reach them. The gap k_e max(0, x3) is a smooth
-            # stand-in for contact loss (the normal force is exactly 0 off the surface)
-            counted = acc_new.alive & (t >= transient)
-            tau_sq = cmd.tau[0] ** 2 + cmd.tau[1] ** 2 + cmd.tau[2] ** 2
-            gap = surf_t.stiffness * jnp.maximum(x[2], 0.0)
-            terms = (pos_sq, force_err * force_err, tau_sq, gap * gap)
-            extra_new = tuple(
-                e + select(counted, v, jnp.zeros_like(v)) for e, v in zip(extra, terms, strict=True)
-            )
-
+            counted = acc_new.alive & (t >= transient)  # the metrics' window
+            extra = _loss_step(extra, counted, pos_sq, force_err, cmd.tau, x[2], surf_t.stiffness)
         out = None
         if record:
-            nan = jnp.asarray(jnp.nan, dtype)
+            out = _record_step(impl, cstate, cmd, con, pre, meas, ref, arm_t, surf_t,
+                               acc_new.alive, bshape, n_w, n_t)  # fmt: skip
+        return (plant_next, cstate_next, acc_new, extra), out
 
-            def live(a):
-                alive = acc_new.alive.reshape(bshape + (1,) * (jnp.ndim(a) - len(bshape)))
-                return jnp.where(alive, a, nan)
-
-            def stack(xs):
-                return jnp.stack(xs, axis=-1)
-
-            s_cart = (cmd.s[0], cmd.s[1], -cmd.s[2])
-            w, theta = impl.flat_weights(cstate, n_w, n_t)
-            out = {
-                "x": live(stack(x)),
-                "x_des": stack((ref.x_d[0], ref.x_d[1], -ref.f_d / surf_t.stiffness)),
-                "f_e": live(f_e),
-                "tau": live(stack(cmd.tau)),
-                "x_meas": live(stack(pre[1])),
-                "f_meas": live(f_meas),
-                "f_s": live(stack(f_s)),
-                "f_s_hat": live(stack(cmd.f_s_hat)),
-                "k_hat": live(cmd.k_hat),
-                "stiffness": surf_t.stiffness,
-                "s": live(stack(cmd.s)),
-                "w": live(jnp.zeros(bshape + (3, n_w), dtype) if w is None else w),
-                "theta": live(jnp.zeros(bshape + (2, n_t), dtype) if theta is None else theta),
-                "V_s": live(cartesian_energy(arm_t, kin, s_cart)),
-            }
-        return (plant_next, cstate_next, acc_new, extra_new), out
-
-    carry0 = (plant0, ctrl0, acc0, extra0)
-    step = jax.checkpoint(body) if remat == "step" else body
-
-    def segment(carry, start, length):
-        if truncate:
-            plant, cstate, acc, extra = carry
-            carry = (jax.lax.stop_gradient(plant), jax.lax.stop_gradient(cstate), acc, extra)
-        return jax.lax.scan(step, carry, start + jnp.arange(length))
-
-    if (remat == "segment" or truncate) and n_steps > segment_steps:
-        # an outer scan over (checkpointed) segments of an inner scan, then the remainder
-        seg = int(segment_steps)
-        n_seg, tail = divmod(n_steps, seg)
-        outer = functools.partial(segment, length=seg)
-        if remat == "segment":
-            outer = jax.checkpoint(outer)
-        carry, records = jax.lax.scan(outer, carry0, jnp.arange(n_seg) * seg)
-        if records is not None:  # (n_seg, seg, ...) -> (n_seg * seg, ...)
-            records = jax.tree_util.tree_map(lambda r: r.reshape((-1,) + r.shape[2:]), records)
-        if tail:
-            carry, rest = segment(carry, n_seg * seg, tail)
-            if records is not None:
-                records = jax.tree_util.tree_map(
-                    lambda a, b: jnp.concatenate([a, b]), records, rest
-                )
-    else:
-        carry, records = jax.lax.scan(step, carry0, jnp.arange(n_steps))
+    carry, records = _scan_steps(step, carry0, n_steps, remat, segment_steps, truncate)
     acc, extra = carry[2], carry[3]
     if bshape and records is not None:  # (T, B, ...) -> (B, T, ...)
         records = jax.tree_util.tree_map(lambda r: jnp.moveaxis(r, 0, 1), records)
@@ -478,6 +467,12 @@ def _noise(key: Array, i: Array, dtype: Any) -> tuple[Array, ...]:
 # ------------------------------------------------------------------------ public entry
 
 
+def default_transient(duration: float) -> float:
+    """The default start of the metrics window (s): min(2 s, duration / 5), so that the paper's
+    10 s runs skip its 2 s ramp-in and a shorter run still has a window."""
+    return min(2.0, 0.2 * float(duration))
+
+
 def _check_inputs(
     controller: str,
     gains: Any,
@@ -486,7 +481,7 @@ def _check_inputs(
     integrator: str,
     dtype: str,
     transient: float,
-) -> tuple[Any, int]:
+) -> tuple[Any, int, float]:
     if controller not in CONTROLLERS:
         raise ValueError(f"controller {controller!r} is unknown: allowed {', '.join(CONTROLLERS)}")
     if integrator not in INTEGRATORS:
@@ -504,6 +499,8 @@ def _check_inputs(
     dur_c = concrete(duration)
     if dur_c is None or dur_c.ndim or not (dt_c <= dur_c <= 1e5):
         raise ValueError(f"duration = {duration} is out of range: allowed [dt, 1e5] s")
+    if transient is None:
+        transient = default_transient(float(dur_c))
     tr_c = concrete(transient)
     if tr_c is None or tr_c.ndim or not (0 <= tr_c < dur_c):
         raise ValueError(f"transient = {transient} is out of range: allowed [0, duration) s")
@@ -515,7 +512,7 @@ def _check_inputs(
             f"gains for controller {controller!r} must be {expected.__name__}, "
             f"got {type(gains).__name__}"
         )
-    return gains, int(math.floor(float(dur_c) / float(dt_c) + 1e-9))
+    return gains, int(math.floor(float(dur_c) / float(dt_c) + 1e-9)), float(tr_c)
 
 
 @functools.partial(
@@ -578,7 +575,7 @@ def simulate(
     *,
     integrator: str = "semi_implicit_euler",
     dtype: str = "float32",
-    transient: float = 2.0,
+    transient: float | None = None,
     record: bool = True,
 ) -> Trajectory:
     """Run one scenario in closed loop and return its trajectory and metrics.
@@ -588,12 +585,14 @@ def simulate(
       gains: `Gains` for "anfc" (None: `Gains.working()`), `CtmGains` for "ctm" (None: default).
       dt: time step (s). duration: simulated time (s). key: PRNG key for sensor noise.
       integrator: "semi_implicit_euler" or "rk4". dtype: "float32" (default, fast) or "float64".
-      transient: start of the metrics window (s). record: keep the time series (else only
-        metrics; the Trajectory's series are then None).
+      transient: start of the metrics window (s); None: `default_transient(duration)`, the
+        paper's 2 s for runs of 10 s and longer, a fifth of shorter runs.
+      record: keep the time series (else only metrics; the Trajectory's series are then None).
     """
     if batch_size(sc) is not None:
         raise ValueError("simulate takes one scenario; use simulate_batch for a stack")
-    gains, n_steps = _check_inputs(controller, gains, dt, duration, integrator, dtype, transient)
+    gains, n_steps, transient = _check_inputs(controller, gains, dt, duration, integrator, dtype,
+                                              transient)  # fmt: skip
     metrics, records, derived = export_cache.cached_call(
         _run, (sc, gains, _prepare(key), dt, transient),
         dict(controller=controller, n_steps=n_steps, integrator=integrator, record=record,
@@ -614,7 +613,7 @@ def simulate_batch(
     *,
     integrator: str = "semi_implicit_euler",
     dtype: str = "float32",
-    transient: float = 2.0,
+    transient: float | None = None,
     record: bool = True,
 ) -> Trajectory:
     """Run a stack of scenarios (see `stack_scenarios`) in one compiled, natively batched loop.
@@ -625,15 +624,48 @@ def simulate_batch(
     """
     if batch_size(batch) is None:
         raise ValueError("simulate_batch takes a stacked scenario; see stack_scenarios")
-    gains, n_steps = _check_inputs(controller, gains, dt, duration, integrator, dtype, transient)
+    gains, n_steps, transient = _check_inputs(controller, gains, dt, duration, integrator, dtype,
+                                              transient)  # fmt: skip
+    n = batch_size(batch)
+    key = _prepare(key)
+    if jnp.ndim(key) == 2 and jnp.shape(key)[0] != n:  # (n members)
+        raise ValueError(
+            f"key has shape {jnp.shape(key)}: allowed (2,) or ({n}, 2), one per member"
+        )
+    if jnp.ndim(key) == 2:  # keys travel with their members
+        batch, key = shard_batch((batch, key))
+    else:
+        batch = shard_batch(batch)
     metrics, records, derived = export_cache.cached_call(
-        _run, (batch, gains, _prepare(key), dt, transient),
+        _run, (batch, gains, key, dt, transient),
         dict(controller=controller, n_steps=n_steps, integrator=integrator, record=record,
              noisy=_is_noisy(batch), dtype=dtype),
     )  # fmt: skip
+    metrics = {k: v[:n] for k, v in metrics.items()}  # the padding (see shard_batch) goes
     if not record:
         return _metrics_only(metrics)
+    records = {k: v[:n] for k, v in records.items()}
+    derived = {k: v if k == "t" else v[:n] for k, v in derived.items()}
     return _finish(records, metrics, derived)
+
+
+def shard_batch(tree: Any) -> Any:
+    """Spread a batch (every leaf with the leading batch axis) over all local devices, each
+    holding one contiguous slice, padded with copies of the last member to a multiple of the
+    device count. The members' results do not depend on it. A no-op on one device."""
+    devices = jax.local_devices()
+    if len(devices) < 2:
+        return tree
+    rows = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+
+    def put(a: Array) -> Array:
+        a = jnp.asarray(a)
+        pad = -a.shape[0] % len(devices)
+        if pad:
+            a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
+        return jax.device_put(a, rows)
+
+    return jax.tree_util.tree_map(put, tree)
 
 
 def _metrics_only(metrics: dict[str, Array]) -> Trajectory:

@@ -11,7 +11,6 @@ import jax
 import jax.numpy as jnp
 
 from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
-from anfc_jax.fastmath import clip, select
 
 Array = jax.Array
 
@@ -53,7 +52,7 @@ def normal_force(surface: SurfaceParams, x3: Array, x3_dot: Array) -> Array:
     Zero out of contact (x3 >= 0); the damping term never pulls the tip into the surface.
     """
     spring = surface.stiffness * (-x3) - surface.damping * x3_dot
-    return select(x3 < 0.0, jnp.maximum(spring, 0.0), jnp.zeros_like(spring))
+    return jnp.where(x3 < 0.0, jnp.maximum(spring, 0.0), 0.0)
 
 
 def stribeck_coefficient(surface: SurfaceParams, speed: Array) -> Array:
@@ -96,6 +95,6 @@ def stiffness_estimate(
     [k_min, k_max].
     """
     valid = (penetration_measured > min_penetration) & (f_e_measured > min_force)
-    safe_pen = select(valid, penetration_measured, jnp.ones_like(penetration_measured))
-    raw = clip(f_e_measured / safe_pen, k_min, k_max)
-    return select(valid, raw, k_hat)
+    safe_pen = jnp.where(valid, penetration_measured, 1.0)
+    raw = jnp.clip(f_e_measured / safe_pen, k_min, k_max)
+    return jnp.where(valid, raw, k_hat)

@@ -12,31 +12,32 @@ own adaptive weights w (subcontrollers) and theta (friction subcompensators).
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax import fastmath, fuzzy
-from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
+from anfc_jax import fuzzy
+from anfc_jax._pytree import as_array_fields, check_range, concrete, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
     jacobian_transpose_apply,
     kinematics,
+    smooth_sign,
     tip_position,
     tip_velocity,
 )
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
-from anfc_jax.fastmath import select
 from anfc_jax.surface import stiffness_estimate
 
 Array = jax.Array
 
 N_RULES = 9  # table 1: 3 sets of ||x|| times 3 sets of s_i
 N_FRICTION_RULES = 7  # table 2: NB, NM, N, Z, P, PM, PB
+# gains with one value per channel: x1, x2, force (or x1, x2 for the friction subcompensators)
+PER_CHANNEL = {"K": 3, "Lambda": 3, "Gamma": 3, "Phi": 2, "Q": 3, "boundary_layer": 3,
+               "leak_w": 3, "leak_theta": 2}  # fmt: skip
 
 
 @pytree_dataclass
@@ -139,6 +140,14 @@ class Gains:
         if self.estimator is None:
             object.__setattr__(self, "estimator", StiffnessEstimator())
         as_array_fields(self)
+        for name, n in PER_CHANNEL.items():  # a number is the same on every channel
+            value = getattr(self, name)
+            if concrete(value) is not None:
+                if jnp.ndim(value) == 0:
+                    object.__setattr__(self, name, jnp.broadcast_to(value, (n,)))
+                elif jnp.shape(value)[-1] != n:
+                    raise ValueError(f"Gains.{name} has shape {jnp.shape(value)}: allowed a "
+                                     f"number or {n} values, one per channel")  # fmt: skip
         for name in ("K", "Lambda", "Gamma", "Phi", "Q", "boundary_layer"):
             check_range("Gains", name, getattr(self, name), 0.0, 1e9)
         for name in ("leak_w", "leak_theta"):
@@ -209,7 +218,7 @@ def step(
         theta=tuple(state.theta[i, j] for i in range(2) for j in range(n_t)),
         k_hat=state.k_hat,
     )
-    cmd, flat = flat_step(flat, meas, ref, prepare(gains, dt), geometry)
+    cmd, flat = flat_step(flat, meas, ref, gains, dt, geometry)
     w, theta = flat_weights(flat, n_w, n_t)
     return cmd, AnfcState(w=w, theta=theta, k_hat=flat.k_hat, l2=state.l2, l3=state.l3)
 
@@ -220,9 +229,10 @@ ANFC = Controller(init=init, step=step)
 # ------------------------------------------------------------------ the fast path (internal)
 #
 # `step` above is the public, array-shaped interface. The closed loop (`sim.rollout`) carries the
-# weights as one scalar per weight instead (`FlatState`), so that under `vmap` each is one (B,)
-# array and the whole step is elementwise over the batch; gain-derived constants are computed
-# once per rollout (`prepare`). `step` is a thin wrapper around the same `flat_step`.
+# weights as one scalar per weight instead (`FlatState`), so that for a stacked batch each is one
+# (B,) array and the whole step is elementwise over the batch, which XLA fuses into a few loop
+# kernels (multi-output fusion on CPU: see `anfc_jax.xla_flags`). `step` wraps the same
+# `flat_step`.
 
 
 class FlatState(NamedTuple):
@@ -231,116 +241,6 @@ class FlatState(NamedTuple):
     w: tuple[Array, ...]
     theta: tuple[Array, ...]
     k_hat: Array
-
-
-class Prepared(NamedTuple):
-    """Gain-derived constants of one rollout, as a few small arrays (computed once, outside the
-    time loop; `flat_step` slices them inside the loop, where XLA folds each slice into the
-    kernel that uses it: slicing them outside would cost one compiled kernel per scalar)."""
-
-    vec3: Array  # (6, 3): Lambda, K, Q, 1 / boundary layer (1 where 0), dt Gamma, dt leak_w
-    bl_on: Array  # (3,) boundary layer > 0
-    vec2: Array  # (2, 2): dt Phi, dt leak_theta
-    w0: Array  # (3, rules)
-    theta0: Array  # (2, sets)
-    norm_sets: tuple  # (centres, scales, lo, hi) of ||x||: (n,), (n,), (), ()
-    s_sets: tuple  # the same per channel of s: (3, n), (3, n), (3,), (3,)
-    v_sets: tuple  # the same per channel of xdot_1, xdot_2: (2, n), (2, n), (2,), (2,)
-    est: Array  # (5,): low-pass alpha, min_penetration, min_force, k_min, k_max
-
-
-class _View(NamedTuple):
-    """`Prepared` sliced into scalars, indexed by channel / set."""
-
-    lam: tuple
-    K: tuple
-    Q: tuple
-    bl_inv: tuple
-    gamma_dt: tuple
-    leak_w_dt: tuple
-    bl_on: tuple
-    phi_dt: tuple
-    leak_theta_dt: tuple
-    w0: tuple
-    theta0: tuple
-    norm_sets: tuple
-    s_sets: tuple
-    v_sets: tuple
-    alpha: Array
-    min_penetration: Array
-    min_force: Array
-    k_min: Array
-    k_max: Array
-
-
-def _rows(a: Array) -> tuple:
-    return tuple(a[i] for i in range(a.shape[0]))
-
-
-def _view(p: Prepared) -> _View:
-    def sets(c, h, lo, hi):
-        return (_rows(c), _rows(h), lo, hi)
-
-    def per_channel(st):
-        c, h, lo, hi = st
-        return tuple(sets(c[i], h[i], lo[i], hi[i]) for i in range(c.shape[0]))
-
-    return _View(
-        *(_rows(p.vec3[k]) for k in range(6)),
-        _rows(p.bl_on),
-        _rows(p.vec2[0]),
-        _rows(p.vec2[1]),
-        tuple(_rows(r) for r in _rows(p.w0)),
-        tuple(_rows(r) for r in _rows(p.theta0)),
-        sets(*p.norm_sets),
-        per_channel(p.s_sets),
-        per_channel(p.v_sets),
-        *_rows(p.est),
-    )
-
-
-def _sets(centres: Array, widths: Array, shape: tuple[int, ...]) -> tuple:
-    c = jnp.broadcast_to(jnp.asarray(centres), shape)
-    w = jnp.broadcast_to(jnp.asarray(widths), shape)
-    lo, hi = fuzzy.clip_range(c, w)
-    return c, fuzzy.gaussian_scale(w), lo, hi
-
-
-def prepare(gains: Gains, dt: Array) -> Prepared:
-    """The gain-derived constants `flat_step` uses, computed once (outside the time loop)."""
-    mf, est = gains.memberships, gains.estimator
-    n_s = jnp.shape(mf.s_centres)[-1]
-    n_v = jnp.shape(mf.velocity_centres)[-1]
-    bl = jnp.broadcast_to(jnp.asarray(gains.boundary_layer), (3,))
-    on = bl > 0
-
-    def v3(x):
-        return jnp.broadcast_to(jnp.asarray(x), (3,))
-
-    def v2(x):
-        return jnp.broadcast_to(jnp.asarray(x), (2,))
-
-    vec3 = jnp.stack([v3(gains.Lambda), v3(gains.K), v3(gains.Q), 1.0 / jnp.where(on, bl, 1.0),
-                      dt * v3(gains.Gamma), dt * v3(gains.leak_w)])  # fmt: skip
-    return Prepared(
-        vec3=vec3,
-        bl_on=on,
-        vec2=jnp.stack([dt * v2(gains.Phi), dt * v2(gains.leak_theta)]),
-        w0=jnp.asarray(gains.w0),
-        theta0=jnp.asarray(gains.theta0),
-        norm_sets=_sets(mf.norm_centres, mf.norm_widths, jnp.shape(mf.norm_centres)[-1:]),
-        s_sets=_sets(mf.s_centres, mf.s_widths, (3, n_s)),
-        v_sets=_sets(mf.velocity_centres, mf.velocity_widths, (2, n_v)),
-        est=jnp.stack(
-            [
-                jnp.broadcast_to(dt / (est.time_constant + dt), ()),
-                est.min_penetration,
-                est.min_force,
-                est.k_min,
-                est.k_max,
-            ]
-        ),  # fmt: skip
-    )
 
 
 def flat_init(model: ArmParams, gains: Gains) -> FlatState:
@@ -360,133 +260,74 @@ def flat_weights(flat: FlatState, n_w: int, n_t: int) -> tuple[Array, Array]:
     return w, theta
 
 
+def _dot(weights: tuple[Array, ...], firing: tuple[Array, ...]) -> Array:
+    return sum(w * f for w, f in zip(weights, firing, strict=True))
+
+
 def flat_step(
     flat: FlatState,
     meas: Measurement,
     ref: Reference,
-    c: Prepared,
+    gains: Gains,
+    dt: Array,
     geometry: ArmParams,
     pre: tuple | None = None,
-    fz: Callable[..., Any] = fastmath.unfenced,
 ) -> tuple[Command, FlatState]:
-    """One control period on scalars.
-
-    `pre` = (kinematics, x, xdot) of `meas` if the caller knows them; `fz` (see
-    `fastmath.fencer`) marks the values every later kernel of the step reads: the sliding
-    vector, the memberships and the Cartesian command.
-    """
-    p = c
-    c = _view(p)  # the slices outside the fences fold into the weight-update kernels
+    """One control period on scalars; `pre` = (kinematics, x, xdot) of `meas` if known."""
     if pre is None:
         kin = kinematics(geometry, *meas.q)
-        x1, x2, x3 = tip_position(kin)
-        v1, v2, v3 = tip_velocity(geometry, kin, *meas.qd)
-    else:
-        kin, (x1, x2, x3), (v1, v2, v3) = pre
-    f_e = meas.f_e
+        pre = (kin, tip_position(kin), tip_velocity(geometry, kin, *meas.qd))
+    kin, (x1, x2, x3), (v1, v2, v3) = pre
+    f_e, est, mf = meas.f_e, gains.estimator, gains.memberships
 
-    def sliding(p, x1, x2, x3, v1, v2, v3, f_e, k_hat_old, ref):
-        c = _view(p)  # sliced inside the fence, where it folds into the kernels
-        # eq. (10), guarded, optionally low-passed
-        k_raw = stiffness_estimate(
-            k_hat_old,
-            f_e,
-            -x3,
-            min_penetration=c.min_penetration,
-            min_force=c.min_force,
-            k_min=c.k_min,
-            k_max=c.k_max,
-        )
-        k_hat = k_hat_old + c.alpha * (k_raw - k_hat_old)
-        # eqs (13)-(14): hybrid error and sliding vector
-        e = (ref.x_d[0] - x1, ref.x_d[1] - x2, (ref.f_d - f_e) / k_hat)
-        e_dot = (ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3)
-        s = tuple(e_dot[i] + c.lam[i] * e[i] for i in range(3))
-        return s, k_hat, jnp.sqrt(x1 * x1 + x2 * x2 + x3 * x3)
+    # eq. (10), guarded, then low-passed with time constant est.time_constant
+    k_raw = stiffness_estimate(
+        flat.k_hat, f_e, -x3, min_penetration=est.min_penetration, min_force=est.min_force,
+        k_min=est.k_min, k_max=est.k_max,
+    )  # fmt: skip
+    k_hat = flat.k_hat + dt / (est.time_constant + dt) * (k_raw - flat.k_hat)
 
-    s, k_hat, norm = fz(sliding, p, x1, x2, x3, v1, v2, v3, f_e, flat.k_hat, ref)
+    # eqs (13)-(14): hybrid error and sliding vector
+    e = (ref.x_d[0] - x1, ref.x_d[1] - x2, (ref.f_d - f_e) / k_hat)
+    e_dot = (ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3)
+    s = tuple(e_dot[i] + gains.Lambda[i] * e[i] for i in range(3))
 
-    # eqs (24)-(30): memberships of ||x||, s_i (table 1) and xdot_1, xdot_2 (table 2), each as
-    # (e, inv) with normalised membership e_j * inv; the shifts first, so that no exponential
-    # recomputes the logits of its neighbours
-    def membership_inputs(c):
-        return ((norm, c.norm_sets), *zip(s, c.s_sets, strict=True), (v1, c.v_sets[0]),
-                (v2, c.v_sets[1]))  # fmt: skip
+    # eqs (24)-(27): rule firing strengths of table 1, eta_i = n(s_i) x p(||x||), row by row
+    p = fuzzy.memberships_of_scalar(jnp.sqrt(x1 * x1 + x2 * x2 + x3 * x3), mf.norm_centres,
+                                    mf.norm_widths)  # fmt: skip
+    eta = []
+    for i in range(3):
+        n_i = fuzzy.memberships_of_scalar(s[i], mf.s_centres[i], mf.s_widths[i])
+        eta.append(tuple(n_a * p_b for n_a in n_i for p_b in p))
+    # eq. (29): memberships of the tip velocity along x1, x2 (table 2)
+    xi = [fuzzy.memberships_of_scalar(v, mf.velocity_centres, mf.velocity_widths) for v in (v1, v2)]
 
-    def shifts_of(p, xs):
-        sets = [st for _, st in membership_inputs(_view(p))]
-        return tuple(fuzzy.log_membership_max(x, *st) for x, st in zip(xs, sets, strict=True))
-
-    def terms_of(p, xs, ms):
-        sets = [st for _, st in membership_inputs(_view(p))]
-        return tuple(
-            fuzzy.membership_terms(x, *st, shift=m) for x, st, m in zip(xs, sets, ms, strict=True)
-        )
-
-    xs = (norm, *s, v1, v2)
-    terms = fz(terms_of, p, xs, fz(shifts_of, p, xs))
-    (e_n, inv_n), s_terms, xi_terms = terms[0], terms[1:4], terms[4:6]
-    n_b = len(e_n)
-    n_v = len(xi_terms[0][0])
-    th = [flat.theta[i * n_v : (i + 1) * n_v] for i in range(2)]
-
-    def command(p, s, f_e, w, th):
-        c = _view(p)
-        # eq. (25): u_i = sum_(a, b) w_iab p_a n_b, the firing strength of rule (a, b) being
-        # the product of the normalised memberships of s_i (outer) and ||x|| (inner)
-        f_h = []
-        f_s_hat = []
-        for i in range(3):
-            e_s, inv_s = s_terms[i]
-            n_r = len(e_s) * n_b
-            w_i = w[i * n_r : (i + 1) * n_r]
-            rows = [
-                e_a * functools.reduce(jnp.add, [w_i[a * n_b + b] * e_n[b] for b in range(n_b)])
-                for a, e_a in enumerate(e_s)
-            ]
-            u = functools.reduce(jnp.add, rows) * (inv_s * inv_n)
-            if i < 2:  # eq. (28): friction subcompensator output times f_e
-                e_v, inv_v = xi_terms[i]
-                y = functools.reduce(jnp.add, [th[i][j] * e_v[j] for j in range(n_v)]) * inv_v
-                extra = y * f_e
-                f_s_hat.append(extra)
-            else:
-                extra = f_e
-            sgn = select(c.bl_on[i], jnp.tanh(s[i] * c.bl_inv[i]), jnp.sign(s[i]))
-            # eq. (58): f = w^T eta + f_e + f_s_hat + K s + Q sgn(s)
-            f_h.append(u + c.K[i] * s[i] + c.Q[i] * sgn + extra)
-        return tuple(f_h), tuple(f_s_hat)
-
-    f_h, f_s_hat = fz(command, p, s, f_e, flat.w, th)
-    # back from hybrid to Cartesian coordinates: the third channel pushes down (-x3)
+    n_r, n_v = len(eta[0]), len(xi[0])
+    w = [flat.w[i * n_r : (i + 1) * n_r] for i in range(3)]
+    theta = [flat.theta[i * n_v : (i + 1) * n_v] for i in range(2)]
+    # eq. (28): friction subcompensators, f_s_hat_i = theta_i^T xi_i f_e
+    f_s_hat = tuple(_dot(theta[i], xi[i]) * f_e for i in range(2))
+    # eq. (58): f_i = w_i^T eta_i + (f_s_hat_i, or f_e on the force channel) + K s + Q sgn(s)
+    compensation = (*f_s_hat, f_e)
+    f_h = tuple(
+        _dot(w[i], eta[i]) + compensation[i] + gains.K[i] * s[i]
+        + gains.Q[i] * smooth_sign(s[i], gains.boundary_layer[i])
+        for i in range(3)
+    )  # fmt: skip
+    # eq. (12): back from hybrid to Cartesian coordinates (the third channel pushes down, -x3)
     tau = jacobian_transpose_apply(geometry, kin, f_h[0], f_h[1], -f_h[2])
 
-    # eq. (46), integrated over this step (explicit Euler), with optional sigma-leakage; the
-    # per-row factors dt Gamma_i s_i p_a (and dt Phi_i s_i f_e / sum) are computed once
-    def rates(p, s, f_e):
-        c = _view(p)
-        ga = []
-        for i in range(3):
-            e_s, inv_s = s_terms[i]
-            g = c.gamma_dt[i] * s[i] * (inv_s * inv_n)
-            ga.append(tuple(g * e_a for e_a in e_s))
-        gv = tuple(c.phi_dt[i] * (s[i] * f_e) * xi_terms[i][1] for i in range(2))
-        return tuple(ga), gv
-
-    ga, gv = fz(rates, p, s, f_e)
-    w_new = []
-    for i in range(3):
-        n_r = len(ga[i]) * n_b
-        for a, ga_ia in enumerate(ga[i]):
-            for b in range(n_b):
-                r = a * n_b + b
-                w = flat.w[i * n_r + r]
-                w_new.append(w + (ga_ia * e_n[b] - c.leak_w_dt[i] * (w - c.w0[i][r])))
-    theta_new = []
-    for i in range(2):
-        e_v = xi_terms[i][0]
-        for j in range(n_v):
-            t = th[i][j]
-            theta_new.append(t + (gv[i] * e_v[j] - c.leak_theta_dt[i] * (t - c.theta0[i][j])))
-    new = FlatState(w=tuple(w_new), theta=tuple(theta_new), k_hat=k_hat)
+    # eq. (46), one explicit Euler step: dw_i = Gamma_i s_i eta_i, dtheta_i = Phi_i s_i f_e xi_i,
+    # with optional sigma-leakage towards w0, theta0
+    w0, theta0 = jnp.asarray(gains.w0), jnp.asarray(gains.theta0)
+    w_new = tuple(
+        w[i][r] + dt * (gains.Gamma[i] * s[i] * eta[i][r] - gains.leak_w[i] * (w[i][r] - w0[i, r]))
+        for i in range(3) for r in range(n_r)
+    )  # fmt: skip
+    theta_new = tuple(
+        theta[i][j] + dt * (gains.Phi[i] * s[i] * f_e * xi[i][j]
+                            - gains.leak_theta[i] * (theta[i][j] - theta0[i, j]))
+        for i in range(2) for j in range(n_v)
+    )  # fmt: skip
+    new = FlatState(w=w_new, theta=theta_new, k_hat=k_hat)
     return Command(tau=tau, s=s, k_hat=k_hat, f_s_hat=f_s_hat), new

@@ -12,13 +12,9 @@ Then qdd_ref = J^{-1}(a - Jdot qd) and tau = M qdd_ref + C qd + G + D - J^T [0, 
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
-
 import jax
 import jax.numpy as jnp
 
-from anfc_jax import fastmath
 from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
@@ -66,7 +62,7 @@ def step(
     model: ArmParams, meas: Measurement, ref: Reference, gains: CtmGains, dt: Array
 ) -> tuple[Command, ArmParams]:
     """Computed torque on the nominal model, with the measured contact force cancelled."""
-    cmd, _ = flat_step((), meas, ref, gains, model)
+    cmd, _ = flat_step((), meas, ref, gains, dt, model)
     return cmd, model
 
 
@@ -77,11 +73,6 @@ CTM = Controller(init=init, step=step)
 # The same interface as `anfc.flat_*`: the closed loop carries no state for computed torque
 # (its nominal model is a constant of the rollout) and passes the plant's kinematics when the
 # measured angles are the true ones.
-
-
-def prepare(gains: CtmGains, dt: Array) -> CtmGains:
-    """Nothing to precompute: the gains themselves."""
-    return gains
 
 
 def flat_init(model: ArmParams, gains: CtmGains) -> tuple:
@@ -99,21 +90,18 @@ def flat_step(
     meas: Measurement,
     ref: Reference,
     gains: CtmGains,
+    dt: Array,
     model: ArmParams,
     pre: tuple | None = None,
-    fz: Callable[..., Any] = fastmath.unfenced,
 ) -> tuple[Command, tuple]:
-    """`step` on the nominal `model`; `pre` = (kinematics, x, xdot) of `meas` if known.
-
-    `fz` (see `fastmath.fencer`) marks the joint accelerations and torques as computed once.
-    """
+    """`step` on the nominal `model`; `pre` = (kinematics, x, xdot) of `meas` if known."""
     if pre is None:
         kin = kinematics(model, *meas.q)
         x1, x2, _ = tip_position(kin)
         v1, v2, v3 = tip_velocity(model, kin, *meas.qd)
     else:
         kin, (x1, x2, _), (v1, v2, v3) = pre
-    return fz(_torque, meas, ref, gains, model, kin, x1, x2, v1, v2, v3)
+    return _torque(meas, ref, gains, model, kin, x1, x2, v1, v2, v3)
 
 
 def _torque(meas, ref, gains, model, kin, x1, x2, v1, v2, v3):  # noqa: ANN001, ANN202

@@ -1,9 +1,9 @@
 """Designs of experiments for a sweep's ``[space]``: which unit-cube point scenario i gets.
 
-A design maps scenario index i to a point u_i in [0, 1)^d, one coordinate per random name of
-the space (in declaration order); each name's inverse CDF (`anfc_jax.sweep.dists.transform`)
-turns its coordinate into a value. Kinds (``[space] design = "sobol"`` or a table
-``design = { kind = "sobol", scramble = true }``):
+A design maps scenario index i to a point u_i in [0, 1)^d, one coordinate per distributed name
+of the space (in sorted name order, `anfc_jax.sweep.space.ParameterSpace.random_names`); each
+name's inverse CDF (`anfc_jax.sweep.dists.transform`) turns its coordinate into a value.
+Kinds (``[space] design = "sobol"`` or a table ``design = { kind = "sobol", scramble = true }``):
 
 - ``random`` (default): independent draws, u_i from ``fold_in(PRNGKey(seed), i)`` (see
   `anfc_jax.sweep.space`);

@@ -5,7 +5,13 @@
 ``ecdf.png`` (ECDFs of RMS position and force error per controller; diverged rows are +inf,
 so a curve that tops out below 1 shows the divergence rate), ``factors.png`` (binned medians
 and quartiles of both errors against every varied factor) and ``failure_map.png`` (failure
-rate over the two factors whose bins change the failure rate most).
+rate over the two factors whose bins change the failure rate most), and the sections of
+`anfc_jax.sweep.stats`: every rate with a 95% interval (Wilson's; Clopper-Pearson's in
+stats.json) and the runs that would halve it, error quantiles with distribution-free intervals,
+Sobol' indices (first-order and total from a Saltelli design, else first-order from the given
+data) with a tornado chart ``sensitivity.png``, derivative-based measures (DGSM) when
+``DIR/dgsm.json`` exists (``write_report(DIR, gradient_rows=K)`` computes it), their ranking
+against the Sobol' one, and the importance-sampling estimate of an ``importance`` design.
 
 A row *succeeds* when it did not diverge and each metric of the config's ``[success]`` table
 is below its bound (default RMS force error < 1 N and RMS position error < 1 cm).
@@ -19,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from anfc_jax.sweep import stats as st_
 from anfc_jax.sweep.store import atomic_file, read_table, write_json
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
@@ -201,8 +208,18 @@ def _fmt(v: float, scale: float = 1.0) -> str:
     return "inf" if not np.isfinite(v) else f"{v * scale:.3g}"
 
 
-def write_report(out_dir: str | Path) -> Path:
-    """Write DIR/report/ (report.md, stats.json, PNGs) and return the Markdown path."""
+def write_report(
+    out_dir: str | Path, *, gradient_rows: int | None = None, n_boot: int = 200
+) -> Path:
+    """Write DIR/report/ (report.md, stats.json, PNGs) and return the Markdown path.
+
+    Args:
+      out_dir: a finished sweep directory.
+      gradient_rows: if > 0, first compute the DGSM of that many rows per controller (re-run
+        through `jax.grad`, see `anfc_jax.sweep.stats.metric_gradients`) into DIR/dgsm.json;
+        by default an existing DIR/dgsm.json of the same config is reported.
+      n_boot: bootstrap replicates of the Sobol' intervals.
+    """
     root = Path(out_dir)
     manifest, table = load_results(root)
     cfg = manifest["config"]
@@ -212,10 +229,17 @@ def write_report(out_dir: str | Path) -> Path:
     ok = success_mask(table, success)
     stats = controller_stats(table, controllers, success)
     infl = influence(table, factors, controllers, ok) if factors else {}
+    if gradient_rows:
+        write_dgsm(root, gradient_rows)
+    extra = analyse(root, manifest, table, n_boot=n_boot)
     out = root / "report"
     out.mkdir(parents=True, exist_ok=True)
     images = _plots(table, factors, controllers, success, ok, infl, out)
-    write_json(out / "stats.json", {"controllers": stats, "influence": infl, "success": success})
+    images += _tornado(extra, out)
+    write_json(
+        out / "stats.json",
+        {"controllers": stats, "influence": infl, "success": success, **_jsonable(extra)},
+    )
 
     summary = {}
     if (root / "summary.json").is_file():
@@ -245,8 +269,12 @@ def write_report(out_dir: str | Path) -> Path:
         )
     lines += ["", "## Parameter space", "", "| name | spec |", "|---|---|"]
     for n, spec in cfg["space"].items():
+        if n == "design":
+            continue
         txt = ", ".join(f"{k} = {v}" for k, v in spec.items() if k != "dist")
         lines.append(f"| `{n}` | {spec['dist']}: {txt} |")
+    design = cfg["space"].get("design", {"kind": "random"})
+    lines += ["", f"Design: `{json.dumps(design)}` (see `anfc_jax.sweep.design`)."]
     lines += [
         "",
         "## Per controller",
@@ -264,6 +292,7 @@ def write_report(out_dir: str | Path) -> Path:
             f"{_fmt(f['q50'])} / {_fmt(f['q95'])} / {_fmt(f['q99'])} |"
         )
     lines += ["", "Quantiles of RMS errors over the window; a diverged row counts as +inf.", ""]
+    lines += stats_sections(extra)
     if infl:
         lines += [
             "## Influence on failure",
@@ -278,6 +307,7 @@ def write_report(out_dir: str | Path) -> Path:
             lines.append(f"| `{f}` | {infl[f]:.3f} |")
         lines.append("")
     titles = {
+        "sensitivity.png": "Tornado chart of the Sobol' indices (and DGSM bounds)",
         "ecdf.png": "Error distributions",
         "factors.png": "Errors against each factor",
         "failure_map.png": "Failure map over the two most influential factors",
@@ -298,3 +328,281 @@ def write_report(out_dir: str | Path) -> Path:
     with atomic_file(path) as fh:
         fh.write("\n".join(lines).encode())
     return path
+
+
+# ------------------------------------------------------------ the statistics sections
+
+
+def config_from_manifest(manifest: dict[str, Any]) -> Any:
+    """The `SweepConfig` a manifest records (gains by value, so no gains file is needed)."""
+    import dataclasses
+
+    from anfc_jax.gains_io import gains_from_dict
+    from anfc_jax.sweep.config import load_config
+
+    raw = dict(manifest["config"])
+    ctrls = raw.pop("controllers")
+    raw["controllers"] = {k: {"controller": v["controller"]} for k, v in ctrls.items()}
+    cfg = load_config(raw)
+    specs = tuple(
+        dataclasses.replace(
+            s,
+            gains_path=ctrls[s.label]["gains_file"],
+            gains=None
+            if ctrls[s.label]["gains"] is None
+            else gains_from_dict(ctrls[s.label]["gains"]),
+        )
+        for s in cfg.controllers
+    )
+    return dataclasses.replace(cfg, controllers=specs)
+
+
+def gradient_indices(space: Any, rows: int, n: int) -> np.ndarray:
+    """The rows whose gradients the DGSM uses: the A rows of a Saltelli design, else the first."""
+    block = space.design.block(len(space.random_names))
+    return np.arange(min(rows, n // block), dtype=np.int64) * block
+
+
+def write_dgsm(out_dir: str | Path, rows: int) -> Path:
+    """Compute the DGSM of `rows` rows per controller of a finished sweep into DIR/dgsm.json."""
+    root = Path(out_dir)
+    manifest, _ = load_results(root)
+    cfg = config_from_manifest(manifest)
+    if cfg.space.design.kind == "importance":
+        raise ValueError("DGSM needs rows drawn from the nominal distribution, not a proposal")
+    idx = gradient_indices(cfg.space, int(rows), cfg.n)
+    res: dict[str, Any] = {}
+    for spec in cfg.controllers:
+        g = st_.metric_gradients(cfg, idx, spec.label)
+        res[spec.label] = st_.dgsm(g, cfg.space)
+    path = root / "dgsm.json"
+    write_json(
+        path,
+        {"config_hash": manifest["config_hash"], "indices": idx, "dgsm": res},
+    )
+    return path
+
+
+def analyse(root: Path, manifest: dict[str, Any], table: Any, n_boot: int = 200) -> dict:
+    """`anfc_jax.sweep.stats.analyse` of a sweep directory, with its dgsm.json if current."""
+    dg = None
+    path = root / "dgsm.json"
+    if path.is_file():
+        saved = json.loads(path.read_text())
+        if saved.get("config_hash") == manifest["config_hash"]:
+            dg = saved["dgsm"]
+    return st_.analyse(table, manifest["config"], dgsm_result=dg, n_boot=n_boot)
+
+
+def _jsonable(extra: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in extra.items()}
+
+
+def _iv(r: dict[str, Any], scale: float = 100.0, digits: int = 2) -> str:
+    lo, hi = scale * r["lo"], scale * r["hi"]
+    return f"{scale * r['rate']:.{digits}f}% [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _ci(v: float, lo: float, hi: float) -> str:
+    if not np.isfinite(v):
+        return "n/a"
+    return f"{v:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def stats_sections(extra: dict[str, Any]) -> list[str]:
+    """The Markdown of the statistics sections (see module docstring)."""
+    lines: list[str] = []
+    pct = round(100 * extra["level"])
+    if "rates" in extra:
+        lines += [
+            f"## Rates with {pct}% intervals",
+            "",
+            "Wilson score intervals (Clopper-Pearson's exact ones are in stats.json); "
+            "*halve* is the total number of runs whose interval would be half as wide at the "
+            "same rate. A spec is violated when its metric is not below the bound (a diverged "
+            "row violates every error spec).",
+            "",
+            "| controller | rate | estimate [interval] | halve |",
+            "|---|---|---|---|",
+        ]
+        for c, r in extra["rates"].items():
+            rows = [("success", r["success"]), ("diverged", r["divergence"])]
+            rows += [(f"violates {m}", v) for m, v in r["violation"].items()]
+            for what, v in rows:
+                lines.append(f"| {c} | {what} | {_iv(v)} | {v['runs_to_halve']} |")
+        lines.append("")
+    lines += [
+        f"## Error quantiles with {pct}% intervals",
+        "",
+        "Distribution-free (order-statistic) intervals; a diverged row counts as +inf.",
+        "",
+        "| controller | metric | "
+        + " | ".join(
+            f"q{round(100 * q['q']):02d}"
+            for q in next(iter(next(iter(extra["quantiles"].values())).values()))
+        )
+        + " |",
+        "|---|---|" + "---|" * len(st_.QUANTILES),
+    ]
+    for c, per in extra["quantiles"].items():
+        for m, qs in per.items():
+            scale, unit = (1e3, "mm") if "position" in m else (1.0, "N")
+            cells = [
+                f"{_fmt(q['value'], scale)} [{_fmt(q['lo'], scale)}, {_fmt(q['hi'], scale)}]"
+                for q in qs
+            ]
+            lines.append(f"| {c} | {m} ({unit}) | " + " | ".join(cells) + " |")
+    lines.append("")
+    if "importance" in extra:
+        lines += _importance_lines(extra)
+    if "sobol" in extra:
+        lines += _sobol_lines(extra)
+    if extra.get("dgsm"):
+        lines += _dgsm_lines(extra)
+    return lines
+
+
+def _sobol_lines(extra: dict[str, Any]) -> list[str]:
+    saltelli = extra["design"] == "saltelli"
+    lines = [
+        "## Global sensitivity: Sobol' indices",
+        "",
+        (
+            "First-order (S1, Saltelli 2010) and total (ST, Jansen) indices from the Saltelli "
+            "design, with percentile-bootstrap intervals over the base points. S1: the share of "
+            "the output's variance that the factor explains alone; ST: with all its interactions."
+            if saltelli
+            else "First-order indices (S1) from the given data (binned correlation ratio, "
+            'bias-corrected, bootstrap intervals); total indices need `design = "saltelli"`.'
+        ),
+        "Outputs: the failure indicator, divergence, log10 of each error metric (a diverged "
+        "row at its cap) and the contact-loss fraction.",
+        "",
+    ]
+    for c, per in extra["sobol"].items():
+        for name, res in per.items():
+            if name not in (
+                "failure",
+                "log10 rms_position_error",
+                "log10 rms_force_error",
+                "diverged",
+            ):
+                continue
+            lines += [f"### {c}: {name}", ""]
+            if not res["_variance"] > 0:
+                lines += ["Constant output: no variance to apportion.", ""]
+                continue
+            fs = [f for f in extra["sobol_factors"] if f in res]
+            key = "ST" if saltelli else "S1"
+            fs.sort(key=lambda f: -np.nan_to_num(res[f][key]))
+            hdr = "| factor | S1 | ST |" if saltelli else "| factor | S1 |"
+            lines += [hdr, "|---|---|---|" if saltelli else "|---|---|"]
+            for f in fs:
+                r = res[f]
+                row = f"| `{f}` | {_ci(r['S1'], r['S1_lo'], r['S1_hi'])} |"
+                if saltelli:
+                    row += f" {_ci(r['ST'], r['ST_lo'], r['ST_hi'])} |"
+                lines.append(row)
+            if saltelli:
+                s1 = sum(np.nan_to_num(res[f]["S1"]) for f in fs)
+                lines += ["", f"Sum of S1: {s1:.3f} (1 - sum = the share of interactions)."]
+            lines.append("")
+    return lines
+
+
+def _dgsm_lines(extra: dict[str, Any]) -> list[str]:
+    lines = [
+        "## Derivative-based sensitivity (DGSM) against Sobol'",
+        "",
+        "nu = mean over rows of (d output / d factor)^2 from `jax.grad` through the batched "
+        "closed loop (log10 of the RMS error = 0.5 log10 of the mean square, the smooth loss "
+        "term), over rows that did not diverge; *normalised* = nu (b - a)^2 / (pi^2 V) for a "
+        "uniform factor on [a, b], an upper bound on its total Sobol' index. "
+        f"Switching times ({', '.join(st_.SWITCHING)}) are left out: a discrete-time metric is "
+        "piecewise constant in them, so their gradient is zero almost everywhere.",
+        "",
+    ]
+    for c, per in extra["dgsm"].items():
+        for name, res in per.items():
+            fs = sorted(
+                (f for f in res if not f.startswith("_")), key=lambda f: -res[f]["normalised"]
+            )
+            lines += [
+                f"### {c}: {name} ({res['_rows']} rows)",
+                "",
+                "| factor | nu (per unit^2) | normalised |",
+                "|---|---|---|",
+            ]
+            lines += [f"| `{f}` | {res[f]['nu']:.3g} | {res[f]['normalised']:.3g} |" for f in fs]
+            rk = extra["ranking"].get(c, {}).get(name)
+            if rk:
+                lines += [
+                    "",
+                    f"Ranking by {rk['index']} (Sobol'): {', '.join(rk['by_sobol'])}; by DGSM: "
+                    f"{', '.join(rk['by_dgsm'])}; Spearman's rho = {rk['spearman']:.2f}.",
+                ]
+            lines.append("")
+    return lines
+
+
+def _importance_lines(extra: dict[str, Any]) -> list[str]:
+    lines = [
+        "## Rare failures: importance sampling",
+        "",
+        "Rows drawn from the design's proposal q and weighted by 1 / q(u); the variance is "
+        "against plain Monte Carlo's p (1 - p) / N at the same number of runs N.",
+        "",
+        "| controller | rate | estimate [95% normal interval] | failures seen | variance ratio "
+        "(MC / IS) | equivalent MC runs | ESS |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c, per in extra["importance"].items():
+        for what, r in per.items():
+            lines.append(
+                f"| {c} | {what} | {100 * r['rate']:.3f}% [{100 * r['lo']:.3f}, "
+                f"{100 * r['hi']:.3f}] | {r['failures']} / {r['n']} | {r['variance_ratio']:.2f} "
+                f"| {r['equivalent_mc_runs']:.0f} | {r['ess']:.0f} |"
+            )
+    return [*lines, ""]
+
+
+def _tornado(extra: dict[str, Any], out: Path) -> list[str]:
+    """Bars of S1 and ST (whiskers: intervals) per factor, DGSM bounds as diamonds."""
+    if "sobol" not in extra or not extra["sobol_factors"]:
+        return []
+    from anfc_jax.plots import file_subplots
+
+    outputs = ("failure", "log10 rms_position_error", "log10 rms_force_error")
+    panels = [
+        (c, o) for c in extra["sobol"] for o in outputs if extra["sobol"][c][o]["_variance"] > 0
+    ]
+    if not panels:
+        return []
+    saltelli = extra["design"] == "saltelli"
+    nf = len(extra["sobol_factors"])
+    fig, axes = file_subplots(
+        1, len(panels), figsize=(4.6 * len(panels), 0.5 * nf + 1.8), squeeze=False
+    )
+    for ax, (c, o) in zip(axes[0], panels, strict=True):
+        res = extra["sobol"][c][o]
+        key = "ST" if saltelli else "S1"
+        fs = sorted(extra["sobol_factors"], key=lambda f: np.nan_to_num(res[f][key]))
+        y = np.arange(len(fs))
+        for name, off, col in (("ST", 0.2, "C0"), ("S1", -0.2, "C1")):
+            if name == "ST" and not saltelli:
+                continue
+            v = np.array([res[f][name] for f in fs])
+            err = np.abs(np.array([[res[f][f"{name}_lo"], res[f][f"{name}_hi"]] for f in fs]).T - v)
+            ax.barh(y + off, v, height=0.38, color=col, xerr=err, capsize=2, label=name)
+        dg = extra.get("dgsm", {}).get(c, {}).get(o)
+        if dg:
+            b = [dg[f]["normalised"] if f in dg else np.nan for f in fs]
+            ax.plot(np.minimum(b, 1.05), y, "kD", ms=4, label="DGSM bound (clipped at 1.05)")
+        ax.set_yticks(y, fs, fontsize=8)
+        ax.set_xlim(min(0.0, ax.get_xlim()[0]), 1.1)
+        ax.set_title(f"{c}: {o}", fontsize=9)
+        ax.grid(alpha=0.3, axis="x")
+        ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out / "sensitivity.png", dpi=110)
+    return ["sensitivity.png"]

@@ -137,7 +137,9 @@ class ParameterSpace:
         self.n = n
         self._grid_names = tuple(n for n, d in dists.items() if d.kind == "grid")
         self._grid_shape = tuple(len(dists[n].params["values"]) for n in self._grid_names)
-        self._random_names = tuple(n for n, d in dists.items() if d.kind in _DISTRIBUTED)
+        # the design's coordinates are in sorted name order, so that they do not depend on the
+        # order of the TOML table (the config hash does not, and manifests store keys sorted)
+        self._random_names = tuple(sorted(n for n, d in dists.items() if d.kind in _DISTRIBUTED))
         self._tags = tuple(zlib.crc32(n.encode()) for n in self._random_names)
         if self.design.kind == "importance":
             self._tags = (*self._tags, _PICK_TAG)
@@ -195,7 +197,7 @@ class ParameterSpace:
 
     @property
     def random_names(self) -> tuple[str, ...]:
-        """The names drawn from a distribution: the design's coordinates, in this order."""
+        """The names drawn from a distribution, sorted: the design's coordinates, in order."""
         return self._random_names
 
     def to_dict(self) -> dict[str, Any]:

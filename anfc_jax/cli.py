@@ -131,7 +131,15 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_enable_x64", True)
     if not args.no_cache:
         enable_compilation_cache(args.cache_dir or default_cache_dir())
-    return int(args.run(args) or 0)
+    try:
+        return int(args.run(args) or 0)
+    except (ValueError, OSError, ImportError) as e:
+        # a user error (a bad value, file or directory, a missing optional dependency): one
+        # line naming it; ANFC_DEBUG=1 shows the traceback
+        if os.environ.get("ANFC_DEBUG"):
+            raise
+        print(f"anfc {args.command}: error: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

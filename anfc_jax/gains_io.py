@@ -70,6 +70,11 @@ def save_gains(gains: Gains | CtmGains, path: str | Path) -> None:
 def load_gains(path: str | Path) -> Gains | CtmGains:
     """Read gains from a .json or .toml file."""
     path = Path(path)
-    text = path.read_text()
-    d = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
-    return gains_from_dict(d)
+    try:
+        text = path.read_text()
+        d = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+        if not isinstance(d, dict):
+            raise ValueError(f"a table of gains is expected, got {type(d).__name__}")
+        return gains_from_dict(d)
+    except (OSError, ValueError, TypeError) as e:  # JSON and TOML decode errors are ValueErrors
+        raise ValueError(f"gains file {path}: {e}") from e

@@ -46,7 +46,7 @@ def run_paper_study(
     controllers: tuple[str, ...] = DEFAULT_CONTROLLERS,
     dt: float = 1e-3,
     duration: float = 10.0,
-    transient: float = 2.0,
+    transient: float | None = None,
     integrator: str = "semi_implicit_euler",
     dtype: str = "float32",
     seed: int = 0,
@@ -60,6 +60,12 @@ def run_paper_study(
     for c in controllers:
         if c not in table:
             raise ValueError(f"controller {c!r} is unknown: allowed {', '.join(table)}")
+    out = None if out_dir is None else Path(out_dir)
+    if out is not None:  # before the simulations: a directory that cannot be made fails fast
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise OSError(f"--out {out}: cannot create the directory ({e.strerror or e})") from e
     batch = stack_scenarios([paper_scenario(c) for c in cases])
     key = jax.random.PRNGKey(seed)
     rows: list[dict[str, Any]] = []
@@ -90,9 +96,7 @@ def run_paper_study(
             rows.append(row)
         if verbose:
             print(f"  {label}: {len(cases)} cases in {wall:.1f} s (compile included)", flush=True)
-    if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
+    if out is not None:
         write_table(rows, out)
         if figures:
             write_figures(trajs, cases, out)
@@ -203,8 +207,8 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--transient",
         type=float,
-        default=2.0,
-        help="metrics are computed over t >= transient, in s (default 2)",
+        default=None,
+        help="metrics are computed over t >= transient, in s (default min(2, duration / 5))",
     )
     p.add_argument(
         "--integrator",

@@ -94,3 +94,28 @@ def test_host_devices_flag_is_set_once_and_respects_the_user(monkeypatch):
     assert not cli.configure_host_devices(1) and "XLA_FLAGS" not in os.environ
     with pytest.raises(SystemExit, match="--host-devices"):
         cli.main(["--host-devices", "0", "paper"])
+
+
+@pytest.mark.parametrize(
+    ("argv", "names"),
+    [
+        (["paper", "--gains", "{bad}", "--duration", "0.1"], "gains file"),
+        (["paper", "--out", "/proc/anfc-no-such/out", "--duration", "0.1"], "--out"),
+        (["sweep", "{missing}", "--out", "{tmp}/s"], "missing.toml"),
+        (["tune", "{missing}", "--out", "{tmp}/t"], "missing.toml"),
+        (["falsify", "{missing}", "--out", "{tmp}/f"], "missing.toml"),
+        (["report", "{tmp}/no-sweep-here"], "no-sweep-here"),
+        (["bench", "--sections", "bogus"], "--sections"),
+    ],
+)
+def test_every_subcommand_ends_a_user_error_in_one_line(tmp_path, capsys, argv, names):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"K": [1, 2')  # malformed JSON
+    subs = {"{bad}": str(bad), "{missing}": str(tmp_path / "missing.toml"), "{tmp}": str(tmp_path)}
+    argv = [subs.get(a, a) for a in argv]
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    rc = cli.main(["--no-cache", *argv])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert err.startswith(f"anfc {argv[0]}: error: ") and names in err

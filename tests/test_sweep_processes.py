@@ -202,3 +202,25 @@ def test_two_process_distributed_run_gives_the_same_rows(setup):
     # process 0 computed chunks 0 and 2 (16 rows), process 1 chunk 1
     assert summary["rows_computed_this_run_by_process_0"] == 16
     assert_same_rows(ref, read_table(out / "results.parquet"))
+
+
+def test_sweep_with_fusion_off_gives_the_same_rows_to_rounding(setup):
+    # XLA:CPU multi-output fusion off (ANFC_XLA_FUSION=0): another compiled program, the same
+    # closed loop; float32 rounding may differ, nothing else
+    root, cfg, ref = setup
+    out = root / "nofusion"
+    r = subprocess.run(
+        _cli(root, "--host-devices", "1", "sweep", str(cfg), "--out", str(out), "--quiet"),
+        env=_env(ANFC_XLA_FUSION="0"),
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
+    _check(r, r.stdout + r.stderr)
+    got = read_table(out / "results.parquet")
+    assert sorted(ref) == sorted(got)
+    for k in ref:
+        if ref[k].dtype.kind == "f":
+            np.testing.assert_allclose(got[k], ref[k], rtol=2e-4, atol=1e-6, err_msg=k)
+        else:
+            assert (ref[k] == got[k]).all(), k

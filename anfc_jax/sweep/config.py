@@ -48,6 +48,10 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+import jax.numpy as jnp
+
+from anfc_jax._pytree import cast_floats
+from anfc_jax.controllers import CtmGains, Gains
 from anfc_jax.gains_io import gains_to_dict, load_gains
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.sweep.design import check_size
@@ -89,6 +93,13 @@ class ControllerSpec:
     gains_path: str | None
     gains: Any
 
+    def gains_in(self, dtype: Any) -> Any:
+        """The gains (the kind's default preset if none were given), cast to `dtype`."""
+        g = self.gains
+        if g is None:
+            g = Gains.working() if self.kind == "anfc" else CtmGains()
+        return cast_floats(g, dtype)
+
 
 @dataclasses.dataclass(frozen=True)
 class SweepConfig:
@@ -119,6 +130,11 @@ class SweepConfig:
     def n_steps(self) -> int:
         """Time steps per rollout: floor(duration / dt)."""
         return int(math.floor(self.duration / self.dt + 1e-9))
+
+    @property
+    def jax_dtype(self) -> Any:
+        """The float dtype of the rollouts (`dtype` as a JAX type)."""
+        return jnp.float64 if self.dtype == "float64" else jnp.float32
 
     @property
     def n_chunks(self) -> int:

@@ -34,24 +34,13 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from anfc_jax._pytree import cast_floats
-from anfc_jax.controllers import CtmGains, Gains
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.sim import rollout
-from anfc_jax.sweep.config import ControllerSpec, SweepConfig, load_config
+from anfc_jax.sweep.config import SweepConfig, load_config
 from anfc_jax.sweep.store import SweepStore, concat_tables, manifest_for, write_json, write_table
+from anfc_jax.sweep.worst import keep_worst
 
 AXIS = "batch"
-
-
-def _dtype(cfg: SweepConfig) -> Any:
-    return jnp.float64 if cfg.dtype == "float64" else jnp.float32
-
-
-def _gains(spec: ControllerSpec, dtype: Any) -> Any:
-    g = spec.gains
-    if g is None:
-        g = Gains.working() if spec.kind == "anfc" else CtmGains()
-    return cast_floats(g, dtype)
 
 
 def padded_batch(chunk_rows: int, n_devices: int, tile: int) -> int:
@@ -233,7 +222,7 @@ def run_sweep(
     mine_rows = sum(_chunk_indices(cfg, c, plan.batch)[1] for c in plan.mine)
     todo_rows = sum(_chunk_indices(cfg, c, plan.batch)[1] for c in todo)
 
-    dtype = _dtype(cfg)
+    dtype = cfg.jax_dtype
     noisy = cfg.space.may_be_noisy
     t0 = time.perf_counter()
     runners, gains, scalars = {}, {}, []
@@ -251,7 +240,7 @@ def run_sweep(
         ex_keys = jax.device_put(keys, plan.rows)
         scalars = [jax.device_put(jnp.asarray(v, dtype), plan.rep) for v in (cfg.dt, cfg.transient)]
         for spec in cfg.controllers:
-            gains[spec.label] = jax.device_put(_gains(spec, dtype), plan.rep)
+            gains[spec.label] = jax.device_put(spec.gains_in(dtype), plan.rep)
             runners[spec.label] = build_runner(
                 cfg, spec.kind, plan.mesh, noisy, (ex_sc, gains[spec.label], ex_keys, *scalars)
             )
@@ -294,8 +283,6 @@ def run_sweep(
     table = _merged(store, cfg)
     write_table(store.results_path, table, cfg.format)
     if cfg.worst_k > 0:
-        from anfc_jax.sweep.worst import keep_worst
-
         keep_worst(cfg, table, store.root / "worst")
     steps = todo_rows * n_ctrl * cfg.n_steps
     write_json(

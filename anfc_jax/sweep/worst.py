@@ -52,9 +52,7 @@ def _recorder(kind: str, n_steps: int, integrator: str, noisy: bool) -> Any:
 
 def keep_worst(cfg: SweepConfig, table: dict[str, np.ndarray], out: Path) -> None:
     """Re-simulate and save the `cfg.worst_k` worst scenarios of every controller."""
-    from anfc_jax.sweep.run import _dtype, _gains
-
-    dtype = _dtype(cfg)
+    dtype = cfg.jax_dtype
     for spec in cfg.controllers:
         pos = worst_rows(table, spec.label, cfg.worst_by, cfg.worst_k)
         if len(pos) == 0:
@@ -64,7 +62,7 @@ def keep_worst(cfg: SweepConfig, table: dict[str, np.ndarray], out: Path) -> Non
         fn = _recorder(spec.kind, cfg.n_steps, cfg.integrator, cfg.space.may_be_noisy)
         _, rec = fn(
             cast_floats(sc, dtype),
-            _gains(spec, dtype),
+            spec.gains_in(dtype),
             jnp.asarray(keys),
             jnp.asarray(cfg.dt, dtype),
             jnp.asarray(cfg.transient, dtype),

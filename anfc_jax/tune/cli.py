@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = load_config(args.config, args.overrides)
     except (ValueError, OSError) as e:
-        print(f"anfc tune: {e}", file=sys.stderr)
+        print(f"anfc tune: error: {e}", file=sys.stderr)
         return 2
     if cfg["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
             evaluate=not args.no_evaluate,
         )
     except ValueError as e:
-        print(f"anfc tune: {e}", file=sys.stderr)
+        print(f"anfc tune: error: {e}", file=sys.stderr)
         return 2
     if not args.quiet:
         print(f"tuned gains: {args.out / 'tuned_gains.json'}")

@@ -67,8 +67,9 @@ class Box:
         """Field values (float64) at points u (..., d) of the unit cube (clipped to it)."""
         u = np.clip(np.asarray(u, float), 0.0, 1.0)
         a, b = self._scale()
-        z = a + u * (b - a)
-        v = np.where(np.asarray(self.log), np.exp(z), z)
+        v = a + u * (b - a)
+        lg = np.asarray(self.log, bool)
+        v[..., lg] = np.exp(v[..., lg])
         v = np.clip(v, self.low, self.high)
         return {n: v[..., j] for j, n in enumerate(self.names)}
 
@@ -106,22 +107,17 @@ class Box:
         return np.stack(cols, axis=-1)
 
     def scaled(self, alpha: float) -> Box:
-        """The box scaled by alpha around the nominal point, in each coordinate's search scale.
-
-        A coordinate whose scaled interval collapses (alpha = 0) keeps a width of 1e-12 of the
-        original, so the map from u stays defined.
-        """
+        """The box scaled by alpha around the nominal point, in each coordinate's search scale
+        (alpha = 0 collapses it onto the nominal point, where `values` is that point)."""
         if not (math.isfinite(alpha) and alpha >= 0):
             raise ValueError(f"alpha = {alpha!r} must be a finite number >= 0")
         a, b = self._scale()
         nom = np.asarray(self.nominal, float)
-        lg = np.asarray(self.log)
-        c = np.where(lg, np.log(np.where(lg, nom, 1.0)), nom)
-        eps = 1e-12 * (b - a)
-        lo_z = c - alpha * (c - a) - eps
-        hi_z = c + alpha * (b - c) + eps
-        lo = np.where(lg, np.exp(lo_z), lo_z)
-        hi = np.where(lg, np.exp(hi_z), hi_z)
+        lg = np.asarray(self.log, bool)
+        c = nom.copy()
+        c[lg] = np.log(nom[lg])
+        lo, hi = c - alpha * (c - a), c + alpha * (b - c)
+        lo[lg], hi[lg] = np.exp(lo[lg]), np.exp(hi[lg])
         return dataclasses.replace(self, low=tuple(map(float, lo)), high=tuple(map(float, hi)))
 
     def to_dict(self) -> dict[str, Any]:

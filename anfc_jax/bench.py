@@ -29,12 +29,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from anfc_jax import bench_worker
+from anfc_jax import bench_worker, xla_flags
 from anfc_jax.cli import host_device_flags
 
 SECTIONS = ("throughput", "numpy", "grad", "memory", "cache")
-COLUMNS = ("kind", "controller", "dtype", "integrator", "batch", "devices", "steps",
-           "steps_per_s", "compile_s", "vs_numpy", "detail")  # fmt: skip
+COLUMNS = ("tree", "fusion", "kind", "controller", "dtype", "integrator", "batch", "devices",
+           "steps", "steps_per_s", "compile_s", "vs_numpy", "detail")  # fmt: skip
 
 
 def _list(kind: type) -> Any:
@@ -87,6 +87,15 @@ def register(sub: Any) -> None:
     p.add_argument("--repeats", type=int, default=3, help="timed runs per row (median; >= 3)")
     p.add_argument("--grad-batch", type=int, default=256, help="batch of the grad section")
     p.add_argument("--memory-batch", type=int, default=64, help="batch of the memory section")
+    p.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        metavar="TREE",
+        help="also run every measurement with the package in this source tree (e.g. "
+        "`git worktree add /tmp/anfc-release v0.1.0`), in the same run, without XLA:CPU "
+        "multi-output fusion unless that tree turns it on itself; its rows say tree=baseline",
+    )
     p.set_defaults(run=_run)
 
 
@@ -164,8 +173,15 @@ def _plan(args: argparse.Namespace) -> list[dict[str, Any]]:
     return specs
 
 
-def _run_spec(spec: dict[str, Any]) -> list[dict[str, Any]]:
+def _run_spec(spec: dict[str, Any], tree: Path | None = None) -> list[dict[str, Any]]:
+    """Run one spec in a fresh worker process: this package, or the one in source tree `tree`
+    (a baseline, with XLA_FLAGS as it would see them: without this package's fusion flag)."""
     env = dict(os.environ)
+    if tree is not None:
+        flags = env.get("XLA_FLAGS", "").split()
+        env["XLA_FLAGS"] = " ".join(f for f in flags if f != xla_flags.FUSION_FLAG)
+        env["PYTHONPATH"] = str(tree)
+        env.pop(xla_flags.ENV_SWITCH, None)
     n = spec.get("devices", 1)
     if n > 1 and bench_worker.platform() == "cpu":
         # one forced host device per core, one thread each; appended, so the row's count wins
@@ -174,26 +190,28 @@ def _run_spec(spec: dict[str, Any]) -> list[dict[str, Any]]:
     if any(r["dtype"] == "float64" for r in rows_spec) or spec.get("x64"):
         env["JAX_ENABLE_X64"] = "1"
     if spec["kind"] == "cache":
-        return _run_cache(spec, env)
+        return _run_cache(spec, env, tree)
     out = subprocess.run(
         [sys.executable, "-m", "anfc_jax.bench_worker", json.dumps(spec)],
-        env=env, capture_output=True, text=True, check=False,
+        env=env, capture_output=True, text=True, check=False, cwd=tree,
     )  # fmt: skip
+    fusion = xla_flags.FUSION_OPTION in env.get("XLA_FLAGS", "")
     for line in reversed(out.stdout.splitlines()):
         if line.startswith(bench_worker.MARK):
-            return json.loads(line[len(bench_worker.MARK) :])
+            return [{**r, "fusion": fusion} for r in json.loads(line[len(bench_worker.MARK) :])]
     tail = (out.stderr or out.stdout)[-2000:]
     raise RuntimeError(f"bench worker {spec['kind']} failed (exit {out.returncode}):\n{tail}")
 
 
-def _run_cache(spec: dict[str, Any], env: dict[str, str]) -> list[dict[str, Any]]:
+def _run_cache(spec: dict[str, Any], env: dict[str, str], tree: Path | None = None
+               ) -> list[dict[str, Any]]:  # fmt: skip
     with tempfile.TemporaryDirectory(prefix="anfc-bench-cache-") as d:
         runs = []
         for label in ("cold", "warm"):
             s = {**spec, "cache_dir": d, "label": label}
             out = subprocess.run(
                 [sys.executable, "-m", "anfc_jax.bench_worker", json.dumps(s)],
-                env=env, capture_output=True, text=True, check=False,
+                env=env, capture_output=True, text=True, check=False, cwd=tree,
             )  # fmt: skip
             lines = [x for x in out.stdout.splitlines() if x.startswith(bench_worker.MARK)]
             if not lines:
@@ -204,7 +222,7 @@ def _run_cache(spec: dict[str, Any], env: dict[str, str]) -> list[dict[str, Any]
     code = ("import time; t = time.perf_counter(); import anfc_jax.study; "
             "print(time.perf_counter() - t)")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=False)  # fmt: skip
+                         check=False, cwd=tree)  # fmt: skip
     t_import = float(out.stdout.strip().splitlines()[-1]) if out.returncode == 0 else float("nan")
     for r in (cold, warm):
         r["import_s"] = t_import
@@ -215,7 +233,7 @@ def _run_cache(spec: dict[str, Any], env: dict[str, str]) -> list[dict[str, Any]
 def _speedups(rows: list[dict[str, Any]]) -> None:
     ref = {
         (r["controller"], r["dtype"], r["integrator"], r["batch"]): r["steps_per_s"]
-        for r in rows if r["kind"] == "numpy"
+        for r in rows if r["kind"] == "numpy" and r.get("tree", "this") == "this"
     }  # fmt: skip
     for r in rows:
         key = (r.get("controller"), r.get("dtype"), r.get("integrator"), r.get("batch"))
@@ -254,12 +272,20 @@ def _run(args: argparse.Namespace) -> int:
           f"{len(specs)} worker processes", flush=True)  # fmt: skip
     rows: list[dict[str, Any]] = []
     t0 = time.perf_counter()
+    trees: list[tuple[str, Path | None]] = [("this", None)]
+    if args.baseline is not None:
+        if not (args.baseline / "anfc_jax" / "__init__.py").exists():
+            raise ValueError(f"--baseline {args.baseline}: no anfc_jax package in that tree")
+        trees.append(("baseline", args.baseline.resolve()))
     for spec in specs:
-        got = _run_spec(spec)
-        for r in got:
-            r.setdefault("detail", "")
-        rows.extend(got)
-        print(f"  [{time.perf_counter() - t0:6.0f} s] {spec['kind']}: {len(got)} rows", flush=True)
+        for label, tree in trees:  # spec by spec, so that both see the same machine
+            got = _run_spec(spec, tree)
+            for r in got:
+                r.setdefault("detail", "")
+                r["tree"] = label
+            rows.extend(got)
+            print(f"  [{time.perf_counter() - t0:6.0f} s] {spec['kind']} ({label}): "
+                  f"{len(got)} rows", flush=True)  # fmt: skip
     _speedups(rows)
     print(format_table(rows))
     if args.json:

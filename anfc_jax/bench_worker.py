@@ -88,13 +88,11 @@ def _timed(fn: Any, repeats: int) -> tuple[float, float, list[float]]:
 
 
 def _rollout_fn(controller: str, integrator: str, steps: int, noisy: bool = False, **kw: Any):
-    import jax
-
+    """The closed loop on a stacked batch, natively batched (as `simulate_batch` runs it)."""
     from anfc_jax import sim
 
-    fn = functools.partial(sim.rollout, controller=controller, n_steps=steps,
-                           integrator=integrator, record=False, noisy=noisy, **kw)  # fmt: skip
-    return jax.vmap(fn, in_axes=(0, None, 0 if noisy else None, None, None))
+    return functools.partial(sim.rollout, controller=controller, n_steps=steps,
+                             integrator=integrator, record=False, noisy=noisy, **kw)  # fmt: skip
 
 
 def throughput(spec: dict[str, Any]) -> list[dict[str, Any]]:

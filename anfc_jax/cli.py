@@ -124,7 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     if n_host is None:
         n_host = (os.cpu_count() or 1) if args.command in SHARDED_COMMANDS else 1
     configure_host_devices(n_host)
-    xla_flags.configure(False if args.no_fusion else None)
+    if args.no_fusion:
+        os.environ[xla_flags.ENV_SWITCH] = "0"  # for this process and its workers
+    xla_flags.configure()
     import jax
 
     if args.x64 or getattr(args, "dtype", None) == "float64":

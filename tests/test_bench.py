@@ -45,9 +45,9 @@ def test_default_plan_covers_the_whole_matrix(monkeypatch):
     }
 
 
-def test_bad_section_is_refused():
-    with pytest.raises(ValueError, match="sections"):
-        main(["bench", "--sections", "throughput,warp"])
+def test_bad_section_is_refused(capsys):
+    assert main(["bench", "--sections", "throughput,warp"]) == 2
+    assert "--sections 'warp' is unknown" in capsys.readouterr().err
 
 
 def test_table_format_and_speedup():
@@ -73,7 +73,7 @@ def test_tiny_run_writes_a_well_formed_table_and_json(tmp_path, capsys):
     ])  # fmt: skip
     assert rc == 0
     printed = capsys.readouterr().out
-    header = [line for line in printed.splitlines() if line.startswith("kind")]
+    header = [line for line in printed.splitlines() if line.startswith("tree")]
     assert header and header[0].split() == list(bench.COLUMNS)
     doc = json.loads(out.read_text())
     assert doc["machine"]["cores"] >= 1 and doc["machine"]["cpu"]

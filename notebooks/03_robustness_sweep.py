@@ -157,6 +157,116 @@ for png in sorted(report.parent.glob("*.png")):
     display(Image(filename=str(png)))
 
 # %% [markdown]
+# ## How sure are these numbers? Intervals
+#
+# A rate from n runs is uncertain: `anfc_jax.sweep.stats` gives each rate (success,
+# divergence, each `[success]` spec's violation) with a 95% interval (Wilson's score interval;
+# Clopper-Pearson's exact one beside it) and the number of runs that would halve it, and each
+# error quantile with a distribution-free (order-statistic) interval. They take the results
+# table as it is.
+
+# %%
+from anfc_jax.sweep import stats
+
+rates = stats.rate_table(results, cfg.success)
+pd.DataFrame(
+    [
+        {
+            "controller": c,
+            "rate": what,
+            "estimate": r["rate"],
+            "wilson": tuple(np.round(r["wilson"], 4)),
+            "clopper-pearson": tuple(np.round(r["clopper_pearson"], 4)),
+            "runs to halve": r["runs_to_halve"],
+        }
+        for c, per in rates.items()
+        for what, r in [("success", per["success"]), ("diverged", per["divergence"])]
+    ]
+)
+
+# %%
+pd.DataFrame(
+    [
+        {"controller": c, **stats.quantile_interval(g["rms_position_error"] * 1e3, q)}
+        for c, g in results.groupby("controller")
+        for q in (0.5, 0.95)
+    ]
+).rename(columns={"value": "RMS position error (mm)"})
+
+# %% [markdown]
+# ## Which factors matter? Sobol' indices from a Saltelli design
+#
+# `[space] design = "saltelli"` lays the scenarios out in blocks of d + 2 rows (A, A with one
+# column from B for each factor, B); the first-order index S1 of a factor is the share of an
+# output's variance it explains alone, the total index ST its share with all its interactions.
+# Other designs: `"sobol"`, `"halton"`, `"lhs"` (quasi-random, see `anfc_jax.sweep.design`).
+# Rows stay pure functions of (seed, i): chunking and devices change nothing.
+
+# %%
+d = len(cfg.space.random_names)
+BASE_POINTS = 8 if SMALL else 128
+SALTELLI = OUT.parent / "03_saltelli"
+shutil.rmtree(SALTELLI, ignore_errors=True)
+sal_overrides = [*OVERRIDES, 'space.design="saltelli"', f"n={BASE_POINTS * (d + 2)}"]
+sal = sweep.run_sweep(CONFIG, SALTELLI, overrides=sal_overrides)
+sal_cfg = sweep.load_config(CONFIG, sal_overrides)
+sobol = stats.sobol_table(sal, cfg.space.random_names, cfg.success, "saltelli")
+label = cfg.controllers[0].label
+pd.DataFrame(
+    {
+        out: {f: f"{r[f]['S1']:.2f} / {r[f]['ST']:.2f}" for f in cfg.space.random_names}
+        for out, r in sobol[label].items()
+        if out in ("failure", "log10 rms_position_error", "log10 rms_force_error")
+    }
+)  # S1 / ST
+
+# %% [markdown]
+# ## And the gradients? Derivative-based measures (DGSM)
+#
+# The simulator is differentiable, so the derivative of every metric with respect to every
+# plant factor costs one backward pass: `stats.metric_gradients` re-runs rows of the sweep
+# through `jax.vjp` (on the smooth mean-square loss terms), `stats.dgsm` averages the squared
+# gradients; normalised by a uniform factor's range, nu (b - a)^2 / (pi^2 V) bounds its total
+# Sobol' index. (The change time is a switching time: a discrete-time metric is piecewise
+# constant in it, so it has no DGSM.) `write_report(DIR, gradient_rows=K)` puts both rankings
+# and a tornado chart into the report.
+
+# %%
+# small: a 0.5 s horizon keeps the gradient program quick to compile
+short = ["duration=0.5", "transient=0.2"] if SMALL else []
+grad_cfg = sweep.load_config(CONFIG, [*sal_overrides, *short])
+rows = np.arange(4 if SMALL else 64) * (d + 2)  # the A rows of the first blocks
+g = stats.metric_gradients(grad_cfg, rows)
+measures = stats.dgsm(g, grad_cfg.space)
+pd.DataFrame({out: {f: r[f]["normalised"] for f in g["names"]} for out, r in measures.items()})
+
+# %%
+report = sweep.write_report(SALTELLI)
+tornado = report.parent / "sensitivity.png"
+if tornado.exists():  # (absent when no output varies)
+    display(Image(filename=str(tornado)))
+display(Markdown(report.read_text().split("## Global sensitivity")[1].split("\n## ")[0]))
+
+# %% [markdown]
+# ## Rare failures: importance sampling
+#
+# Where failures are rare, plain Monte Carlo spends almost every run far from the failure
+# boundary. `stats.fit_proposal` fits an `importance` design (a defensive mixture of the
+# nominal distribution and Beta densities on the unit cube) to the failures of a first pass;
+# a sweep with that design, weighted by `stats.importance_weights`, estimates the failure rate
+# with `stats.importance_estimate`, whose `variance_ratio` compares it with plain Monte Carlo
+# at the same number of runs (`docs/results/sensitivity_sobol/importance_study.py` does it on a
+# box where the working preset fails in under 1% of plants).
+
+# %%
+u = sal_cfg.space.unit_points(sal_cfg.seed, sal.loc[sal.controller == label, "index"].to_numpy())
+fail = ~sal.loc[sal.controller == label, "success"].to_numpy()
+try:
+    print(stats.fit_proposal(u, fail, sal_cfg.space.random_names))
+except ValueError as err:  # too few failures in a small first pass
+    print(err)
+
+# %% [markdown]
 # ## The worst scenarios, and how to replay them
 #
 # Rank the rows by a metric (a diverged row has +inf errors, so it ranks first), take the

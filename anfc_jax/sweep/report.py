@@ -238,7 +238,7 @@ def write_report(
     images += _tornado(extra, out)
     write_json(
         out / "stats.json",
-        {"controllers": stats, "influence": infl, "success": success, **_jsonable(extra)},
+        {"controllers": stats, "influence": infl, "success": success, **extra},
     )
 
     summary = {}
@@ -291,7 +291,13 @@ def write_report(
             f"{_fmt(p['q50'], 1e3)} / {_fmt(p['q95'], 1e3)} / {_fmt(p['q99'], 1e3)} | "
             f"{_fmt(f['q50'])} / {_fmt(f['q95'])} / {_fmt(f['q99'])} |"
         )
-    lines += ["", "Quantiles of RMS errors over the window; a diverged row counts as +inf.", ""]
+    lines += ["", "Quantiles of RMS errors over the window; a diverged row counts as +inf."]
+    if extra["design"] == "importance":
+        lines.append(
+            "These are rates of the proposal's sample, not of the space: the weighted "
+            "estimates are under *Rare failures* below."
+        )
+    lines.append("")
     lines += stats_sections(extra)
     if infl:
         lines += [
@@ -366,19 +372,25 @@ def gradient_indices(space: Any, rows: int, n: int) -> np.ndarray:
 def write_dgsm(out_dir: str | Path, rows: int) -> Path:
     """Compute the DGSM of `rows` rows per controller of a finished sweep into DIR/dgsm.json."""
     root = Path(out_dir)
-    manifest, _ = load_results(root)
+    manifest, table = load_results(root)
     cfg = config_from_manifest(manifest)
     if cfg.space.design.kind == "importance":
         raise ValueError("DGSM needs rows drawn from the nominal distribution, not a proposal")
     idx = gradient_indices(cfg.space, int(rows), cfg.n)
     res: dict[str, Any] = {}
+    per_row: dict[str, Any] = {}
     for spec in cfg.controllers:
         g = st_.metric_gradients(cfg, idx, spec.label)
-        res[spec.label] = st_.dgsm(g, cfg.space)
+        mine = table["controller"] == spec.label
+        ok = dict(zip(table["index"][mine].tolist(), table["success"][mine].tolist(), strict=True))
+        met = np.array([ok[int(i)] for i in idx], bool)
+        res[spec.label] = st_.dgsm(g, cfg.space, rows=met)
+        keep = ("names", "metrics", "x", "y", "grad", "diverged")
+        per_row[spec.label] = {**{k: g[k] for k in keep}, "success": met}
     path = root / "dgsm.json"
     write_json(
         path,
-        {"config_hash": manifest["config_hash"], "indices": idx, "dgsm": res},
+        {"config_hash": manifest["config_hash"], "indices": idx, "dgsm": res, "rows": per_row},
     )
     return path
 
@@ -392,10 +404,6 @@ def analyse(root: Path, manifest: dict[str, Any], table: Any, n_boot: int = 200)
         if saved.get("config_hash") == manifest["config_hash"]:
             dg = saved["dgsm"]
     return st_.analyse(table, manifest["config"], dgsm_result=dg, n_boot=n_boot)
-
-
-def _jsonable(extra: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in extra.items()}
 
 
 def _iv(r: dict[str, Any], scale: float = 100.0, digits: int = 2) -> str:
@@ -437,10 +445,7 @@ def stats_sections(extra: dict[str, Any]) -> list[str]:
         "Distribution-free (order-statistic) intervals; a diverged row counts as +inf.",
         "",
         "| controller | metric | "
-        + " | ".join(
-            f"q{round(100 * q['q']):02d}"
-            for q in next(iter(next(iter(extra["quantiles"].values())).values()))
-        )
+        + " | ".join(f"q{round(100 * q):02d}" for q in st_.QUANTILES)
         + " |",
         "|---|---|" + "---|" * len(st_.QUANTILES),
     ]
@@ -514,11 +519,18 @@ def _dgsm_lines(extra: dict[str, Any]) -> list[str]:
     lines = [
         "## Derivative-based sensitivity (DGSM) against Sobol'",
         "",
-        "nu = mean over rows of (d output / d factor)^2 from `jax.grad` through the batched "
+        "nu = mean over rows of (d output / d factor)^2, from `jax.vjp` through the batched "
         "closed loop (log10 of the RMS error = 0.5 log10 of the mean square, the smooth loss "
-        "term), over rows that did not diverge; *normalised* = nu (b - a)^2 / (pi^2 V) for a "
-        "uniform factor on [a, b], an upper bound on its total Sobol' index. "
-        f"Switching times ({', '.join(st_.SWITCHING)}) are left out: a discrete-time metric is "
+        "term), over the gradient rows that met the specs; *RMS effect* = sqrt(nu) x the "
+        "factor's range (log10 units: the typical change of the output across the range); "
+        "*normalised* = nu (b - a)^2 / (pi^2 V) for a uniform factor on [a, b], an upper bound "
+        "on its total Sobol' index within those rows. Rows near the stability boundary are left "
+        "out because the gradient of the long closed loop explodes there (*largest left out*: "
+        "the largest |gradient| x range among them); the Sobol' indices above cover the whole "
+        "box, failures included (a diverged row's error at its cap), so the two rankings answer "
+        "different questions: what decides failure, and what moves the error where the "
+        "controller works. "
+        f"Switching times ({', '.join(st_.SWITCHING)}) have no DGSM: a discrete-time metric is "
         "piecewise constant in them, so their gradient is zero almost everywhere.",
         "",
     ]
@@ -528,12 +540,18 @@ def _dgsm_lines(extra: dict[str, Any]) -> list[str]:
                 (f for f in res if not f.startswith("_")), key=lambda f: -res[f]["normalised"]
             )
             lines += [
-                f"### {c}: {name} ({res['_rows']} rows)",
+                f"### {c}: {name} ({res['_rows']} rows, {res.get('_left_out', 0)} left out)",
                 "",
-                "| factor | nu (per unit^2) | normalised |",
-                "|---|---|---|",
+                "| factor | nu (per unit^2) | RMS effect | normalised | largest left out |",
+                "|---|---|---|---|---|",
             ]
-            lines += [f"| `{f}` | {res[f]['nu']:.3g} | {res[f]['normalised']:.3g} |" for f in fs]
+            worst = res.get("_max_left_out", {})
+            for f in fs:
+                r = res[f]
+                lines.append(
+                    f"| `{f}` | {r['nu']:.3g} | {r.get('rms_effect', float('nan')):.3g} | "
+                    f"{r['normalised']:.3g} | {worst.get(f, float('nan')):.3g} |"
+                )
             rk = extra["ranking"].get(c, {}).get(name)
             if rk:
                 lines += [

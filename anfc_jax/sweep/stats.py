@@ -51,6 +51,7 @@ __all__ = [
 ]
 
 INTERVAL_METHODS = ("wilson", "clopper-pearson")
+QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95, 0.99)  # the report's error quantiles
 # Caps of the log-error outputs of the Sobol' analysis: a diverged row (+inf) counts as the cap.
 LOG_CAPS = {
     "rms_position_error": 1.0,  # m
@@ -346,7 +347,10 @@ def first_order_given_data(
 
     point = est(code, y)
     rng = np.random.default_rng(seed)
-    boot = np.array([est(code[i], y[i]) for i in rng.integers(0, n, size=(n_boot, n))])
+    boot = np.empty(n_boot)
+    for r in range(n_boot):  # one replicate at a time: O(n) memory
+        i = rng.integers(0, n, size=n)
+        boot[r] = est(code[i], y[i])
     a = (1 - level) / 2
     finite = boot[np.isfinite(boot)]
     lo, hi = np.quantile(finite, [a, 1 - a]) if len(finite) else (point, point)
@@ -621,22 +625,45 @@ def metric_gradients(
     }
 
 
-def dgsm(grads: Mapping[str, Any], space: Any) -> dict[str, dict[str, Any]]:
+def dgsm(
+    grads: Mapping[str, Any], space: Any, rows: np.ndarray | None = None
+) -> dict[str, dict[str, Any]]:
     """Derivative-based global sensitivity measures from `metric_gradients`' output.
 
-    Per metric and factor: nu = mean of the squared gradient over the rows that did not diverge,
-    and the normalised measure nu C / V, with V the variance of the output over those rows and
+    Per metric and factor: nu = mean of the squared gradient over the rows kept, and the
+    normalised measure nu C / V, with V the variance of the output over those rows and
     C = (b - a)^2 / pi^2 for a uniform factor on [a, b] (then nu C / V bounds the total Sobol'
-    index from above, Sobol' & Kucherenko 2009), else the factor's sample variance.
+    index of the output restricted to those rows from above, Sobol' & Kucherenko 2009), else
+    the factor's sample variance.
+
+    Args:
+      grads: `metric_gradients`' output.
+      space: the sweep's `anfc_jax.sweep.space.ParameterSpace`.
+      rows: (B,) bool, the rows to keep (the report keeps the rows that met the specs: near
+        the stability boundary the gradient of a 10 s closed loop explodes, by orders of
+        magnitude, and would swamp the mean); rows that diverged or have a non-finite
+        gradient are always left out. ``_max_left_out`` is the largest |gradient| x range of
+        the rows left out, per factor.
     """
     ok = ~np.asarray(grads["diverged"], bool)
     ok &= np.isfinite(grads["grad"]).all(axis=(1, 2)) & np.isfinite(grads["y"]).all(axis=1)
+    if rows is not None:
+        ok &= np.asarray(rows, bool)
+    span = np.array([np.ptp(space.dists[n].support) for n in grads["names"]], float)
     out: dict[str, dict[str, Any]] = {}
     for j, m in enumerate(grads["metrics"]):
         g = grads["grad"][ok, j, :]
         y = grads["y"][ok, j]
         v = float(np.var(y)) if ok.sum() > 1 else float("nan")
-        res: dict[str, Any] = {"_rows": int(ok.sum()), "_variance": v}
+        left = np.nan_to_num(np.abs(grads["grad"][~ok, j, :]) * span, nan=np.inf)
+        res: dict[str, Any] = {
+            "_rows": int(ok.sum()),
+            "_left_out": int((~ok).sum()),
+            "_variance": v,
+            "_max_left_out": dict(
+                zip(grads["names"], left.max(axis=0, initial=0.0).tolist(), strict=True)
+            ),
+        }
         for k, n in enumerate(grads["names"]):
             d = space.dists[n]
             if d.kind == "uniform":
@@ -644,7 +671,11 @@ def dgsm(grads: Mapping[str, Any], space: Any) -> dict[str, dict[str, Any]]:
             else:
                 c = float(np.var(grads["x"][ok, k]))
             nu = float(np.mean(g[:, k] ** 2)) if len(g) else float("nan")
-            res[n] = {"nu": nu, "normalised": nu * c / v if v > 0 else float("nan")}
+            res[n] = {
+                "nu": nu,
+                "rms_effect": math.sqrt(nu) * span[k],
+                "normalised": nu * c / v if v > 0 else float("nan"),
+            }
         out[f"log10 {m}"] = res
     return out
 
@@ -701,9 +732,6 @@ def analyse(
     out["dgsm"] = dict(dgsm_result or {})
     out["ranking"] = _rankings(out)
     return out
-
-
-QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
 
 
 def _importance(t, success, space, seed, controllers, level) -> dict[str, Any]:

@@ -1,0 +1,123 @@
+"""Rare failures: importance sampling against plain Monte Carlo at the same number of runs.
+
+The box is `sweeps/sensitivity_sobol.toml`'s (the robustness_100k box) with the surface
+stiffness from 4 kN/m up, where the working ANFC preset fails in under 1% of plants. Steps:
+
+1. a plain Monte Carlo pass of N runs (random design, seed 1);
+2. `anfc_jax.sweep.stats.fit_proposal` on its failures (unit-cube coordinates) gives an
+   ``importance`` design;
+3. an importance-sampling pass of N runs with that design (seed 2), weighted by 1 / q(u);
+4. both estimates, their variances and the variance ratio go to ``importance.json`` and
+   ``importance.md`` beside this file, with the rate of the Saltelli sweep's rows inside the box
+   as an independent reference (when ``--sobol-dir`` holds that sweep).
+
+    python docs/results/sensitivity_sobol/importance_study.py --runs runs/importance \\
+        --sobol-dir runs/sensitivity_sobol --n 4096
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from anfc_jax.sweep import stats
+from anfc_jax.sweep.config import load_config
+from anfc_jax.sweep.report import load_results, write_report
+from anfc_jax.sweep.run import run_sweep
+from anfc_jax.sweep.store import write_json
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[2]
+LOW_STIFFNESS = 4000.0  # N/m
+
+
+def box_config(n: int, seed: int, design: object = "random") -> dict:
+    """The sensitivity sweep's settings on the box, with this size, seed and design."""
+    raw = tomllib.loads((ROOT / "sweeps" / "sensitivity_sobol.toml").read_text())
+    space = dict(raw["space"])
+    space["surface.stiffness"] = {**space["surface.stiffness"], "low": LOW_STIFFNESS}
+    space["design"] = design
+    name = f"importance_{'mc' if design == 'random' else 'is'}"
+    return {**raw, "name": name, "n": n, "seed": seed, "space": space, "report": False}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=Path, required=True, help="directory for the two sweeps")
+    ap.add_argument("--sobol-dir", type=Path, help="the sensitivity_sobol sweep (reference)")
+    ap.add_argument("--n", type=int, default=4096, help="runs per pass")
+    args = ap.parse_args()
+
+    mc_cfg = box_config(args.n, 1)
+    mc = stats.as_columns(run_sweep(mc_cfg, args.runs / "mc", resume=(args.runs / "mc").exists()))
+    cfg = load_config(mc_cfg)
+    success = cfg.success
+    fail_mc = stats.sensitivity_outputs(mc, success)["failure"]
+    u = cfg.space.unit_points(cfg.seed, mc["index"])
+    proposal = stats.fit_proposal(u, fail_mc.astype(bool), cfg.space.random_names)
+
+    is_cfg = box_config(args.n, 2, proposal)
+    is_dir = args.runs / "is"
+    tab = stats.as_columns(run_sweep(is_cfg, is_dir, resume=is_dir.exists()))
+    write_report(is_dir)
+    is_space = load_config(is_cfg).space
+    w = stats.importance_weights(is_space, 2, tab["index"])
+    fail_is = stats.sensitivity_outputs(tab, success)["failure"]
+
+    out = {
+        "box": {"surface.stiffness low (N/m)": LOW_STIFFNESS, "config": mc_cfg["space"]},
+        "runs_per_pass": args.n,
+        "proposal": proposal,
+        "plain_mc": stats.importance_estimate(fail_mc, np.ones(len(fail_mc))),
+        "plain_mc_wilson": stats.rate_interval(int(fail_mc.sum()), len(fail_mc)),
+        "importance": stats.importance_estimate(fail_is, w),
+    }
+    if args.sobol_dir:
+        _, sob = load_results(args.sobol_dir)
+        inside = sob["surface.stiffness"] >= LOW_STIFFNESS
+        f = stats.sensitivity_outputs(sob, success)["failure"][inside]
+        out["reference_saltelli_rows_in_box"] = stats.rate_interval(int(f.sum()), len(f))
+    write_json(HERE / "importance.json", out)
+    (HERE / "importance.md").write_text(markdown(out))
+    print(markdown(out))
+
+
+def markdown(out: dict) -> str:
+    """The comparison as a Markdown table."""
+    mc, imp = out["plain_mc"], out["importance"]
+    lines = [
+        "| estimator | runs | failures seen | failure rate [95% interval] | variance of the "
+        "estimate | equivalent plain-MC runs |",
+        "|---|---|---|---|---|---|",
+        f"| plain Monte Carlo | {mc['n']} | {mc['failures']} | {100 * mc['rate']:.3f}% "
+        f"[{100 * out['plain_mc_wilson']['lo']:.3f}, {100 * out['plain_mc_wilson']['hi']:.3f}] "
+        f"(Wilson) | {mc['variance']:.3g} | {mc['n']} |",
+        f"| importance sampling | {imp['n']} | {imp['failures']} | {100 * imp['rate']:.3f}% "
+        f"[{100 * imp['lo']:.3f}, {100 * imp['hi']:.3f}] (normal) | {imp['variance']:.3g} | "
+        f"{imp['equivalent_mc_runs']:.0f} |",
+    ]
+    ref = out.get("reference_saltelli_rows_in_box")
+    if ref:
+        lines.append(
+            f"| reference: Saltelli rows in the box | {ref['n']} | {ref['k']} | "
+            f"{100 * ref['rate']:.3f}% [{100 * ref['lo']:.3f}, {100 * ref['hi']:.3f}] (Wilson, "
+            "rows of a block are correlated) | | |"
+        )
+    lines += [
+        "",
+        f"Variance ratio (plain MC p(1 - p) / N over importance sampling, at the same N and "
+        f"the importance estimate of p): {imp['variance_ratio']:.2f}; Kish's effective sample "
+        f"size of the weights {imp['ess']:.0f} of {imp['n']}; proposal "
+        f"`{json.dumps(out['proposal']['proposal'])}` with defensive weight "
+        f"{out['proposal']['defensive']}.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

@@ -108,8 +108,8 @@ display(Image(str(OUT / "search" / "worst" / "cmaes.png")))
 row = ev[ev.method == "cmaes"].sort_values("objective").iloc[0]
 u = np.array([[row[f"u.{n}"] for n in cfg.box.names]])
 traj = falsify.resimulate(cfg, cfg.box, u)
-print("replayed rho:", float(falsify.margin({k: np.asarray(v) for k, v in traj.metrics.items()},
-                                            cfg.spec)[0]), " logged:", row.objective)  # fmt: skip
+replayed = falsify.spec_margin({k: np.asarray(v) for k, v in traj.metrics.items()}, cfg.spec)
+print("replayed rho:", float(replayed[0]), " logged:", row.objective)
 
 # %% [markdown]
 # ## The robustness margin

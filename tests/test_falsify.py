@@ -8,6 +8,8 @@ value-and-grad programs compile once for the whole module and every search reuse
 from __future__ import annotations
 
 import copy
+import json
+import tomllib
 
 import numpy as np
 import pytest
@@ -26,33 +28,41 @@ from anfc_jax.sweep.store import read_table
 # mass and the surface's stiffness (overshoot when the step change lands at t = 0.05-0.1 s);
 # RMS force error > 5 N in roughly the upper sixth of the box (heavy arm on a stiff surface) and
 # at the light-arm, soft-surface corner (the sweep's known failure region). Elsewhere it passes.
-CONFIG = {
-    "name": "planted",
-    "controller": "anfc",
-    "gains": "working",
-    "duration": 0.2,
-    "transient": 0.05,
-    "tile": 8,
-    "success": {"rms_force_error": 5.0},
-    "space": {
-        "mass_factor": {"dist": "uniform", "low": 0.5, "high": 3.0},
-        "surface.stiffness": {"dist": "loguniform", "low": 2000.0, "high": 20000.0},
-        "change_time": {"dist": "uniform", "low": 0.05, "high": 0.1},
-    },
-    "falsify": {
-        "methods": list(METHODS),
-        "budget": 40,
-        "trials": 2,
-        "batch_trials": 1,
-        "screen": 8,
-        "starts": 2,
-        "popsize": 8,
-        "grad_cost": 4.0,
-        "learning_rate": 0.1,
-        "nominal": {"mass_factor": 1.0, "surface.stiffness": 10000.0, "change_time": 0.05},
-    },
-    "margin": {"method": "sobol", "budget": 24, "alpha_max": 1.0, "iterations": 2},
-}
+CONFIG_TOML = """
+name = "planted"
+controller = "anfc"
+gains = "working"
+duration = 0.2
+transient = 0.05
+tile = 8
+
+[success]
+rms_force_error = 5.0
+
+[space]
+mass_factor = { dist = "uniform", low = 0.5, high = 3.0 }
+"surface.stiffness" = { dist = "loguniform", low = 2000.0, high = 20000.0 }
+change_time = { dist = "uniform", low = 0.05, high = 0.1 }
+
+[falsify]
+methods = ["random", "sobol", "cmaes", "gradient", "hybrid"]
+budget = 40
+trials = 2
+batch_trials = 1
+screen = 8
+starts = 2
+popsize = 8
+grad_cost = 4.0
+learning_rate = 0.1
+nominal = { mass_factor = 1.0, "surface.stiffness" = 10000.0, change_time = 0.05 }
+
+[margin]
+method = "sobol"
+budget = 24
+alpha_max = 1.0
+iterations = 2
+"""
+CONFIG = tomllib.loads(CONFIG_TOML)
 
 
 @pytest.fixture(scope="module")
@@ -203,3 +213,19 @@ def test_cli_user_error_is_one_line(tmp_path, capsys):
     assert main(["--no-cache", "falsify", str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "falsify.budget" in err[0]
+
+
+def test_cli_runs_a_search(search, tmp_path, capsys):
+    """The CLI on the module's problem (compiled programs reused): one trial per method."""
+    from anfc_jax.cli import main
+
+    path = tmp_path / "planted.toml"
+    path.write_text(CONFIG_TOML)
+    out = tmp_path / "o"
+    args = ["--no-cache", "falsify", str(path), "--out", str(out), "--set", "falsify.trials=1"]
+    assert main(args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["methods"]) == set(METHODS)
+    assert all(s["trials"] == 1 for s in summary["methods"].values())
+    printed = capsys.readouterr().out
+    assert "falsified" in printed and str(out / "report.md") in printed

@@ -31,7 +31,7 @@ from anfc_jax.falsify.config import METHODS, FalsifyConfig, load_config
 from anfc_jax.falsify.evaluate import Evaluator
 from anfc_jax.falsify.margin import NOT_A_PROOF, robustness_margin
 from anfc_jax.falsify.methods import CMAES
-from anfc_jax.falsify.objective import GRADIENT_METRICS, OBJECTIVES, Spec, margin
+from anfc_jax.falsify.objective import GRADIENT_METRICS, OBJECTIVES, Spec, spec_margin
 from anfc_jax.falsify.report import resimulate
 from anfc_jax.falsify.run import find_worst, make_evaluator, summarise
 
@@ -50,7 +50,7 @@ __all__ = [
     "find_worst",
     "load_config",
     "make_evaluator",
-    "margin",
+    "spec_margin",
     "resimulate",
     "robustness_margin",
     "summarise",

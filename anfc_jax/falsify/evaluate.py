@@ -25,7 +25,7 @@ from jax.sharding import PartitionSpec as P
 
 from anfc_jax._pytree import cast_floats
 from anfc_jax.falsify.box import Box, assign
-from anfc_jax.falsify.objective import Spec, margin
+from anfc_jax.falsify.objective import Spec, spec_margin
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.scenario import Scenario
 from anfc_jax.sim import rollout
@@ -55,7 +55,7 @@ def _row(
         sc, gains, key, dt, transient, controller=kind, n_steps=n_steps, integrator=integrator,
         record=False, noisy=noisy, remat=remat, loss_terms=loss_terms,
     )  # fmt: skip
-    rho = margin(m, spec, differentiable=loss_terms)
+    rho = spec_margin(m, spec, differentiable=loss_terms)
     return rho, {k: m[k] for k in METRIC_NAMES}
 
 

@@ -83,7 +83,7 @@ def robustness_margin(
     Args:
       config: a TOML path, a config dict or a loaded config; ``[margin]`` sets the search
         method and budget at each alpha, ``alpha_max`` and the number of bisection steps,
-        ``falsify.nominal`` the nominal plant (it must lie in the box).
+        ``nominal`` of ``[falsify]`` the nominal plant (it must lie in the box).
       out_dir: if given, ``margin.json`` and the witness (``margin_witness.npz`` / ``.png``,
         the plant at alpha_fail re-simulated with its time series) are written there.
       overrides: ``KEY=VALUE`` strings (ignored when `config` is already loaded).

@@ -9,7 +9,7 @@ it; the robustness value of the falsification literature):
   half the bound scores log 2, one at ten times the bound -log 10;
 - ``objective = "margin"``: rho = min(min_k (1 - n_k), d), linear in the metrics;
 
-with n_k clipped to [1 / cap, cap] (cap = ``falsify.cap``, default 1000) so that the value is
+with n_k clipped to [1 / cap, cap] (``cap`` in ``[falsify]``, default 1000) so that the value is
 finite, and d = log(tau_runaway / peak torque) the *divergence proximity*: positive while the
 peak torque stays below the runaway limit `anfc_jax.sim.RUNAWAY` (1e5 N m), falling smoothly to
 0 as the torque grows towards it, so a gradient points towards divergence before it happens.
@@ -73,7 +73,7 @@ def _component(n: Any, spec: Spec, xp: Any) -> Any:
     return -xp.log(n) if spec.objective == "log_margin" else 1.0 - n
 
 
-def margin(metrics: dict[str, Any], spec: Spec, *, differentiable: bool = False) -> Any:
+def spec_margin(metrics: dict[str, Any], spec: Spec, *, differentiable: bool = False) -> Any:
     """rho of a batch (or one plant) of metrics (see module docstring).
 
     Args:

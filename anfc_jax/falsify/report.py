@@ -73,7 +73,7 @@ def write_witnesses(cfg: FalsifyConfig, table: dict[str, np.ndarray], summary: d
 
     Adds ``resim_objective`` (rho of the re-simulation) to each method's summary.
     """
-    from anfc_jax.falsify.objective import margin
+    from anfc_jax.falsify.objective import spec_margin
     from anfc_jax.plots import member, scenario_figure
 
     out.mkdir(parents=True, exist_ok=True)
@@ -86,7 +86,7 @@ def write_witnesses(cfg: FalsifyConfig, table: dict[str, np.ndarray], summary: d
         rows.append(int(np.nonzero(sel)[0][0]))
     rows_a = np.asarray(rows)
     traj = resimulate(cfg, cfg.box, _u_of(table, cfg.box.names, rows_a))
-    resim = margin({k: np.asarray(v) for k, v in traj.metrics.items()}, cfg.spec)
+    resim = spec_margin({k: np.asarray(v) for k, v in traj.metrics.items()}, cfg.spec)
     for i, (m, j) in enumerate(zip(methods, rows, strict=True)):
         extra = {f"search_{k}": table[k][j] for k in (*METRIC_NAMES, "objective")}
         extra.update({n: table[n][j] for n in cfg.box.names})

@@ -1,6 +1,6 @@
 """`find_worst`: run every method's trials on a box, store, summarise, re-simulate witnesses.
 
-Trials run in groups of ``falsify.batch_trials`` in lockstep (`anfc_jax.falsify.methods`); a
+Trials run in groups of ``batch_trials`` (``[falsify]``) in lockstep (`anfc_jax.falsify.methods`); a
 group's evaluations are written atomically as soon as it ends, so `resume=True` continues an
 interrupted search without repeating a finished group, and the rows equal those of an
 uninterrupted run (each trial's randomness comes only from (seed, trial, method); each row's

@@ -352,6 +352,7 @@ def rollout(
     segment_steps: int = 100,
     loss_terms: bool = False,
     truncate: bool = False,
+    tile: int | None = None,
 ) -> tuple[dict[str, Array], dict[str, Array] | None]:
     """The closed loop over n_steps (pure; jit/vmap/grad it). Returns (metrics, records).
 
@@ -375,7 +376,16 @@ def rollout(
     vector (3, B) (the batch moved last), so the same elementwise code runs without `vmap`
     (which would re-trace the whole step through its batching rules). `key` is then shared
     (shape (2,)) or one per scenario ((B, 2)). Outputs have the batch axis first either way.
+    `tile` (a stacked batch of more members only) runs the batch as a sequence of tiles of that
+    many members (`lax.map`), each through the whole horizon, so that one tile's per-step
+    intermediates stay in a CPU core's cache (`default_tile`); the results are the same.
     """
+    if tile is not None and batch_size(sc) is not None and batch_size(sc) > tile:
+        return _tiled(functools.partial(
+            rollout, controller=controller, n_steps=n_steps, integrator=integrator,
+            record=record, noisy=noisy, remat=remat, segment_steps=segment_steps,
+            loss_terms=loss_terms, truncate=truncate,
+        ), int(tile), sc, gains, key, dt, transient)  # fmt: skip
     if remat not in REMATS:
         raise ValueError(f"remat {remat!r} is unknown: allowed {', '.join(REMATS)}")
     if int(segment_steps) < 1:
@@ -453,6 +463,56 @@ def rollout(
     return metrics, records
 
 
+def default_tile() -> int | None:
+    """Members per tile of a natively batched rollout on this backend: 256 on CPU, where a
+    tile's per-step intermediates (about 4 KB per member) then fit in a core's L2 cache
+    (measured: benchmarks/RESULTS.md); None (the whole batch at once) on GPUs and TPUs."""
+    return 256 if jax.default_backend() == "cpu" else None
+
+
+def _tiled(fn: Any, tile: int, sc: Scenario, gains: Any, key: Array, dt: Array,
+           transient: Array) -> tuple[dict[str, Array], dict[str, Array] | None]:  # fmt: skip
+    """fn over a stacked batch, tile by tile: padded with copies of its last member to a whole
+    number of tiles, then cut back."""
+    n = batch_size(sc)
+    n_tiles = -(-n // tile)
+    per_member_keys = jnp.ndim(key) == 2
+
+    def split(a: Array) -> Array:
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], n_tiles * tile - n, axis=0)])
+        return a.reshape(n_tiles, tile, *a.shape[1:])
+
+    tiles = jax.tree_util.tree_map(split, (sc, key) if per_member_keys else sc)
+
+    def one(t: Any) -> Any:
+        sc_t, key_t = t if per_member_keys else (t, key)
+        return fn(sc_t, gains, key_t, dt, transient)
+
+    out = jax.lax.map(one, tiles)
+    return jax.tree_util.tree_map(lambda a: a.reshape(-1, *a.shape[2:])[:n], out)
+
+
+def rollout_sharded(
+    sc: Scenario, gains: Any, key: Array, dt: Array, transient: Array, **statics: Any
+) -> tuple[dict[str, Array], dict[str, Array] | None]:
+    """`rollout` of a stacked batch spread over every local device: each device runs its
+    contiguous slice of the members (`shard_map`; no communication). The batch size must be a
+    multiple of the device count (`shard_batch` pads it). One device: `rollout` itself."""
+    devices = jax.local_devices()
+    if len(devices) < 2:
+        return rollout(sc, gains, key, dt, transient, **statics)
+    mesh = Mesh(np.array(devices), ("batch",))
+    rows, rep = PartitionSpec("batch"), PartitionSpec()
+
+    def local(sc, gains, key, dt, transient):
+        return rollout(sc, gains, key, dt, transient, **statics)
+
+    key_spec = rows if jnp.ndim(key) == 2 else rep
+    fn = jax.shard_map(local, mesh=mesh, in_specs=(rows, rep, key_spec, rep, rep),
+                       out_specs=rows, check_vma=False)  # fmt: skip
+    return fn(sc, gains, key, dt, transient)
+
+
 def _noise(key: Array, i: Array, dtype: Any) -> tuple[Array, ...]:
     """The step's four standard normal sensor-noise samples (q1, q2, q3, f_e): from
     fold_in(key, i), one draw for a shared key (2,), one per scenario for keys (B, 2)."""
@@ -523,9 +583,10 @@ def _run(sc, gains, key, dt, transient, *, controller, n_steps, integrator, reco
     dt_ = jnp.float64 if dtype == "float64" else jnp.float32
     sc, gains = cast_floats(sc, dt_), cast_floats(gains, dt_)
     dt, transient = jnp.asarray(dt, dt_), jnp.asarray(transient, dt_)
-    metrics, records = rollout(
+    run = rollout_sharded if batch_size(sc) is not None else rollout
+    metrics, records = run(
         sc, gains, key, dt, transient, controller=controller, n_steps=n_steps,
-        integrator=integrator, record=record, noisy=noisy,
+        integrator=integrator, record=record, noisy=noisy, tile=default_tile(),
     )  # fmt: skip
     if records is None:
         return metrics, None, None

@@ -384,7 +384,7 @@ def test_dgsm_gradients_equal_finite_differences():
     for k, name in enumerate(g["names"]):
         d = cfg.space.dists[name].params
         span = d["high"] - d["low"]
-        h = 1e-3 * span
+        h = 1e-2 * span  # float32: a smaller step drowns in rounding
         x_hi, x_lo = g["x"].copy(), g["x"].copy()
         x_hi[:, k] += h
         x_lo[:, k] -= h
@@ -392,7 +392,7 @@ def test_dgsm_gradients_equal_finite_differences():
         y_lo = stats.metric_gradients(cfg, idx, x=x_lo)["y"]
         fd = (y_hi - y_lo) / (2 * h)
         # compared as the change of log10 error over the factor's whole range
-        np.testing.assert_allclose(g["grad"][:, :, k] * span, fd * span, rtol=0.05, atol=5e-3)
+        np.testing.assert_allclose(g["grad"][:, :, k] * span, fd * span, rtol=0.02, atol=3e-3)
     res = stats.dgsm(g, cfg.space)
     assert set(res) == {"log10 rms_position_error", "log10 rms_force_error"}
     nu = res["log10 rms_position_error"]["mass_factor"]["nu"]

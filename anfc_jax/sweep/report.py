@@ -615,7 +615,13 @@ def _tornado(extra: dict[str, Any], out: Path) -> list[str]:
         dg = extra.get("dgsm", {}).get(c, {}).get(o)
         if dg:
             b = [dg[f]["normalised"] if f in dg else np.nan for f in fs]
-            ax.plot(np.minimum(b, 1.05), y, "kD", ms=4, label="DGSM bound (clipped at 1.05)")
+            ax.plot(
+                np.minimum(b, 1.05),
+                y,
+                "kD",
+                ms=4,
+                label="DGSM bound, rows that met the specs (clip 1.05)",
+            )
         ax.set_yticks(y, fs, fontsize=8)
         ax.set_xlim(min(0.0, ax.get_xlim()[0]), 1.1)
         ax.set_title(f"{c}: {o}", fontsize=9)

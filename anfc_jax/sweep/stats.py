@@ -36,6 +36,7 @@ __all__ = [
     "INTERVAL_METHODS",
     "as_columns",
     "clopper_pearson_interval",
+    "failure_score",
     "fit_proposal",
     "first_order_given_data",
     "importance_estimate",
@@ -446,22 +447,41 @@ def importance_estimate(
     }
 
 
+def failure_score(table: Any, success: Mapping[str, float]) -> np.ndarray:
+    """How close each row is to failing: max over the specs of metric / bound (+inf diverged).
+
+    A row fails exactly when its score is >= 1 (or it diverged); the importance-sampling fit
+    uses the highest scores as its elite set when the first pass has few failures.
+    """
+    t = as_columns(table)
+    score = np.zeros(len(t["diverged"]))
+    with np.errstate(over="ignore", invalid="ignore"):
+        for m, bound in success.items():
+            score = np.maximum(score, np.nan_to_num(t[m].astype(float), nan=np.inf) / bound)
+    return np.where(t["diverged"].astype(bool), np.inf, score)
+
+
 def fit_proposal(
     u: np.ndarray,
     fail: np.ndarray,
     names: Sequence[str],
     *,
+    score: np.ndarray | None = None,
+    elite: float = 0.02,
     defensive: float = 0.3,
-    widen: float = 2.0,
+    widen: float = 1.5,
     min_failures: int = 5,
 ) -> dict[str, Any]:
-    """An ``importance`` design table fitted to the failures of a first pass.
+    """An ``importance`` design table fitted to the failures of a first pass (cross-entropy).
 
-    For each name whose failing points' unit-cube coordinate is not uniform-looking (mean off
-    0.5 by more than 0.05, or variance below 0.07), a Beta(a, b) with the failing points' mean
-    and `widen` times their variance (a wider proposal than the failure region, so as not to
-    miss part of it); names that look uniform stay uniform. A mixture with the nominal
-    (uniform) density of weight `defensive` bounds every weight by 1 / defensive.
+    The elite set is the failing rows, plus, with a `score` (`failure_score`), the fraction
+    `elite` of rows that came closest to failing. For each name whose elite coordinates (on
+    the unit cube) are not uniform-looking -- mean more than 3 standard errors from 0.5, or
+    variance below half the uniform's 1/12 -- a Beta(a, b) with the elite mean and `widen`
+    times its variance, kept unimodal (a, b >= 1, by narrowing it at the same mean: a U-shaped
+    fit would put the proposal's mass on both ends); the other names stay uniform. A mixture
+    with the nominal (uniform) density of weight `defensive` bounds every weight by
+    1 / defensive.
 
     Args:
       u: (N, d) unit-cube points of the first pass (`ParameterSpace.unit_points`).
@@ -475,16 +495,21 @@ def fit_proposal(
             f"fit_proposal: {int(fail.sum())} failures in the first pass; need at least "
             f"{min_failures} (run a larger first pass)"
         )
+    sel = fail.copy()
+    if score is not None:
+        sel |= np.asarray(score, float) >= np.quantile(score, 1 - elite)
+    x_el = u[sel]
+    se = math.sqrt(1 / 12 / len(x_el))
     prop: dict[str, dict[str, float]] = {}
     for k, n in enumerate(names):
-        x = u[fail, k]
-        m, v = float(x.mean()), float(x.var(ddof=1))
-        if abs(m - 0.5) <= 0.05 and v >= 0.07:
+        m, v = float(x_el[:, k].mean()), float(x_el[:, k].var(ddof=1))
+        if abs(m - 0.5) <= 3 * se and v >= 0.5 / 12:
             continue
         v = min(widen * v, 0.95 * m * (1 - m))
         common = m * (1 - m) / v - 1
-        a, b = max(m * common, 0.05), max((1 - m) * common, 0.05)
-        prop[str(n)] = {"a": round(a, 4), "b": round(b, 4)}
+        a, b = m * common, (1 - m) * common
+        shrink = max(1.0, 1.0 / min(a, b))  # unimodal
+        prop[str(n)] = {"a": round(a * shrink, 4), "b": round(b * shrink, 4)}
     if not prop:
         raise ValueError("fit_proposal: the failures look uniform in every name; use plain MC")
     return {"kind": "importance", "defensive": defensive, "proposal": prop}

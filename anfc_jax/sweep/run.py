@@ -20,7 +20,6 @@ first, waits for every chunk, then merges, keeps the worst time series and write
 
 from __future__ import annotations
 
-import functools
 import sys
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -80,21 +79,13 @@ def _compile_runner(
     cfg: SweepConfig, kind: str, mesh: Mesh, noisy: bool, example: tuple[Any, ...]
 ) -> Callable[..., dict[str, jax.Array]]:
     tile = cfg.tile
-    one = functools.partial(
-        rollout,
-        controller=kind,
-        n_steps=cfg.n_steps,
-        integrator=cfg.integrator,
-        record=False,
-        noisy=noisy,
-    )
-    vone = jax.vmap(one, in_axes=(0, None, 0, None, None))
 
     def local(sc, gains, keys, dt, transient):
-        # (rows,) -> (rows / tile, tile): every vectorised call has exactly `tile` rows
-        tiles = jax.tree_util.tree_map(lambda a: a.reshape(-1, tile, *a.shape[1:]), (sc, keys))
-        m = jax.lax.map(lambda x: vone(x[0], gains, x[1], dt, transient)[0], tiles)
-        return jax.tree_util.tree_map(lambda a: a.reshape(-1, *a.shape[2:]), m)
+        # natively batched, `tile` rows at a time: every tile is the same compiled loop, so a
+        # row does not depend on the chunk size or the device count
+        m, _ = rollout(sc, gains, keys, dt, transient, controller=kind, n_steps=cfg.n_steps,
+                       integrator=cfg.integrator, record=False, noisy=noisy, tile=tile)  # fmt: skip
+        return m
 
     row, rep = P(AXIS), P()
     fn = jax.shard_map(

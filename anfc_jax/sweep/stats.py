@@ -25,6 +25,7 @@ simulator.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -310,8 +311,11 @@ def sobol_indices(
         if not np.isfinite(est).all():  # a constant output: nothing to apportion
             out[f"{name}_lo"] = out[f"{name}_hi"] = out[f"{name}_conf"] = np.full(d, np.nan)
             continue
-        out[f"{name}_lo"], out[f"{name}_hi"] = np.nanquantile(boot, [a, 1 - a], axis=0)
-        out[f"{name}_conf"] = z * np.nanstd(boot, axis=0, ddof=1)
+        boot = np.where(np.isfinite(boot), boot, np.nan)  # a replicate with no variance
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN factor column
+            out[f"{name}_lo"], out[f"{name}_hi"] = np.nanquantile(boot, [a, 1 - a], axis=0)
+            out[f"{name}_conf"] = z * np.nanstd(boot, axis=0, ddof=1)
     return out
 
 

@@ -398,7 +398,7 @@ def sobol_table(
                     x = t[f][rows]
                     if x.dtype.kind in "US":
                         x = np.unique(x, return_inverse=True)[1]
-                    res[f] = first_order_given_data(x, y, n_boot=min(n_boot, 200), level=level)
+                    res[f] = first_order_given_data(x, y, n_boot=min(n_boot, 100), level=level)
                 res["_variance"] = float(np.var(y))
             out[c][name] = res
     return out

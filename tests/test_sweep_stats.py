@@ -397,3 +397,37 @@ def test_dgsm_gradients_equal_finite_differences():
     assert set(res) == {"log10 rms_position_error", "log10 rms_force_error"}
     nu = res["log10 rms_position_error"]["mass_factor"]["nu"]
     assert nu == pytest.approx(np.mean(g["grad"][:, 0, g["names"].index("mass_factor")] ** 2))
+
+
+def test_manifest_gives_back_the_config_and_an_importance_report_is_weighted(tmp_path):
+    from anfc_jax.sweep.report import config_from_manifest
+    from anfc_jax.sweep.store import SweepStore, manifest_for, write_table
+
+    design = {"kind": "importance", "defensive": 0.5, "proposal": {"noise": {"a": 4, "b": 1}}}
+    cfg = load_config({"n": 2000, "seed": 9, "space": {**SPACE, "design": design}})
+    manifest = json.loads(json.dumps(manifest_for(cfg, "test", "test"), sort_keys=True))
+    back = config_from_manifest(manifest)
+    assert back.hash == cfg.hash and back.space.random_names == cfg.space.random_names
+    idx = np.arange(cfg.n)
+    _, v = cfg.space.sample(cfg.seed, idx)
+    assert np.mean(v["noise"] > 0.1) > 0.6  # the proposal pushes noise up
+    bad = v["noise"] > 0.18  # the true rate of this "failure" is 10%
+    table = {
+        "index": idx,
+        "controller": np.full(cfg.n, "anfc"),
+        **{k: np.asarray(x, float) for k, x in v.items()},
+        **{m: np.where(bad, 2.0, 1e-3) for m in ("rms_position_error", "rms_force_error")},
+        **{m: np.ones(cfg.n) for m in ("max_position_error", "max_force_error", "peak_torque")},
+        "contact_loss_fraction": np.zeros(cfg.n),
+        "diverged": np.zeros(cfg.n, bool),
+        "divergence_time": np.full(cfg.n, np.nan),
+        "success": ~bad,
+    }
+    store = SweepStore(tmp_path / "is")
+    store.create(manifest_for(cfg, "test", "test"), resume=False)
+    write_table(store.results_path, table, "parquet")
+    md = write_report(store.root).read_text()
+    assert "## Rare failures: importance sampling" in md and "## Rates with" not in md
+    est = json.loads((store.root / "report" / "stats.json").read_text())["importance"]["anfc"]
+    assert est["failure"]["lo"] <= 0.10 <= est["failure"]["hi"]
+    assert est["failure"]["variance_ratio"] > 1

@@ -9,7 +9,9 @@ stiffness from 4 kN/m up, where the working ANFC preset fails in under 1% of pla
 3. an importance-sampling pass of N runs with that design (seed 2), weighted by 1 / q(u);
 4. both estimates, their variances and the variance ratio go to ``importance.json`` and
    ``importance.md`` beside this file, with the rate of the Saltelli sweep's rows inside the box
-   as an independent reference (when ``--sobol-dir`` holds that sweep).
+   as an independent reference (when ``--sobol-dir`` holds that sweep);
+5. with ``--repeats R``, R more independent passes of each (other seeds, the same proposal):
+   the spread of the 1 + R estimates of each estimator measures its variance directly.
 
     python docs/results/sensitivity_sobol/importance_study.py --runs runs/importance \\
         --sobol-dir runs/sensitivity_sobol --n 4096
@@ -50,6 +52,7 @@ def main() -> None:
     ap.add_argument("--runs", type=Path, required=True, help="directory for the two sweeps")
     ap.add_argument("--sobol-dir", type=Path, help="the sensitivity_sobol sweep (reference)")
     ap.add_argument("--n", type=int, default=4096, help="runs per pass")
+    ap.add_argument("--repeats", type=int, default=0, help="more passes of each, other seeds")
     args = ap.parse_args()
 
     mc_cfg = box_config(args.n, 1)
@@ -76,6 +79,8 @@ def main() -> None:
         "plain_mc_wilson": stats.rate_interval(int(fail_mc.sum()), len(fail_mc)),
         "importance": stats.importance_estimate(fail_is, w),
     }
+    if args.repeats:
+        out["repeats"] = repeats(args, proposal, success, out)
     if args.sobol_dir:
         _, sob = load_results(args.sobol_dir)
         inside = sob["surface.stiffness"] >= LOW_STIFFNESS
@@ -84,6 +89,34 @@ def main() -> None:
     write_json(HERE / "importance.json", out)
     (HERE / "importance.md").write_text(markdown(out))
     print(markdown(out))
+
+
+def repeats(args: argparse.Namespace, proposal: dict, success: dict, out: dict) -> dict:
+    """1 + R independent estimates per estimator, and their empirical variance."""
+    est: dict[str, list[float]] = {
+        "plain_mc": [out["plain_mc"]["rate"]],
+        "importance": [out["importance"]["rate"]],
+    }
+    for r in range(args.repeats):
+        for kind, seed, design in (
+            ("plain_mc", 101 + r, "random"),
+            ("importance", 201 + r, proposal),
+        ):
+            cfg = box_config(args.n, seed, design)
+            d = args.runs / f"{kind}_{seed}"
+            tab = stats.as_columns(run_sweep(cfg, d, resume=d.exists()))
+            fail = stats.sensitivity_outputs(tab, success)["failure"]
+            w = np.ones(len(fail))
+            if kind == "importance":
+                w = stats.importance_weights(load_config(cfg).space, seed, tab["index"])
+            est[kind].append(float(np.mean(w * fail)))
+    res = {
+        k: {"estimates": v, "empirical_variance": float(np.var(v, ddof=1))} for k, v in est.items()
+    }
+    res["empirical_variance_ratio"] = (
+        res["plain_mc"]["empirical_variance"] / res["importance"]["empirical_variance"]
+    )
+    return res
 
 
 def markdown(out: dict) -> str:
@@ -116,6 +149,22 @@ def markdown(out: dict) -> str:
         f"{out['proposal']['defensive']}.",
         "",
     ]
+    rep = out.get("repeats")
+    if rep:
+        mc_r, is_r = rep["plain_mc"], rep["importance"]
+        passes = len(mc_r["estimates"])
+
+        def fmt(v: list[float]) -> str:
+            return ", ".join(f"{100 * x:.3f}%" for x in v)
+
+        lines += [
+            f"Independent repeats ({passes} passes of {out['runs_per_pass']} runs each): "
+            f"plain Monte Carlo {fmt(mc_r['estimates'])} (empirical variance "
+            f"{mc_r['empirical_variance']:.3g}); importance sampling {fmt(is_r['estimates'])} "
+            f"(empirical variance {is_r['empirical_variance']:.3g}); ratio "
+            f"{rep['empirical_variance_ratio']:.2f}.",
+            "",
+        ]
     return "\n".join(lines)
 
 

@@ -216,7 +216,7 @@ def write_report(
     Args:
       out_dir: a finished sweep directory.
       gradient_rows: if > 0, first compute the DGSM of that many rows per controller (re-run
-        through `jax.grad`, see `anfc_jax.sweep.stats.metric_gradients`) into DIR/dgsm.json;
+        through `jax.vjp`, see `anfc_jax.sweep.stats.metric_gradients`) into DIR/dgsm.json;
         by default an existing DIR/dgsm.json of the same config is reported.
       n_boot: bootstrap replicates of the Sobol' intervals.
     """

@@ -1,10 +1,10 @@
-"""Statistics of a sweep's results table: intervals, Sobol' indices, importance sampling.
+"""Statistics of a sweep's results: intervals, Sobol' indices, DGSM, importance sampling.
 
 Every function takes plain arrays or the results table (a dict of numpy columns or a pandas
 DataFrame, as `anfc_jax.sweep.run_sweep` returns it), so notebooks can call them directly;
-`anfc_jax.sweep.report` assembles them into the report. The derivative-based measures
-(`dgsm`), which re-run rows of the sweep through `jax.grad`, are the one part that needs the
-simulator.
+`anfc_jax.sweep.report` assembles them into the report (`analyse` computes all of it). The
+derivative-based measures are the one part that needs the simulator: `metric_gradients`
+re-runs rows of a sweep through `jax.vjp`, `dgsm` summarises the gradients.
 
 - Rates (success, divergence, each ``[success]`` spec's violation) with a 95% interval:
   Wilson's score interval (shown in the report) and Clopper-Pearson's exact one (in stats.json),
@@ -17,6 +17,9 @@ simulator.
   of SALib's ``sobol.analyze`` -- with percentile-bootstrap intervals over the base points.
   For any other design, first-order indices from the given data (binned correlation ratio,
   bias-corrected).
+- Derivative-based global sensitivity measures (DGSM): the mean squared gradient of log10 of
+  each RMS error with respect to each continuous factor, normalised by the factor's range and
+  the output's variance (an upper bound on the total Sobol' index).
 - Importance sampling: weights 1 / q(u) of an ``importance`` design, the weighted failure
   estimate with its standard error, and its variance against plain Monte Carlo at the same
   number of runs; `fit_proposal` fits the proposal from a first pass.
@@ -35,13 +38,21 @@ from anfc_jax.metrics import METRIC_NAMES
 
 __all__ = [
     "INTERVAL_METHODS",
+    "LOG_CAPS",
+    "QUANTILES",
+    "SMOOTH",
+    "SWITCHING",
+    "analyse",
     "as_columns",
     "clopper_pearson_interval",
+    "dgsm",
     "failure_score",
-    "fit_proposal",
     "first_order_given_data",
+    "fit_proposal",
+    "gradient_factors",
     "importance_estimate",
     "importance_weights",
+    "metric_gradients",
     "quantile_interval",
     "rate_interval",
     "rate_table",
@@ -49,6 +60,7 @@ __all__ = [
     "sensitivity_outputs",
     "sobol_indices",
     "sobol_table",
+    "space_of",
     "wilson_interval",
 ]
 

@@ -63,9 +63,12 @@ def at_budget(table: dict, method: str, budget: float) -> dict:
     pt = per_trial(table, method, budget)
     hit = np.isfinite(pt["sims_to_falsify"])
     best = pt["best"]
+    rows = pt["row"]
     return {
         "trials": int(len(best)),
         "falsification_rate": float(hit.mean()),
+        # the trials whose best plant diverged: they found the worst kind of violation
+        "divergence_found_rate": float(np.mean(table["diverged"][rows[rows >= 0]])),
         "mean_sims_to_falsify": float(np.mean(pt["sims_to_falsify"][hit])) if hit.any() else None,
         "median_sims_to_falsify": float(np.median(pt["sims_to_falsify"][hit]))
         if hit.any()
@@ -118,14 +121,28 @@ def run_problem(name: str, path: Path, trials: int, budgets: list[int], out: Pat
     return res
 
 
+def rescore(results: dict, runs: Path) -> dict:
+    """Recompute the per-budget rows from the run directories' evaluations (after a change of
+    `at_budget`, without running the searches again)."""
+    from anfc_jax.sweep.store import read_table
+
+    for name, r in results["problems"].items():
+        table = read_table(runs / name / "evaluations.parquet")
+        methods = list(next(iter(r["budgets"].values())))
+        r["budgets"] = {
+            b: {m: at_budget(table, m, float(b)) for m in methods} for b in r["budgets"]
+        }
+    return results
+
+
 def render(results: dict) -> str:
     """The markdown table of FALSIFY.md from the results."""
     lines = []
     for name, r in results["problems"].items():
         lines += [f"### {name} (`{r['config']}`, grad_cost {r['grad_cost']})", "",
-                  "| budget | method | falsified | mean / median sims to falsify | worst rho: "
-                  "min, median [q10, q90] | wall (s, whole budget) |",
-                  "|---|---|---|---|---|---|"]  # fmt: skip
+                  "| budget | method | falsified | mean / median sims to falsify | divergence "
+                  "found | worst rho: min, median [q10, q90] | wall (s, whole budget) |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
         for b, per in r["budgets"].items():
             for m, s in per.items():
                 mean, med = s["mean_sims_to_falsify"], s["median_sims_to_falsify"]
@@ -133,6 +150,7 @@ def render(results: dict) -> str:
                 lines.append(
                     f"| {b} | {m} | "
                     f"{100 * s['falsification_rate']:.0f}% of {s['trials']} | {sims} | "
+                    f"{100 * s['divergence_found_rate']:.0f}% | "
                     f"{s['worst_value_min']:.3f}, {s['worst_value_median']:.3f} "
                     f"[{s['worst_value_q10']:.3f}, {s['worst_value_q90']:.3f}] | "
                     f"{r['wall_s'][m]:.1f} |"
@@ -150,7 +168,18 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="run directories (default: a temp dir)")
     ap.add_argument("--no-margin", action="store_true")
     ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "falsify_bench.json")
+    ap.add_argument(
+        "--rescore",
+        type=Path,
+        metavar="RUNS",
+        help="only recompute the budget rows of --json from the run directories in RUNS, and print",
+    )
     args = ap.parse_args()
+    if args.rescore is not None:
+        results = rescore(json.loads(args.json.read_text()), args.rescore)
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        print(render(results))
+        return
     import jax
 
     out = args.out or Path(tempfile.mkdtemp(prefix="falsify_bench_"))

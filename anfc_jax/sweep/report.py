@@ -542,7 +542,8 @@ def _dgsm_lines(extra: dict[str, Any]) -> list[str]:
             lines += [
                 f"### {c}: {name} ({res['_rows']} rows, {res.get('_left_out', 0)} left out)",
                 "",
-                "| factor | nu (per unit^2) | RMS effect | normalised | largest left out |",
+                "| factor | nu (per unit^2) | RMS effect | normalised [95% bootstrap] | "
+                "largest left out |",
                 "|---|---|---|---|---|",
             ]
             worst = res.get("_max_left_out", {})
@@ -550,7 +551,9 @@ def _dgsm_lines(extra: dict[str, Any]) -> list[str]:
                 r = res[f]
                 lines.append(
                     f"| `{f}` | {r['nu']:.3g} | {r.get('rms_effect', float('nan')):.3g} | "
-                    f"{r['normalised']:.3g} | {worst.get(f, float('nan')):.3g} |"
+                    f"{r['normalised']:.3g} [{r.get('normalised_lo', float('nan')):.3g}, "
+                    f"{r.get('normalised_hi', float('nan')):.3g}] | "
+                    f"{worst.get(f, float('nan')):.3g} |"
                 )
             rk = extra["ranking"].get(c, {}).get(name)
             if rk:

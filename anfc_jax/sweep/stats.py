@@ -667,7 +667,7 @@ def metric_gradients(
 
 
 def dgsm(
-    grads: Mapping[str, Any], space: Any, rows: np.ndarray | None = None
+    grads: Mapping[str, Any], space: Any, rows: np.ndarray | None = None, level: float = 0.95
 ) -> dict[str, dict[str, Any]]:
     """Derivative-based global sensitivity measures from `metric_gradients`' output.
 
@@ -685,6 +685,8 @@ def dgsm(
         magnitude, and would swamp the mean); rows that diverged or have a non-finite
         gradient are always left out. ``_max_left_out`` is the largest |gradient| x range of
         the rows left out, per factor.
+      level: level of the percentile-bootstrap intervals ``nu_lo``, ``nu_hi`` (over rows) and
+        ``normalised_lo``, ``normalised_hi``.
     """
     ok = ~np.asarray(grads["diverged"], bool)
     ok &= np.isfinite(grads["grad"]).all(axis=(1, 2)) & np.isfinite(grads["y"]).all(axis=1)
@@ -705,6 +707,7 @@ def dgsm(
                 zip(grads["names"], left.max(axis=0, initial=0.0).tolist(), strict=True)
             ),
         }
+        boot = _boot_mean_square(g, level).T  # (d, 2)
         for k, n in enumerate(grads["names"]):
             d = space.dists[n]
             if d.kind == "uniform":
@@ -712,13 +715,31 @@ def dgsm(
             else:
                 c = float(np.var(grads["x"][ok, k]))
             nu = float(np.mean(g[:, k] ** 2)) if len(g) else float("nan")
+            lo, hi = boot[k]
+            scale = c / v if v > 0 else float("nan")
             res[n] = {
                 "nu": nu,
+                "nu_lo": float(lo),
+                "nu_hi": float(hi),
                 "rms_effect": math.sqrt(nu) * span[k],
-                "normalised": nu * c / v if v > 0 else float("nan"),
+                "normalised": nu * scale,
+                "normalised_lo": float(lo) * scale,
+                "normalised_hi": float(hi) * scale,
             }
         out[f"log10 {m}"] = res
     return out
+
+
+def _boot_mean_square(g: np.ndarray, level: float, n_boot: int = 500) -> np.ndarray:
+    """(2, d) percentile-bootstrap interval of the mean of g**2 over the rows of g (N, d)."""
+    if not len(g):
+        return np.full((2, g.shape[1]), np.nan)
+    rng = np.random.default_rng(0)
+    reps = np.stack(
+        [np.mean(g[rng.integers(0, len(g), len(g))] ** 2, axis=0) for _ in range(n_boot)]
+    )
+    a = (1 - level) / 2
+    return np.quantile(reps, [a, 1 - a], axis=0)
 
 
 # ------------------------------------------------------------------- all of it at once

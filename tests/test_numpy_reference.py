@@ -118,3 +118,43 @@ def test_reference_without_the_noise_samples_differs(jax_results):
     )
     got = jax_results["anfc/semi_implicit_euler/rms_force_error"][-1]
     assert abs(float(ref["rms_force_error"][0]) - float(got)) > 1e-3 * float(got)
+
+
+@pytest.mark.parametrize("controller", ["anfc", "ctm"])
+@pytest.mark.parametrize("integrator", ["semi_implicit_euler", "rk4"])
+def test_time_loop_allocates_no_arrays(monkeypatch, controller, integrator):
+    """The baseline of `anfc bench` allocates its work arrays once, before the loop: over the
+    steps between the second and the last, the traced memory never rises by half a (B,) row
+    (NumPy's own iterator scratch, 8192 elements whatever B, stays under that at this B)."""
+    import tracemalloc
+
+    import anfc_jax as anfc
+
+    B, n_steps, dtype = 65_536, 5, np.float32
+    cases = [anfc.paper_scenario(c) for c in anfc.PAPER_CASES]
+    p = {k: np.tile(v, (B // len(cases) + 1,) + (1,) * (v.ndim - 1))[:B]
+         for k, v in npr.scenario_arrays(cases, dtype).items()}  # fmt: skip
+    gains = (npr.anfc_gains_arrays(anfc.Gains.working(), dtype) if controller == "anfc"
+             else npr.ctm_gains_arrays(anfc.CtmGains(), dtype))  # fmt: skip
+    noise = np.random.default_rng(0).standard_normal((n_steps, 4))
+    calls, seen = [0], {}
+    at = npr._Reference.at
+
+    def watched(self, t):  # called once a step, first thing after the plant
+        if calls[0] == 1:
+            tracemalloc.reset_peak()
+            seen["base"] = tracemalloc.get_traced_memory()[0]
+        elif calls[0] == n_steps - 1:
+            seen["rise"] = tracemalloc.get_traced_memory()[1] - seen["base"]
+        calls[0] += 1
+        return at(self, t)
+
+    monkeypatch.setattr(npr._Reference, "at", watched)
+    tracemalloc.start()
+    try:
+        out = npr.simulate(p, gains, controller=controller, n_steps=n_steps, transient=0.0,
+                           integrator=integrator, noise=noise)  # fmt: skip
+    finally:
+        tracemalloc.stop()
+    assert out["rms_force_error"].dtype == dtype and not out["diverged"].any()
+    assert seen["rise"] < B * np.dtype(dtype).itemsize // 2, seen

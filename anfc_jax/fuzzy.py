@@ -62,12 +62,15 @@ def defuzzify(weights: Array, firing: Array) -> Array:
 
 
 def memberships_of_scalar(x: Array, centres: Array, widths: Array) -> tuple[Array, ...]:
-    """Normalised Gaussian memberships of a scalar x (eq. 25), one per set of the 1-D
-    `centres`, `widths`: the softmax of the log-memberships, x clipped as in
-    `gaussian_log_membership`."""
-    reach = 1e3 * jnp.max(widths)
-    x = jnp.clip(x, jnp.min(centres) - reach, jnp.max(centres) + reach)
-    logs = [-0.5 * ((x - centres[j]) / widths[j]) ** 2 for j in range(centres.shape[-1])]
+    """Normalised Gaussian memberships of a scalar x (eq. 25), one per set (the first axis of
+    `centres`, `widths`; a trailing batch axis is elementwise): the softmax of the
+    log-memberships, x clipped as in `gaussian_log_membership`."""
+    c, w = [centres[j] for j in range(centres.shape[0])], [widths[j] for j in range(len(centres))]
+    reach = 1e3 * functools.reduce(jnp.maximum, w)
+    x = jnp.clip(
+        x, functools.reduce(jnp.minimum, c) - reach, functools.reduce(jnp.maximum, c) + reach
+    )
+    logs = [-0.5 * ((x - c_j) / w_j) ** 2 for c_j, w_j in zip(c, w, strict=True)]
     shift = jax.lax.stop_gradient(functools.reduce(jnp.maximum, logs))  # softmax is shift-free
     e = [jnp.exp(log - shift) for log in logs]
     inv = 1.0 / sum(e)

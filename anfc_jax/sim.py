@@ -401,8 +401,16 @@ def rollout(
         )  # fmt: skip
         key_axis = 0 if jnp.ndim(key) == 2 else None
         return jax.vmap(fn, in_axes=(0, None, key_axis, None, None))(sc, gains, key, dt, transient)
+    n_w = int(np.shape(getattr(gains, "w0", np.zeros((3, 9))))[-1])
+    n_t = int(np.shape(getattr(gains, "theta0", np.zeros((2, 7))))[-1])
     if bshape:
         sc = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1) if a.ndim > 1 else a, sc)
+        # the gains too get the batch axis (last), once, outside the loop: every use in the step
+        # is then elementwise, so reverse mode accumulates their cotangents elementwise over
+        # the steps and sums over the batch once, instead of one reduction per use and step
+        gains = jax.tree_util.tree_map(
+            lambda a: jnp.broadcast_to(jnp.asarray(a)[..., None], jnp.shape(a) + bshape), gains
+        )
     dtype = jnp.asarray(sc.radius).dtype
 
     def batched(tree: Any) -> Any:  # per-scenario scalars -> (B,); unbatched: as they are
@@ -410,8 +418,6 @@ def rollout(
             return tree
         return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, bshape), tree)
 
-    n_w = int(np.shape(getattr(gains, "w0", np.zeros((3, 9))))[-1])
-    n_t = int(np.shape(getattr(gains, "theta0", np.zeros((2, 7))))[-1])
     extra0 = batched((jnp.zeros((), dtype),) * len(LOSS_TERMS)) if loss_terms else ()
     carry0 = (batched(initial_state(sc)), batched(impl.flat_init(sc.arm, gains)),
               batched(init_metrics(dtype)), extra0)  # fmt: skip

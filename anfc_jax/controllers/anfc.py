@@ -247,8 +247,8 @@ def flat_init(model: ArmParams, gains: Gains) -> FlatState:
     """`init` in the scalar layout."""
     w0, th0 = jnp.asarray(gains.w0), jnp.asarray(gains.theta0)
     return FlatState(
-        w=tuple(w0[i, j] for i in range(3) for j in range(w0.shape[-1])),
-        theta=tuple(th0[i, j] for i in range(2) for j in range(th0.shape[-1])),
+        w=tuple(w0[i, j] for i in range(3) for j in range(w0.shape[1])),
+        theta=tuple(th0[i, j] for i in range(2) for j in range(th0.shape[1])),
         k_hat=jnp.asarray(gains.estimator.k0),
     )
 

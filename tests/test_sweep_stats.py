@@ -395,8 +395,15 @@ def test_dgsm_gradients_equal_finite_differences():
         np.testing.assert_allclose(g["grad"][:, :, k] * span, fd * span, rtol=0.02, atol=3e-3)
     res = stats.dgsm(g, cfg.space)
     assert set(res) == {"log10 rms_position_error", "log10 rms_force_error"}
-    nu = res["log10 rms_position_error"]["mass_factor"]["nu"]
-    assert nu == pytest.approx(np.mean(g["grad"][:, 0, g["names"].index("mass_factor")] ** 2))
+    r = res["log10 rms_position_error"]["mass_factor"]
+    assert r["nu"] == pytest.approx(np.mean(g["grad"][:, 0, g["names"].index("mass_factor")] ** 2))
+    assert r["nu_lo"] <= r["nu"] <= r["nu_hi"] and r["normalised_lo"] <= r["normalised"]
+    # rows left out (here: all but the first) do not count
+    one = stats.dgsm(g, cfg.space, rows=np.arange(4) == 0)["log10 rms_position_error"]
+    assert one["_rows"] == 1 and one["_left_out"] == 3
+    assert one["mass_factor"]["nu"] == pytest.approx(
+        g["grad"][0, 0, g["names"].index("mass_factor")] ** 2
+    )
 
 
 def test_manifest_gives_back_the_config_and_an_importance_report_is_weighted(tmp_path):

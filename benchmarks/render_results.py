@@ -82,8 +82,52 @@ def other_tables(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
+def comparison_table(rows: list[dict[str, Any]]) -> str:
+    """This tree against the `--baseline` tree, measurement by measurement (same run)."""
+
+    def key(r: dict[str, Any]) -> tuple:
+        return (
+            r["kind"],
+            r.get("controller"),
+            r.get("dtype"),
+            r.get("integrator"),
+            r.get("batch"),
+            r.get("devices"),
+            r.get("noise", ""),
+            r.get("steps"),
+            r.get("detail", "").split(":")[0] if r["kind"] in ("grad", "cache") else "",
+        )
+
+    base = {key(r): r for r in rows if r.get("tree") == "baseline"}
+    out = ["| measure | controller | dtype | batch | devices | this tree | baseline | ratio |",
+           "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        b = base.get(key(r))
+        if r.get("tree", "this") != "this" or b is None or r["kind"] == "memory":
+            continue
+        if r["kind"] == "cache":
+            what, v, w = r["detail"].split(":")[0], r["first_s"], b["first_s"]
+            cells = (f"{v:.2f} s", f"{w:.2f} s", f"{w / v:.2f}x faster")
+        elif r["kind"] == "grad":
+            what = r["detail"].split(":")[0] + " (x forward)"
+            v, w = r["ratio_to_forward"], b["ratio_to_forward"]
+            cells = (f"{v:.2f}x ({r['wall_s']:.3f} s)", f"{w:.2f}x ({b['wall_s']:.3f} s)",
+                     f"{b['wall_s'] / r['wall_s']:.2f}x faster")  # fmt: skip
+        else:
+            what = r["kind"] + (" (noisy, a key per scenario)" if r.get("noise") else "")
+            v, w = r["steps_per_s"], b["steps_per_s"]
+            cells = (f"{_m(v)} M/s", f"{_m(w)} M/s", f"{v / w:.2f}x")
+        out.append(f"| {what} | {r.get('controller')} | {r.get('dtype')} | {r.get('batch')} | "
+                   f"{r.get('devices')} | " + " | ".join(cells) + " |")  # fmt: skip
+    return "\n".join(out)
+
+
 def main(argv: list[str]) -> int:
     doc = json.loads(Path(argv[0]).read_text())
+    if any(r.get("tree") == "baseline" for r in doc["rows"]):
+        print(comparison_table(doc["rows"]))
+        print()
+        doc["rows"] = [r for r in doc["rows"] if r.get("tree", "this") == "this"]
     m = doc["machine"]
     print(f"Machine: {m['cpu']}, {m['cores']} cores, {m['platform']}, JAX {m['jax']}.\n")
     cmds = doc["command"] if isinstance(doc["command"], list) else [doc["command"]]

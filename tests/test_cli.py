@@ -72,11 +72,11 @@ def test_paper_command_writes_table_and_figures(tmp_path, capsys):
     assert "| mass | ctm |" in capsys.readouterr().out
 
 
-def test_paper_command_rejects_bad_gains_file(tmp_path):
+def test_paper_command_rejects_bad_gains_file(tmp_path, capsys):
     bad = tmp_path / "g.json"
     bad.write_text(json.dumps({"controller": "anfc", "Kay": [1, 2, 3]}))
-    with pytest.raises(ValueError, match="gains.Kay"):
-        cli.main(["--no-cache", "paper", "--out", str(tmp_path / "o"), "--gains", str(bad)])
+    rc = cli.main(["--no-cache", "paper", "--out", str(tmp_path / "o"), "--gains", str(bad)])
+    assert rc == 2 and "gains.Kay" in capsys.readouterr().err
 
 
 def test_host_devices_flag_is_set_once_and_respects_the_user(monkeypatch):

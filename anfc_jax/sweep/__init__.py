@@ -1,6 +1,8 @@
 """Monte Carlo robustness sweeps: parameter spaces, configs, sharded resumable runs, reports.
 
-Modules: `space` (what varies: distributions and grids over Scenario fields), `config` (the
+Modules: `space` (what varies: distributions and grids over Scenario fields), `design` (how
+the rows are drawn: random, quasi-random, Saltelli, importance), `stats` (intervals,
+sensitivity indices, importance-sampling estimates from a results table), `config` (the
 sweep's TOML), `run` (`run_sweep`: one compiled, sharded, vmapped rollout per controller,
 chunk by chunk), `store` (the output directory, atomic writes, resume), `worst` (time series of
 the k worst scenarios), `report` (`write_report`: statistics, plots, Markdown), `cli`.

@@ -45,6 +45,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "report", help="write the report of a sweep directory", description="Write DIR/report/."
     )
     r.add_argument("dir", type=Path, help="sweep output directory")
+    r.add_argument(
+        "--gradient-rows",
+        type=int,
+        default=None,
+        metavar="K",
+        help="also the derivative-based sensitivity (DGSM) of K rows per controller, through "
+        "jax.grad of the closed loop (about a minute per controller for K = 256 at 10 s)",
+    )
     r.set_defaults(run=_run_report)
 
 
@@ -97,7 +105,7 @@ def _run_report(args: argparse.Namespace) -> int:
     from anfc_jax.sweep.report import write_report
 
     try:
-        path = write_report(args.dir)
+        path = write_report(args.dir, gradient_rows=args.gradient_rows)
     except ValueError as e:
         print(f"anfc report: error: {e}", file=sys.stderr)
         return 2

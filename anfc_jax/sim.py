@@ -234,13 +234,13 @@ def sense(
     """What the sensors report at step i, and the controller's kinematics of it.
 
     Joint angles with Gaussian noise of standard deviation noise * angle_noise_scale (rad) and
-    the normal force with noise * force (N), drawn from `key` folded with i; joint rates exact.
+    the normal force with noise * force (N), `sensor_noise(key, i)`; joint rates exact.
     Without noise the controller's kinematics (kin, x, xdot) are the plant's `con`.
     """
     kin, x, v, f_e, _ = con
     if not noisy:
         return Measurement(q=plant.q, qd=plant.qd, f_e=f_e), (kin, x, v)
-    n = _noise(key, i, jnp.asarray(f_e).dtype)
+    n = sensor_noise(key, i, jnp.asarray(f_e).dtype)
     q_meas = tuple(plant.q[j] + sc.noise * sc.angle_noise_scale * n[j] for j in range(3))
     f_meas = f_e + sc.noise * sc.force * n[3]
     kin_m = kinematics(sc.arm, *q_meas)
@@ -519,15 +519,37 @@ def rollout_sharded(
     return fn(sc, gains, key, dt, transient)
 
 
-def _noise(key: Array, i: Array, dtype: Any) -> tuple[Array, ...]:
-    """The step's four standard normal sensor-noise samples (q1, q2, q3, f_e): from
-    fold_in(key, i), one draw for a shared key (2,), one per scenario for keys (B, 2)."""
+def _mix32(x: Array) -> Array:
+    """A 32-bit integer finaliser with full avalanche ("lowbias32", C. Wellons' hash prospector:
+    bias 0.17 of an ideal hash's 0.02 scale): x ^= x >> 16; x *= 0x7feb352d; x ^= x >> 15;
+    x *= 0x846ca68b; x ^= x >> 16, in uint32 arithmetic."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
 
-    def draw(k: Array) -> Array:
-        return jax.random.normal(jax.random.fold_in(k, i), (4,), dtype)
 
-    n = draw(key) if jnp.ndim(key) == 1 else jax.vmap(draw)(key).T
-    return tuple(n[j] for j in range(4))
+def sensor_noise(key: Array, i: Array, dtype: Any) -> tuple[Array, ...]:
+    """The four standard normal sensor-noise samples (q1, q2, q3, f_e) of step i, from `key`
+    ((2,) uint32, shared, or (B, 2), one per scenario): a counter-based stream, u_c =
+    mix(k0 ^ mix(k1 + 4 i + c)) for c = 0..3 as uniforms in (0, 1] (24 bits), two Box-Muller
+    pairs (so the tails end at 5.8 standard deviations). Explicit keys, a pure function of
+    (key, i), elementwise over the batch: about a
+    third of the arithmetic of `jax.random.normal(fold_in(key, i), (4,))` (threefry), and not
+    meant for anything but simulated sensor noise (not a cryptographic generator)."""
+    k = jnp.asarray(key, jnp.uint32)
+    k0, k1 = (k[0], k[1]) if k.ndim == 1 else (k[:, 0], k[:, 1])
+    base = k1 + jnp.asarray(i, jnp.uint32) * jnp.uint32(4)
+    u = [
+        ((_mix32(k0 ^ _mix32(base + jnp.uint32(c))) >> 8) + 1).astype(dtype) * (2.0**-24)
+        for c in range(4)
+    ]
+    out = []
+    for a, b in ((u[0], u[1]), (u[2], u[3])):
+        r = jnp.sqrt(-2.0 * jnp.log(a))
+        out += [r * jnp.cos(2.0 * np.pi * b), r * jnp.sin(2.0 * np.pi * b)]
+    return tuple(out)
 
 
 # ------------------------------------------------------------------------ public entry

@@ -260,3 +260,25 @@ def test_a_registered_controller_runs_through_the_generic_path(monkeypatch):
     np.testing.assert_allclose(rec_plain["w"], rec_fast["w"], rtol=2e-3, atol=1e-4)
     for k in ("rms_position_error", "rms_force_error"):
         np.testing.assert_allclose(m_plain[k], m_fast[k], rtol=1e-3)
+
+
+def test_sensor_noise_is_standard_normal_and_independent():
+    from scipy import stats
+
+    from anfc_jax.sim import sensor_noise
+
+    keys = jax.random.split(jax.random.PRNGKey(11), 64)  # one stream per scenario
+    steps = jnp.arange(2000)
+    draw = jax.jit(jax.vmap(lambda i: jnp.stack(sensor_noise(keys, i, jnp.float32))))
+    n = np.asarray(draw(steps), np.float64)  # (steps, 4, scenarios)
+    flat = n.reshape(-1)
+    assert abs(flat.mean()) < 0.01 and abs(flat.std() - 1.0) < 0.01
+    assert stats.kstest(flat[::7], "norm").pvalue > 1e-3
+    # no correlation between the four channels, consecutive steps or neighbouring scenarios
+    c = np.corrcoef(n.transpose(1, 0, 2).reshape(4, -1))
+    assert np.abs(c - np.eye(4)).max() < 0.02
+    assert abs(np.corrcoef(n[1:, 0].ravel(), n[:-1, 0].ravel())[0, 1]) < 0.02
+    assert abs(np.corrcoef(n[:, 0, 1:].ravel(), n[:, 0, :-1].ravel())[0, 1]) < 0.02
+    # a pure function of (key, step): a shared key gives one scenario's stream
+    one = np.asarray(jnp.stack(sensor_noise(keys[3], jnp.int32(5), jnp.float32)))
+    np.testing.assert_array_equal(one, n[5, :, 3])

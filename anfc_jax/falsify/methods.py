@@ -229,7 +229,8 @@ def run_gradient(ev: Evaluator, logs: list[TrialLog], rngs: list[np.random.Gener
         for i, (log, r, mm) in enumerate(zip(logs, _split(rho, [k] * len(logs)),
                                              _split(m, [k] * len(logs)), strict=True)):  # fmt: skip
             log.add(u[i * k : (i + 1) * k], r, mm, "gradient", g_cost)
-        updates, state = opt.update(g * mask, state, u)
+        # a gradient near a divergence can exceed float32 (Adam squares it): bound it
+        updates, state = opt.update(np.clip(g, -1e18, 1e18) * mask, state, u)
         # applied in float64 on the host, black-box coordinates exactly unchanged
         u = np.clip(u + np.asarray(updates, np.float64) * mask, 0.0, 1.0)
     # the last step's points were never evaluated: spend what is left on them

@@ -3,10 +3,12 @@
 Both take a block of points U (rows, d) of the unit cube and return per-row results. One
 program is compiled per (controller, steps, integrator, noise, box, spec, tile, mesh, mode), the
 block sharded over a 1-D mesh of the local devices (``shard_map``), each device running
-`jax.lax.map` over tiles of exactly `tile` rows of a `vmap` of the closed loop, so a row's
-floating-point result depends only on its inputs, `tile` and the dtype, never on how many
-candidates a call holds or where the row sits (as in `anfc_jax.sweep.run`). Callers pad the
-last block by repeating its last row (`Evaluator.forward`, `Evaluator.value_and_grad` do).
+`jax.lax.map` over tiles of exactly `tile` rows of a `vmap` of the closed loop, so on a
+given set of devices a row's floating-point result depends only on its inputs, `tile` and the
+dtype, never on how many candidates a call holds or where the row sits (as in
+`anfc_jax.sweep.run`); across device counts it agrees to float32 rounding (measured: 2.4e-7 on
+rho between one and two host devices), not bitwise. The last block is padded by repeating its
+last row.
 
 Every row of a search shares one sensor-noise key (common random numbers: the objective is a
 deterministic function of the plant), logged with each evaluation so it can be replayed.

@@ -4,7 +4,8 @@ Trials run in groups of ``batch_trials`` (``[falsify]``) in lockstep (`anfc_jax.
 group's evaluations are written atomically as soon as it ends, so `resume=True` continues an
 interrupted search without repeating a finished group, and the rows equal those of an
 uninterrupted run (each trial's randomness comes only from (seed, trial, method); each row's
-result only from its plant, the tile and the dtype).
+result only from its plant, the tile and the dtype, on the same devices; resume on the same
+device count for bitwise-equal rows, see `anfc_jax.falsify.evaluate`).
 """
 
 from __future__ import annotations

@@ -89,10 +89,11 @@ def _timed(fn: Any, repeats: int) -> tuple[float, float, list[float]]:
 
 def _rollout_fn(controller: str, integrator: str, steps: int, noisy: bool = False, **kw: Any):
     """The closed loop on a stacked batch as `simulate_batch` runs it: natively batched, in
-    tiles (`sim.default_tile`), spread over every device."""
+    tiles (`batching.default_tile`), spread over every device."""
     from anfc_jax import sim
+    from anfc_jax.batching import default_tile
 
-    kw.setdefault("tile", sim.default_tile())
+    kw.setdefault("tile", default_tile())
     return functools.partial(sim.rollout_sharded, controller=controller, n_steps=steps,
                              integrator=integrator, record=False, noisy=noisy, **kw)  # fmt: skip
 

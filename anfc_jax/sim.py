@@ -20,7 +20,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, PartitionSpec
 
 from anfc_jax import export_cache
 from anfc_jax._pytree import cast_floats, concrete, pytree_dataclass
@@ -37,10 +37,12 @@ from anfc_jax.arm import (
     tip_position,
     tip_velocity,
 )
+from anfc_jax.batching import default_tile, shard_batch, tiled
 from anfc_jax.controllers import CONTROLLERS, CtmGains, Gains, Measurement
 from anfc_jax.controllers import anfc as _anfc
 from anfc_jax.controllers import ctm as _ctm
 from anfc_jax.metrics import finalize_metrics, init_metrics, update_metrics
+from anfc_jax.noise import sensor_noise
 from anfc_jax.reference import circle_reference
 from anfc_jax.scenario import Scenario, batch_size
 from anfc_jax.surface import SurfaceParams, normal_force, stribeck_friction
@@ -381,7 +383,7 @@ def rollout(
     intermediates stay in a CPU core's cache (`default_tile`); the results are the same.
     """
     if tile is not None and batch_size(sc) is not None and batch_size(sc) > tile:
-        return _tiled(functools.partial(
+        return tiled(functools.partial(
             rollout, controller=controller, n_steps=n_steps, integrator=integrator,
             record=record, noisy=noisy, remat=remat, segment_steps=segment_steps,
             loss_terms=loss_terms, truncate=truncate,
@@ -469,35 +471,6 @@ def rollout(
     return metrics, records
 
 
-def default_tile() -> int | None:
-    """Members per tile of a natively batched rollout on this backend: 256 on CPU, where a
-    tile's per-step intermediates (about 4 KB per member) then fit in a core's L2 cache
-    (measured: benchmarks/RESULTS.md); None (the whole batch at once) on GPUs and TPUs."""
-    return 256 if jax.default_backend() == "cpu" else None
-
-
-def _tiled(fn: Any, tile: int, sc: Scenario, gains: Any, key: Array, dt: Array,
-           transient: Array) -> tuple[dict[str, Array], dict[str, Array] | None]:  # fmt: skip
-    """fn over a stacked batch, tile by tile: padded with copies of its last member to a whole
-    number of tiles, then cut back."""
-    n = batch_size(sc)
-    n_tiles = -(-n // tile)
-    per_member_keys = jnp.ndim(key) == 2
-
-    def split(a: Array) -> Array:
-        a = jnp.concatenate([a, jnp.repeat(a[-1:], n_tiles * tile - n, axis=0)])
-        return a.reshape(n_tiles, tile, *a.shape[1:])
-
-    tiles = jax.tree_util.tree_map(split, (sc, key) if per_member_keys else sc)
-
-    def one(t: Any) -> Any:
-        sc_t, key_t = t if per_member_keys else (t, key)
-        return fn(sc_t, gains, key_t, dt, transient)
-
-    out = jax.lax.map(one, tiles)
-    return jax.tree_util.tree_map(lambda a: a.reshape(-1, *a.shape[2:])[:n], out)
-
-
 def rollout_sharded(
     sc: Scenario, gains: Any, key: Array, dt: Array, transient: Array, **statics: Any
 ) -> tuple[dict[str, Array], dict[str, Array] | None]:
@@ -517,39 +490,6 @@ def rollout_sharded(
     fn = jax.shard_map(local, mesh=mesh, in_specs=(rows, rep, key_spec, rep, rep),
                        out_specs=rows, check_vma=False)  # fmt: skip
     return fn(sc, gains, key, dt, transient)
-
-
-def _mix32(x: Array) -> Array:
-    """A 32-bit integer finaliser with full avalanche ("lowbias32", C. Wellons' hash prospector:
-    bias 0.17 of an ideal hash's 0.02 scale): x ^= x >> 16; x *= 0x7feb352d; x ^= x >> 15;
-    x *= 0x846ca68b; x ^= x >> 16, in uint32 arithmetic."""
-    x = x ^ (x >> 16)
-    x = x * jnp.uint32(0x7FEB352D)
-    x = x ^ (x >> 15)
-    x = x * jnp.uint32(0x846CA68B)
-    return x ^ (x >> 16)
-
-
-def sensor_noise(key: Array, i: Array, dtype: Any) -> tuple[Array, ...]:
-    """The four standard normal sensor-noise samples (q1, q2, q3, f_e) of step i, from `key`
-    ((2,) uint32, shared, or (B, 2), one per scenario): a counter-based stream, u_c =
-    mix(k0 ^ mix(k1 + 4 i + c)) for c = 0..3 as uniforms in (0, 1] (24 bits), two Box-Muller
-    pairs (so the tails end at 5.8 standard deviations). Explicit keys, a pure function of
-    (key, i), elementwise over the batch: about a
-    third of the arithmetic of `jax.random.normal(fold_in(key, i), (4,))` (threefry), and not
-    meant for anything but simulated sensor noise (not a cryptographic generator)."""
-    k = jnp.asarray(key, jnp.uint32)
-    k0, k1 = (k[0], k[1]) if k.ndim == 1 else (k[:, 0], k[:, 1])
-    base = k1 + jnp.asarray(i, jnp.uint32) * jnp.uint32(4)
-    u = [
-        ((_mix32(k0 ^ _mix32(base + jnp.uint32(c))) >> 8) + 1).astype(dtype) * (2.0**-24)
-        for c in range(4)
-    ]
-    out = []
-    for a, b in ((u[0], u[1]), (u[2], u[3])):
-        r = jnp.sqrt(-2.0 * jnp.log(a))
-        out += [r * jnp.cos(2.0 * np.pi * b), r * jnp.sin(2.0 * np.pi * b)]
-    return tuple(out)
 
 
 # ------------------------------------------------------------------------ public entry
@@ -736,25 +676,6 @@ def simulate_batch(
     records = {k: v[:n] for k, v in records.items()}
     derived = {k: v if k == "t" else v[:n] for k, v in derived.items()}
     return _finish(records, metrics, derived)
-
-
-def shard_batch(tree: Any) -> Any:
-    """Spread a batch (every leaf with the leading batch axis) over all local devices, each
-    holding one contiguous slice, padded with copies of the last member to a multiple of the
-    device count. The members' results do not depend on it. A no-op on one device."""
-    devices = jax.local_devices()
-    if len(devices) < 2:
-        return tree
-    rows = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
-
-    def put(a: Array) -> Array:
-        a = jnp.asarray(a)
-        pad = -a.shape[0] % len(devices)
-        if pad:
-            a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
-        return jax.device_put(a, rows)
-
-    return jax.tree_util.tree_map(put, tree)
 
 
 def _metrics_only(metrics: dict[str, Array]) -> Trajectory:

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import inspect
+import os
 import pkgutil
 import re
 import sys
@@ -257,12 +258,18 @@ def build(out: Path = DEFAULT_OUT, *, check_docs: bool = True) -> list[str]:
             template_directory=Path(tpl),
             footer_text=f"{PACKAGE} API reference",
         )
+        # pdoc hides (and warns about) a default value equal to an environment variable, in
+        # case it is a secret: `xla_flags.FUSION_FLAG` is what the package puts in XLA_FLAGS
+        flags = os.environ.pop("XLA_FLAGS", None)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
                 pdoc.pdoc(*modules, output_directory=out)
             except Exception as err:  # an import error in a module, a template error
                 return [f"pdoc failed: {type(err).__name__}: {err}"]
+            finally:
+                if flags is not None:
+                    os.environ["XLA_FLAGS"] = flags
     for w in caught:
         msg = str(w.message)
         if not _tolerated(msg):

@@ -2,7 +2,7 @@
 
 The six paper cases with their change moved to t = 0.5 s, 1.2 s of semi-implicit Euler (ANFC and
 computed torque) and RK4 (ANFC); the noise case gets the very samples JAX draws
-(`anfc_jax.sim.sensor_noise(key, i)` at step i). Stated tolerance: every metric agrees to
+(`anfc_jax.noise.sensor_noise(key, i)` at step i). Stated tolerance: every metric agrees to
 a relative 1e-8 (absolute 1e-12 in its own unit); in practice the two agree to about 1e-11. The
 JAX side runs in a subprocess because 64-bit JAX is a process-wide switch.
 """
@@ -44,7 +44,7 @@ for controller, integrator in {runs!r}:
                             record=False)
     for name, v in r.metrics.items():
         out[f"{{controller}}/{{integrator}}/{{name}}"] = np.asarray(v)
-draw = jax.jit(jax.vmap(lambda i: jnp.stack(anfc.sim.sensor_noise(key, i, jnp.float64))))
+draw = jax.jit(jax.vmap(lambda i: jnp.stack(anfc.noise.sensor_noise(key, i, jnp.float64))))
 out["noise"] = np.asarray(draw(jnp.arange(steps)))
 # the parameters exactly as JAX used them (built under 64-bit JAX, so not rounded to float32)
 out.update({{"p/" + k: v for k, v in npr.scenario_arrays(cases).items()}})

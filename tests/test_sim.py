@@ -265,7 +265,7 @@ def test_a_registered_controller_runs_through_the_generic_path(monkeypatch):
 def test_sensor_noise_is_standard_normal_and_independent():
     from scipy import stats
 
-    from anfc_jax.sim import sensor_noise
+    from anfc_jax.noise import sensor_noise
 
     keys = jax.random.split(jax.random.PRNGKey(11), 64)  # one stream per scenario
     steps = jnp.arange(2000)

@@ -314,7 +314,7 @@ def flat_step(
         + gains.Q[i] * smooth_sign(s[i], gains.boundary_layer[i])
         for i in range(3)
     )  # fmt: skip
-    # eq. (12): back from hybrid to Cartesian coordinates (the third channel pushes down, -x3)
+    # eqs (5), (11): tau = J^T f, back from hybrid coordinates (the third channel pushes down)
     tau = jacobian_transpose_apply(geometry, kin, f_h[0], f_h[1], -f_h[2])
 
     # eq. (46), one explicit Euler step: dw_i = Gamma_i s_i eta_i, dtheta_i = Phi_i s_i f_e xi_i,

@@ -14,6 +14,7 @@ product of un-normalised memberships.
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -61,17 +62,39 @@ def defuzzify(weights: Array, firing: Array) -> Array:
 # computes the same as `normalised_memberships`, up to float rounding.
 
 
-def memberships_of_scalar(x: Array, centres: Array, widths: Array) -> tuple[Array, ...]:
-    """Normalised Gaussian memberships of a scalar x (eq. 25), one per set (the first axis of
-    `centres`, `widths`; a trailing batch axis is elementwise): the softmax of the
-    log-memberships, x clipped as in `gaussian_log_membership`."""
-    c, w = [centres[j] for j in range(centres.shape[0])], [widths[j] for j in range(len(centres))]
-    reach = 1e3 * functools.reduce(jnp.maximum, w)
-    x = jnp.clip(
-        x, functools.reduce(jnp.minimum, c) - reach, functools.reduce(jnp.maximum, c) + reach
-    )
-    logs = [-0.5 * ((x - c_j) / w_j) ** 2 for c_j, w_j in zip(c, w, strict=True)]
+class ScalarSets(NamedTuple):
+    """Gaussian sets prepared for `memberships_of_scalar` (the first axis runs over the sets):
+    centres, scales 1 / (2 sigma^2), and the clip range of `gaussian_log_membership`."""
+
+    centres: Array
+    scales: Array
+    lo: Array
+    hi: Array
+
+
+def scalar_sets(centres: Array, widths: Array) -> ScalarSets:
+    """`ScalarSets` of sets along the last axis of `centres`, `widths` (computed once per
+    rollout: the divisions and reductions stay out of the time loop)."""
+    centres, widths = jnp.asarray(centres), jnp.asarray(widths)
+    reach = 1e3 * jnp.max(widths, axis=-1)
+    lo, hi = jnp.min(centres, axis=-1) - reach, jnp.max(centres, axis=-1) + reach
+    return ScalarSets(jnp.moveaxis(centres, -1, 0), jnp.moveaxis(0.5 / widths**2, -1, 0), lo, hi)
+
+
+def membership_terms(x: Array, sets: ScalarSets) -> tuple[tuple[Array, ...], Array]:
+    """(e, inv): the Gaussian memberships of a scalar x relative to the largest, e_j =
+    mu_j(x) / max_k mu_k(x), and their normaliser inv = 1 / sum_j e_j, so that the normalised
+    membership of eq. (25) is e_j * inv (the softmax of the log-memberships, x clipped as in
+    `gaussian_log_membership`). The normalisation is left to the caller so that a rule grid
+    multiplies it in once, not per rule."""
+    x = jnp.clip(x, sets.lo, sets.hi)
+    logs = [-((x - sets.centres[j]) ** 2) * sets.scales[j] for j in range(sets.centres.shape[0])]
     shift = jax.lax.stop_gradient(functools.reduce(jnp.maximum, logs))  # softmax is shift-free
-    e = [jnp.exp(log - shift) for log in logs]
-    inv = 1.0 / sum(e)
+    e = tuple(jnp.exp(log - shift) for log in logs)
+    return e, 1.0 / sum(e)
+
+
+def memberships_of_scalar(x: Array, sets: ScalarSets) -> tuple[Array, ...]:
+    """Normalised Gaussian memberships of a scalar x (eq. 25), one per set."""
+    e, inv = membership_terms(x, sets)
     return tuple(e_j * inv for e_j in e)

@@ -212,10 +212,13 @@ class _Generic:
     def __init__(self, ctrl: Any) -> None:
         self.ctrl = ctrl
 
+    def prepare(self, gains: Any, dt: Array) -> None:
+        return None
+
     def flat_init(self, model: ArmParams, gains: Any) -> Any:
         return self.ctrl.init(model, gains)
 
-    def flat_step(self, state, meas, ref, gains, dt, model, pre=None):  # noqa: ANN001, ANN201
+    def flat_step(self, state, meas, ref, gains, dt, model, pre=None, c=None):  # noqa: ANN001, ANN201
         return self.ctrl.step(state, meas, ref, gains, dt)
 
     def flat_weights(self, state: Any, n_w: int, n_t: int) -> tuple[Any, Any]:
@@ -407,12 +410,6 @@ def rollout(
     n_t = int(np.shape(getattr(gains, "theta0", np.zeros((2, 7))))[-1])
     if bshape:
         sc = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1) if a.ndim > 1 else a, sc)
-        # the gains too get the batch axis (last), once, outside the loop: every use in the step
-        # is then elementwise, so reverse mode accumulates their cotangents elementwise over
-        # the steps and sums over the batch once, instead of one reduction per use and step
-        gains = jax.tree_util.tree_map(
-            lambda a: jnp.broadcast_to(jnp.asarray(a)[..., None], jnp.shape(a) + bshape), gains
-        )
     dtype = jnp.asarray(sc.radius).dtype
 
     def batched(tree: Any) -> Any:  # per-scenario scalars -> (B,); unbatched: as they are
@@ -424,6 +421,8 @@ def rollout(
     carry0 = (batched(initial_state(sc)), batched(impl.flat_init(sc.arm, gains)),
               batched(init_metrics(dtype)), extra0)  # fmt: skip
 
+    prepared = impl.prepare(gains, dt)  # gain-derived constants, once, outside the loop
+
     def step(carry, i):
         plant, cstate, acc, extra = carry
         t = i.astype(dtype) * dt
@@ -432,7 +431,7 @@ def rollout(
         x, f_e = con[1], con[3]
         meas, pre = sense(sc, plant, con, key, i, noisy)
         ref = circle_reference(t, sc.radius, sc.angular_speed, sc.ramp_time, sc.force)
-        cmd, cstate_new = impl.flat_step(cstate, meas, ref, gains, dt, sc.arm, pre)
+        cmd, cstate_new = impl.flat_step(cstate, meas, ref, gains, dt, sc.arm, pre, prepared)
         plant_new = integrate(integrator, arm_t, surf_t, plant, cmd.tau, dt, con)
 
         ok, tau_max = runaway_check(cmd.tau, plant_new.qd, x[2])

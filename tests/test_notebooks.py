@@ -29,9 +29,10 @@ ROOT = Path(__file__).resolve().parents[1]
 NB_DIR = ROOT / "notebooks"
 NOTEBOOKS = sorted(NB_DIR.glob("[0-9][0-9]_*.py"))
 # Two lanes run concurrently; within a lane, notebooks run in order (02 reuses 01's compiled
-# six-case batch through the cache); 04 (a gradient through the closed loop) is the longest.
+# six-case batch through the cache); 04 (a gradient through the closed loop) is the longest,
+# 05 (a worst-case search) shares its lane.
 # Notebooks not named here join the shorter lane.
-LANES = (("01", "02", "03"), ("04",))
+LANES = (("01", "02", "03"), ("04", "05"))
 CELL_TIMEOUT_S = 600
 
 PRIVATE_USE = re.compile(
@@ -96,8 +97,8 @@ def executed(tmp_path_factory) -> dict[str, Any]:
     return results
 
 
-def test_there_are_four_notebooks():
-    assert [p.name[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04"]
+def test_there_are_five_notebooks():
+    assert [p.name[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04", "05"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

@@ -264,6 +264,29 @@ def _dot(weights: tuple[Array, ...], firing: tuple[Array, ...]) -> Array:
     return sum(w * f for w, f in zip(weights, firing, strict=True))
 
 
+class Prepared(NamedTuple):
+    """What `flat_step` needs of the gains beyond the gains themselves, computed once per
+    rollout, outside the time loop (measured: computing them in every step cost 10-25% of the
+    throughput, benchmarks/RESULTS.md): the prepared fuzzy sets (`fuzzy.scalar_sets`: scales,
+    clip ranges) of ||x||, each s_i, and xdot_1, xdot_2, and the low-pass factor of eq. (10)."""
+
+    norm_sets: fuzzy.ScalarSets
+    s_sets: tuple[fuzzy.ScalarSets, ...]
+    v_sets: fuzzy.ScalarSets
+    alpha: Array  # dt / (time_constant + dt)
+
+
+def prepare(gains: Gains, dt: Array) -> Prepared:
+    """The `Prepared` constants of `gains` at time step dt (s)."""
+    mf = gains.memberships
+    return Prepared(
+        norm_sets=fuzzy.scalar_sets(mf.norm_centres, mf.norm_widths),
+        s_sets=tuple(fuzzy.scalar_sets(mf.s_centres[i], mf.s_widths[i]) for i in range(3)),
+        v_sets=fuzzy.scalar_sets(mf.velocity_centres, mf.velocity_widths),
+        alpha=dt / (gains.estimator.time_constant + dt),
+    )
+
+
 def flat_step(
     flat: FlatState,
     meas: Measurement,
@@ -272,45 +295,52 @@ def flat_step(
     dt: Array,
     geometry: ArmParams,
     pre: tuple | None = None,
+    c: Prepared | None = None,
 ) -> tuple[Command, FlatState]:
-    """One control period on scalars; `pre` = (kinematics, x, xdot) of `meas` if known."""
+    """One control period on scalars; `pre` = (kinematics, x, xdot) of `meas` and `c` =
+    `prepare(gains, dt)` if the caller has them."""
+    c = prepare(gains, dt) if c is None else c
     if pre is None:
         kin = kinematics(geometry, *meas.q)
         pre = (kin, tip_position(kin), tip_velocity(geometry, kin, *meas.qd))
     kin, (x1, x2, x3), (v1, v2, v3) = pre
-    f_e, est, mf = meas.f_e, gains.estimator, gains.memberships
+    f_e, est = meas.f_e, gains.estimator
 
-    # eq. (10), guarded, then low-passed with time constant est.time_constant
+    # eq. (10), guarded, then low-passed with the time constant est.time_constant
     k_raw = stiffness_estimate(
         flat.k_hat, f_e, -x3, min_penetration=est.min_penetration, min_force=est.min_force,
         k_min=est.k_min, k_max=est.k_max,
     )  # fmt: skip
-    k_hat = flat.k_hat + dt / (est.time_constant + dt) * (k_raw - flat.k_hat)
+    k_hat = flat.k_hat + c.alpha * (k_raw - flat.k_hat)
 
     # eqs (13)-(14): hybrid error and sliding vector
     e = (ref.x_d[0] - x1, ref.x_d[1] - x2, (ref.f_d - f_e) / k_hat)
     e_dot = (ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3)
     s = tuple(e_dot[i] + gains.Lambda[i] * e[i] for i in range(3))
 
-    # eqs (24)-(27): rule firing strengths of table 1, eta_i = n(s_i) x p(||x||), row by row
-    p = fuzzy.memberships_of_scalar(jnp.sqrt(x1 * x1 + x2 * x2 + x3 * x3), mf.norm_centres,
-                                    mf.norm_widths)  # fmt: skip
-    eta = []
-    for i in range(3):
-        n_i = fuzzy.memberships_of_scalar(s[i], mf.s_centres[i], mf.s_widths[i])
-        eta.append(tuple(n_a * p_b for n_a in n_i for p_b in p))
-    # eq. (29): memberships of the tip velocity along x1, x2 (table 2)
-    xi = [fuzzy.memberships_of_scalar(v, mf.velocity_centres, mf.velocity_widths) for v in (v1, v2)]
-
-    n_r, n_v = len(eta[0]), len(xi[0])
+    # eqs (24)-(27): memberships of ||x|| and of each s_i (table 1), and eq. (29) of the tip
+    # velocity along x1, x2 (table 2), as (e, inv): normalised membership e_j * inv
+    e_p, inv_p = fuzzy.membership_terms(jnp.sqrt(x1 * x1 + x2 * x2 + x3 * x3), c.norm_sets)
+    e_n = [fuzzy.membership_terms(s[i], c.s_sets[i]) for i in range(3)]
+    e_v = [fuzzy.membership_terms(v, c.v_sets) for v in (v1, v2)]
+    n_p, n_v = len(e_p), len(e_v[0][0])
+    n_r = len(e_n[0][0]) * n_p
     w = [flat.w[i * n_r : (i + 1) * n_r] for i in range(3)]
     theta = [flat.theta[i * n_v : (i + 1) * n_v] for i in range(2)]
+
+    # eq. (25): u_i = w_i^T eta_i, the firing strength of rule (a, b) of table 1 being the
+    # product of the normalised memberships n_a(s_i) p_b(||x||): summed row by row, normalised once
+    u = [
+        sum(e_a * _dot(w[i][a * n_p : (a + 1) * n_p], e_p) for a, e_a in enumerate(e_n[i][0]))
+        * (e_n[i][1] * inv_p)
+        for i in range(3)
+    ]
     # eq. (28): friction subcompensators, f_s_hat_i = theta_i^T xi_i f_e
-    f_s_hat = tuple(_dot(theta[i], xi[i]) * f_e for i in range(2))
+    f_s_hat = tuple(_dot(theta[i], e_v[i][0]) * e_v[i][1] * f_e for i in range(2))
     # eq. (58): f_i = w_i^T eta_i + (f_s_hat_i, or f_e on the force channel) + K s + Q sgn(s)
     compensation = (*f_s_hat, f_e)
     f_h = tuple(
-        _dot(w[i], eta[i]) + compensation[i] + gains.K[i] * s[i]
+        u[i] + compensation[i] + gains.K[i] * s[i]
         + gains.Q[i] * smooth_sign(s[i], gains.boundary_layer[i])
         for i in range(3)
     )  # fmt: skip
@@ -318,16 +348,23 @@ def flat_step(
     tau = jacobian_transpose_apply(geometry, kin, f_h[0], f_h[1], -f_h[2])
 
     # eq. (46), one explicit Euler step: dw_i = Gamma_i s_i eta_i, dtheta_i = Phi_i s_i f_e xi_i,
-    # with optional sigma-leakage towards w0, theta0
+    # with optional sigma-leakage towards w0, theta0; the row factor dt Gamma_i s_i n_a once
     w0, theta0 = jnp.asarray(gains.w0), jnp.asarray(gains.theta0)
-    w_new = tuple(
-        w[i][r] + dt * (gains.Gamma[i] * s[i] * eta[i][r] - gains.leak_w[i] * (w[i][r] - w0[i, r]))
-        for i in range(3) for r in range(n_r)
-    )  # fmt: skip
-    theta_new = tuple(
-        theta[i][j] + dt * (gains.Phi[i] * s[i] * f_e * xi[i][j]
-                            - gains.leak_theta[i] * (theta[i][j] - theta0[i, j]))
-        for i in range(2) for j in range(n_v)
-    )  # fmt: skip
-    new = FlatState(w=w_new, theta=theta_new, k_hat=k_hat)
+    w_new = []
+    for i in range(3):
+        g = dt * gains.Gamma[i] * s[i] * (e_n[i][1] * inv_p)
+        leak = dt * gains.leak_w[i]
+        for a, e_a in enumerate(e_n[i][0]):
+            g_a = g * e_a
+            for b in range(n_p):
+                r = a * n_p + b
+                w_new.append(w[i][r] + (g_a * e_p[b] - leak * (w[i][r] - w0[i, r])))
+    theta_new = []
+    for i in range(2):
+        g = dt * gains.Phi[i] * s[i] * f_e * e_v[i][1]
+        leak = dt * gains.leak_theta[i]
+        for j in range(n_v):
+            t = theta[i][j]
+            theta_new.append(t + (g * e_v[i][0][j] - leak * (t - theta0[i, j])))
+    new = FlatState(w=tuple(w_new), theta=tuple(theta_new), k_hat=k_hat)
     return Command(tau=tau, s=s, k_hat=k_hat, f_s_hat=f_s_hat), new

@@ -75,6 +75,11 @@ CTM = Controller(init=init, step=step)
 # measured angles are the true ones.
 
 
+def prepare(gains: CtmGains, dt: Array) -> None:
+    """Nothing to precompute."""
+    return None
+
+
 def flat_init(model: ArmParams, gains: CtmGains) -> tuple:
     """No state."""
     return ()
@@ -93,6 +98,7 @@ def flat_step(
     dt: Array,
     model: ArmParams,
     pre: tuple | None = None,
+    c: None = None,
 ) -> tuple[Command, tuple]:
     """`step` on the nominal `model`; `pre` = (kinematics, x, xdot) of `meas` if known."""
     if pre is None:

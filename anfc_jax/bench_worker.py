@@ -127,7 +127,12 @@ def throughput(spec: dict[str, Any]) -> list[dict[str, Any]]:
         wall, cpu, walls = _timed(lambda c=compiled, a=args: c(*a)[0], spec["repeats"])
         ca = compiled.cost_analysis()
         ca = (ca[0] if isinstance(ca, list) else ca) or {}
-        per = b / n  # XLA's cost analysis: one device's program, the loop body counted once
+        # XLA's cost analysis: one device's program, a loop body counted once (the time loop's,
+        # inside the loop over tiles when the batch runs tile by tile)
+        from anfc_jax.batching import default_tile
+
+        tile = default_tile()
+        per = min(b / n, tile) if tile else b / n
         rate_min, rate_cpu = b * steps / min(walls) / 1e6, b * steps / cpu / 1e6
         detail = f"min {rate_min:.2f} M/s; cpu {rate_cpu:.2f} M/cpu-s"
         if noisy:

@@ -75,6 +75,24 @@ def configure_host_devices(n: int) -> bool:
     return True
 
 
+def add_run_arguments(p: argparse.ArgumentParser, *, config: str, resume: str, example: str
+                      ) -> None:  # fmt: skip
+    """The arguments every config-driven subcommand shares: CONFIG, --out, --resume, --quiet
+    and repeatable --set KEY=VALUE overrides."""
+    p.add_argument("config", type=Path, help=config)
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--resume", action="store_true", help=resume)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"override a config value (dotted key, TOML value), e.g. {example}; repeatable",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="anfc",

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
+
+from anfc_jax.cli import add_run_arguments
 
 EXAMPLE = """example:
   anfc falsify sweeps/falsify_smoke.toml --out runs/falsify_smoke
@@ -26,19 +27,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog=EXAMPLE,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument(
-        "config", type=Path, help="falsify config (TOML), e.g. sweeps/falsify_smoke.toml"
-    )
-    p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.add_argument("--resume", action="store_true", help="continue the search in DIR")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config value (dotted key, TOML value), e.g. --set falsify.budget=100",
+    add_run_arguments(
+        p,
+        config="falsify config (TOML), e.g. sweeps/falsify_smoke.toml",
+        resume="continue the search in DIR",
+        example="--set falsify.budget=100",
     )
     p.add_argument(
         "--margin",

@@ -53,7 +53,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -64,7 +63,7 @@ from anfc_jax.falsify.objective import OBJECTIVES, Spec
 from anfc_jax.gains_io import gains_to_dict
 from anfc_jax.scenario import Scenario
 from anfc_jax.sim import REMATS
-from anfc_jax.sweep.config import SweepConfig, apply_overrides
+from anfc_jax.sweep.config import SweepConfig, apply_overrides, read_source
 from anfc_jax.sweep.config import load_config as load_sweep_config
 
 METHODS = ("random", "sobol", "cmaes", "gradient", "hybrid")
@@ -260,17 +259,7 @@ def load_config(
       ValueError: naming the key, for any unknown key or out-of-range value.
     """
     overrides = tuple(overrides)
-    if isinstance(source, Mapping):
-        raw, root, stem = copy.deepcopy(dict(source)), Path.cwd(), "falsify"
-    else:
-        path = Path(source)
-        if not path.is_file():
-            raise ValueError(f"falsify config {str(path)!r} does not exist")
-        try:
-            raw = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as e:
-            raise ValueError(f"falsify config {str(path)!r} is not valid TOML: {e}") from None
-        root, stem = path.resolve().parent, path.stem
+    raw, root, stem = read_source(source, "falsify")
     raw = apply_overrides(raw, overrides)
     for k in raw:
         if k not in _TOP:

@@ -11,6 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from anfc_jax.cli import add_run_arguments
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the `sweep` and `report` subcommands."""
@@ -19,17 +21,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="run a Monte Carlo robustness sweep from a TOML config",
         description="Run (or --resume) a sweep: results stream to DIR chunk by chunk.",
     )
-    p.add_argument("config", type=Path, help="sweep config (TOML), e.g. sweeps/smoke.toml")
-    p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.add_argument("--resume", action="store_true", help="continue the sweep in DIR")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config value (dotted key, TOML value), e.g. --set n=1000; repeatable",
+    add_run_arguments(
+        p,
+        config="sweep config (TOML), e.g. sweeps/smoke.toml",
+        resume="continue the sweep in DIR",
+        example="--set n=1000",
     )
     p.add_argument("--coordinator", help="jax.distributed coordinator HOST:PORT")
     p.add_argument("--num-processes", type=int, help="jax.distributed process count")

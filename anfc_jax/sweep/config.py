@@ -261,6 +261,22 @@ def _controllers(v: Any, root: Path) -> tuple[ControllerSpec, ...]:
     return tuple(specs)
 
 
+def read_source(source: str | Path | Mapping[str, Any], kind: str) -> tuple[dict, Path, str]:
+    """(raw table, directory relative paths start from, name) of a config given as a TOML
+    file or as a dict (then relative to the cwd, named `kind`); a missing or malformed file is
+    a ValueError naming it as a `kind` config."""
+    if isinstance(source, Mapping):
+        return copy.deepcopy(dict(source)), Path.cwd(), kind
+    path = Path(source)
+    if not path.is_file():
+        raise ValueError(f"{kind} config {str(path)!r} does not exist")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{kind} config {str(path)!r} is not valid TOML: {e}") from None
+    return raw, path.resolve().parent, path.stem
+
+
 def load_config(
     source: str | Path | Mapping[str, Any], overrides: Iterable[str] = ()
 ) -> SweepConfig:
@@ -274,18 +290,7 @@ def load_config(
       ValueError: naming the key, for any unknown key or out-of-range value.
     """
     overrides = tuple(overrides)
-    if isinstance(source, Mapping):
-        raw, root, stem = dict(source), Path.cwd(), "sweep"
-    else:
-        path = Path(source)
-        if not path.is_file():
-            raise ValueError(f"sweep config {str(path)!r} does not exist")
-        with path.open("rb") as f:
-            try:
-                raw = tomllib.load(f)
-            except tomllib.TOMLDecodeError as e:
-                raise ValueError(f"sweep config {str(path)!r} is not valid TOML: {e}") from None
-        root, stem = path.resolve().parent, path.stem
+    raw, root, stem = read_source(source, "sweep")
     raw = apply_overrides(raw, overrides)
     for k in raw:
         if k not in DEFAULTS:

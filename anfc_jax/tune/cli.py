@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
+
+from anfc_jax.cli import add_run_arguments
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -18,17 +19,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "tuned_gains.json (for `anfc paper --gains`), tables and figures to --out."
         ),
     )
-    p.add_argument("config", type=Path, help="tuning config (TOML), e.g. sweeps/tune_smoke.toml")
-    p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
-    p.add_argument("--quiet", action="store_true", help="no progress bar or summaries")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config value, e.g. --set batch.train=8 --set stages.0.steps=5",
+    add_run_arguments(
+        p,
+        config="tuning config (TOML), e.g. sweeps/tune_smoke.toml",
+        resume="continue from DIR/checkpoint.npz",
+        example="--set batch.train=8 --set stages.0.steps=5",
     )
     p.add_argument("--no-evaluate", action="store_true", help="skip the held-out evaluation")
     p.set_defaults(run=run)

@@ -103,7 +103,10 @@ def throughput(spec: dict[str, Any]) -> list[dict[str, Any]]:
     import jax.numpy as jnp
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+    from anfc_jax.batching import default_tile
+
     jax.config.update("jax_enable_compilation_cache", False)
+    tile = default_tile()
     n = spec.get("devices", 1)
     mesh = Mesh(np.array(jax.devices()[:n]), ("batch",))
     shard, repl = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
@@ -129,9 +132,6 @@ def throughput(spec: dict[str, Any]) -> list[dict[str, Any]]:
         ca = (ca[0] if isinstance(ca, list) else ca) or {}
         # XLA's cost analysis: one device's program, a loop body counted once (the time loop's,
         # inside the loop over tiles when the batch runs tile by tile)
-        from anfc_jax.batching import default_tile
-
-        tile = default_tile()
         per = min(b / n, tile) if tile else b / n
         rate_min, rate_cpu = b * steps / min(walls) / 1e6, b * steps / cpu / 1e6
         detail = f"min {rate_min:.2f} M/s; cpu {rate_cpu:.2f} M/cpu-s"

@@ -92,9 +92,3 @@ def membership_terms(x: Array, sets: ScalarSets) -> tuple[tuple[Array, ...], Arr
     shift = jax.lax.stop_gradient(functools.reduce(jnp.maximum, logs))  # softmax is shift-free
     e = tuple(jnp.exp(log - shift) for log in logs)
     return e, 1.0 / sum(e)
-
-
-def memberships_of_scalar(x: Array, sets: ScalarSets) -> tuple[Array, ...]:
-    """Normalised Gaussian memberships of a scalar x (eq. 25), one per set."""
-    e, inv = membership_terms(x, sets)
-    return tuple(e_j * inv for e_j in e)

@@ -16,6 +16,7 @@ import sys
 
 import numpy as np
 import pytest
+from test_sweep_run import BASE, SPACE
 
 from anfc_jax.sweep import stats
 from anfc_jax.sweep.config import load_config
@@ -125,13 +126,6 @@ def test_first_order_from_given_data_on_a_sobol_sample():
 
 
 # --------------------------------------------------------------------------- designs
-
-SPACE = {
-    "surface.stiffness": {"dist": "uniform", "low": 2000.0, "high": 20000.0},
-    "mass_factor": {"dist": "uniform", "low": 0.5, "high": 3.0},
-    "noise": {"dist": "uniform", "low": 0.0, "high": 0.2},
-    "change_time": {"dist": "uniform", "low": 0.05, "high": 0.25},
-}
 
 
 @pytest.mark.parametrize("kind", ["sobol", "halton", "lhs", "saltelli", "random"])
@@ -307,18 +301,8 @@ def test_report_has_intervals_sobol_indices_and_a_tornado_chart(fake_saltelli_sw
 
 # ----------------------------------------------------------- with the simulator (tiny)
 
-SIM_BASE = {
-    "n": 24,
-    "seed": 7,
-    "chunk_size": 8,
-    "tile": 8,
-    "duration": 0.3,
-    "dt": 1e-3,
-    "transient": 0.1,
-    "controllers": ["anfc"],
-    "report": False,
-    "space": {**SPACE, "design": "sobol"},
-}
+# the layout of test_sweep_run's sweeps (ANFC only), so that its compiled chunk function serves
+SIM_BASE = {**BASE, "controllers": ["anfc"], "space": {**SPACE, "design": "sobol"}}
 FOUR_DEVICES = """
 import sys
 from anfc_jax.sweep.run import run_sweep

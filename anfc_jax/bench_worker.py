@@ -69,7 +69,7 @@ def _gains(controller: str, dtype: str) -> Any:
     import anfc_jax as anfc
     from anfc_jax._pytree import cast_floats
 
-    g = anfc.Gains.working() if controller == "anfc" else anfc.CtmGains()
+    g = anfc.controllers.registry.get(controller).default_gains()
     return cast_floats(g, jnp.dtype(dtype))
 
 

@@ -1,8 +1,9 @@
 """Reading and writing gains as JSON or TOML (what `anfc tune` writes, `anfc paper --gains` reads).
 
-File layout: a table with `controller = "anfc"` or `"ctm"` and one key per `Gains` / `CtmGains`
-field (nested tables for `memberships` and `estimator`); missing keys keep the working-preset
-(or default computed-torque) value, unknown keys are refused.
+File layout: a table with `controller = NAME` (a registered kind: "anfc", "ctm", ...) and one key
+per field of its gains class (a nested table for a nested gains dataclass, such as the ANFC's
+`memberships` and `estimator`); missing keys keep the kind's default-preset value, unknown keys
+are refused.
 """
 
 from __future__ import annotations
@@ -15,14 +16,12 @@ from typing import Any
 
 import numpy as np
 
-from anfc_jax.controllers import CtmGains, Gains, Memberships, StiffnessEstimator
-
-_NESTED = {"memberships": Memberships, "estimator": StiffnessEstimator}
+from anfc_jax.controllers import registry
 
 
-def gains_to_dict(gains: Gains | CtmGains) -> dict[str, Any]:
+def gains_to_dict(gains: Any) -> dict[str, Any]:
     """A JSON-ready dict of the gains, with a `controller` key."""
-    out: dict[str, Any] = {"controller": "anfc" if isinstance(gains, Gains) else "ctm"}
+    out: dict[str, Any] = {"controller": registry.kind_of(gains)}
     for f in dataclasses.fields(gains):
         v = getattr(gains, f.name)
         if dataclasses.is_dataclass(v):
@@ -34,13 +33,15 @@ def gains_to_dict(gains: Gains | CtmGains) -> dict[str, Any]:
     return out
 
 
-def gains_from_dict(d: dict[str, Any]) -> Gains | CtmGains:
+def gains_from_dict(d: dict[str, Any]) -> Any:
     """Inverse of `gains_to_dict`; raises ValueError naming an unknown key."""
     d = dict(d)
     controller = d.pop("controller", "anfc")
-    if controller not in ("anfc", "ctm"):
-        raise ValueError(f"gains.controller = {controller!r} is unknown: allowed anfc, ctm")
-    base = Gains.working() if controller == "anfc" else CtmGains()
+    if not isinstance(controller, str) or controller not in registry.names():
+        raise ValueError(
+            f"gains.controller = {controller!r} is unknown: allowed {', '.join(registry.names())}"
+        )
+    base = registry.get(controller).default_gains()
     names = {f.name for f in dataclasses.fields(base)}
     kwargs: dict[str, Any] = {}
     for k, v in d.items():
@@ -48,7 +49,7 @@ def gains_from_dict(d: dict[str, Any]) -> Gains | CtmGains:
             raise ValueError(
                 f"gains.{k} is not a field of {type(base).__name__}: allowed {sorted(names)}"
             )
-        if k in _NESTED:
+        if dataclasses.is_dataclass(getattr(base, k)):
             sub = getattr(base, k)
             sub_names = {f.name for f in dataclasses.fields(sub)}
             for kk in v:
@@ -62,12 +63,12 @@ def gains_from_dict(d: dict[str, Any]) -> Gains | CtmGains:
     return dataclasses.replace(base, **kwargs)
 
 
-def save_gains(gains: Gains | CtmGains, path: str | Path) -> None:
+def save_gains(gains: Any, path: str | Path) -> None:
     """Write gains as JSON."""
     Path(path).write_text(json.dumps(gains_to_dict(gains), indent=2) + "\n")
 
 
-def load_gains(path: str | Path) -> Gains | CtmGains:
+def load_gains(path: str | Path) -> Any:
     """Read gains from a .json or .toml file."""
     path = Path(path)
     try:

@@ -38,9 +38,7 @@ from anfc_jax.arm import (
     tip_velocity,
 )
 from anfc_jax.batching import default_tile, shard_batch, tiled
-from anfc_jax.controllers import CONTROLLERS, CtmGains, Gains, Measurement
-from anfc_jax.controllers import anfc as _anfc
-from anfc_jax.controllers import ctm as _ctm
+from anfc_jax.controllers import CONTROLLERS, Measurement, registry
 from anfc_jax.metrics import finalize_metrics, init_metrics, update_metrics
 from anfc_jax.noise import sensor_noise
 from anfc_jax.reference import circle_reference
@@ -226,10 +224,8 @@ class _Generic:
 
 
 def _fast(controller: str) -> Any:
-    if controller == "anfc":
-        return _anfc
-    if controller == "ctm":
-        return _ctm
+    if controller in registry.names():
+        return registry.get(controller).fast
     return _Generic(CONTROLLERS[controller])
 
 
@@ -531,14 +527,8 @@ def _check_inputs(
     tr_c = concrete(transient)
     if tr_c is None or tr_c.ndim or not (0 <= tr_c < dur_c):
         raise ValueError(f"transient = {transient} is out of range: allowed [0, duration) s")
-    expected = Gains if controller == "anfc" else CtmGains
-    if gains is None:
-        gains = Gains.working() if controller == "anfc" else CtmGains()
-    elif not isinstance(gains, expected):
-        raise ValueError(
-            f"gains for controller {controller!r} must be {expected.__name__}, "
-            f"got {type(gains).__name__}"
-        )
+    if controller in registry.names():  # else a user's `Controller` in CONTROLLERS
+        gains = registry.check_gains(controller, gains)
     return gains, int(math.floor(float(dur_c) / float(dt_c) + 1e-9)), float(tr_c)
 
 
@@ -609,8 +599,9 @@ def simulate(
     """Run one scenario in closed loop and return its trajectory and metrics.
 
     Args:
-      sc: the scenario (unbatched). controller: "anfc" or "ctm".
-      gains: `Gains` for "anfc" (None: `Gains.working()`), `CtmGains` for "ctm" (None: default).
+      sc: the scenario (unbatched). controller: a registered name (`controllers.registry`:
+        "anfc", "ctm", ...).
+      gains: that controller's gains (None: its default preset, `Gains.working()` for "anfc").
       dt: time step (s). duration: simulated time (s). key: PRNG key for sensor noise.
       integrator: "semi_implicit_euler" or "rk4". dtype: "float32" (default, fast) or "float64".
       transient: start of the metrics window (s); None: `default_transient(duration)`, the

@@ -18,7 +18,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from anfc_jax.controllers import CtmGains, Gains
+from anfc_jax.controllers import Gains, registry
 from anfc_jax.gains_io import load_gains
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.scenario import PAPER_CASES, paper_scenario, stack_scenarios
@@ -29,19 +29,31 @@ DEFAULT_CONTROLLERS = ("anfc", "anfc_paper", "ctm")
 
 
 def _controllers(gains: Any) -> dict[str, tuple[str, Any]]:
-    anfc_gains = gains if isinstance(gains, Gains) else Gains.working()
-    ctm_gains = gains if isinstance(gains, CtmGains) else CtmGains()
-    return {
-        "anfc": ("anfc", anfc_gains),
-        "anfc_paper": ("anfc", Gains.paper()),
-        "ctm": ("ctm", ctm_gains),
-    }
+    """{label: (kind, gains)}: every registered kind with its default preset (or `gains`, for
+    the kind they belong to), "anfc_paper" (the printed gains), and "KIND:PRESET" for every
+    other preset of a kind (e.g. "pid_force:tuned")."""
+    own = None if gains is None else registry.kind_of(gains)
+    table: dict[str, tuple[str, Any]] = {}
+    for name in registry.names():
+        kind = registry.get(name)
+        table[name] = (name, gains if own == name else kind.default_gains)
+        if name == "anfc":
+            table["anfc_paper"] = ("anfc", Gains.paper)
+        for preset in list(kind.presets)[1:]:
+            if not (name == "anfc" and preset == "paper"):
+                table[f"{name}:{preset}"] = (name, kind.presets[preset])
+    return table
+
+
+def controller_labels() -> tuple[str, ...]:
+    """Every label `anfc paper --controllers` accepts."""
+    return tuple(_controllers(None))
 
 
 def run_paper_study(
     out_dir: str | Path | None,
     *,
-    gains: Gains | CtmGains | None = None,
+    gains: Any = None,
     cases: tuple[str, ...] = PAPER_CASES,
     controllers: tuple[str, ...] = DEFAULT_CONTROLLERS,
     dt: float = 1e-3,
@@ -60,6 +72,7 @@ def run_paper_study(
     for c in controllers:
         if c not in table:
             raise ValueError(f"controller {c!r} is unknown: allowed {', '.join(table)}")
+    table = {c: (k, g() if callable(g) else g) for c, (k, g) in table.items() if c in controllers}
     out = None if out_dir is None else Path(out_dir)
     if out is not None:  # before the simulations: a directory that cannot be made fails fast
         try:
@@ -145,6 +158,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 
 def _run(args: argparse.Namespace) -> int:
     gains = load_gains(args.gains) if args.gains else None
+    args.controllers = [c for item in args.controllers for c in item.split(",") if c]
     print(
         f"anfc paper: {len(args.cases)} cases x {len(args.controllers)} controllers -> {args.out}"
     )
@@ -183,8 +197,8 @@ def register(sub: Any) -> None:
         "--gains",
         type=Path,
         default=None,
-        help="gains file (JSON/TOML, e.g. from `anfc tune`) replacing the working ANFC preset "
-        "(or the computed-torque gains if it says controller = 'ctm')",
+        help="gains file (JSON/TOML, e.g. from `anfc tune`) replacing the default preset of the "
+        "controller it names (controller = 'anfc': the working ANFC preset)",
     )
     p.add_argument(
         "--cases",
@@ -198,9 +212,13 @@ def register(sub: Any) -> None:
         "--controllers",
         nargs="+",
         default=list(DEFAULT_CONTROLLERS),
-        choices=DEFAULT_CONTROLLERS,
         metavar="CTRL",
-        help="anfc (working preset or --gains), anfc_paper (printed gains), ctm (default all)",
+        help="controllers to compare, space- or comma-separated: anfc (working preset or "
+        "--gains), anfc_paper (printed gains), ctm, any other registered kind (its default "
+        "preset) or KIND:PRESET (e.g. ctm_i:tuned). Default: "
+        + ",".join(DEFAULT_CONTROLLERS)
+        + "; all: "
+        + ",".join(controller_labels()),
     )
     p.add_argument("--dt", type=float, default=1e-3, help="time step in s (default 1e-3)")
     p.add_argument("--duration", type=float, default=10.0, help="simulated time in s (default 10)")

@@ -12,6 +12,7 @@ own adaptive weights w (subcontrollers) and theta (friction subcompensators).
 
 from __future__ import annotations
 
+import sys
 from typing import NamedTuple
 
 import jax
@@ -29,6 +30,7 @@ from anfc_jax.arm import (
     tip_velocity,
 )
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+from anfc_jax.controllers.registry import ControllerKind
 from anfc_jax.surface import stiffness_estimate
 
 Array = jax.Array
@@ -368,3 +370,14 @@ def flat_step(
             theta_new.append(t + (g * e_v[i][0][j] - leak * (t - theta0[i, j])))
     new = FlatState(w=tuple(w_new), theta=tuple(theta_new), k_hat=k_hat)
     return Command(tau=tau, s=s, k_hat=k_hat, f_s_hat=f_s_hat), new
+
+
+KIND = ControllerKind(
+    name="anfc",
+    gains_cls=Gains,
+    presets={"working": Gains.working, "paper": Gains.paper},
+    fast=sys.modules[__name__],
+    controller=ANFC,
+    knows="none",
+    summary="the paper's adaptive neuro-fuzzy controller (model-free, adaptive)",
+)

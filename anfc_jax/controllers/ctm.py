@@ -12,6 +12,8 @@ Then qdd_ref = J^{-1}(a - Jdot qd) and tau = M qdd_ref + C qd + G + D - J^T [0, 
 
 from __future__ import annotations
 
+import sys
+
 import jax
 import jax.numpy as jnp
 
@@ -29,6 +31,7 @@ from anfc_jax.arm import (
     tip_velocity,
 )
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+from anfc_jax.controllers.registry import ControllerKind
 
 Array = jax.Array
 
@@ -136,3 +139,14 @@ def _torque(meas, ref, gains, model, kin, x1, x2, v1, v2, v3):  # noqa: ANN001, 
     s = (ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3)
     k_nom = jnp.broadcast_to(jnp.asarray(gains.k_nominal), jnp.shape(zero))
     return Command(tau=tau, s=s, k_hat=k_nom, f_s_hat=(zero, zero)), ()
+
+
+KIND = ControllerKind(
+    name="ctm",
+    gains_cls=CtmGains,
+    presets={"default": CtmGains},
+    fast=sys.modules[__name__],
+    controller=CTM,
+    knows="nominal model",
+    summary="the paper's computed-torque baseline (nominal model, no integral action)",
+)

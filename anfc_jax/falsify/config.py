@@ -57,7 +57,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from anfc_jax.controllers import CtmGains, Gains
+from anfc_jax.controllers import registry
 from anfc_jax.falsify.box import Box, box_from_space
 from anfc_jax.falsify.objective import OBJECTIVES, Spec
 from anfc_jax.gains_io import gains_to_dict
@@ -68,7 +68,6 @@ from anfc_jax.sweep.config import load_config as load_sweep_config
 
 METHODS = ("random", "sobol", "cmaes", "gradient", "hybrid")
 GRAD_MODES = ("forward", "reverse")
-PRESETS = {"anfc": ("working", "paper"), "ctm": ("default",)}
 _COMMON = ("name", "description", "duration", "dt", "integrator", "dtype", "transient", "tile")
 _TOP = (*_COMMON, "controller", "gains", "success", "space", "falsify", "margin")
 FALSIFY_DEFAULTS: dict[str, Any] = {
@@ -138,7 +137,7 @@ class FalsifyConfig:
 
     name: str
     controller: str
-    gains: Gains | CtmGains
+    gains: Any
     gains_label: str
     sweep: SweepConfig
     box: Box
@@ -234,14 +233,14 @@ def _gains(controller: str, label: Any, root: Path) -> tuple[Any, str | None]:
     """(gains, file path or None) of a preset name or a gains file."""
     if not isinstance(label, str):
         raise ValueError("config.gains must be a preset name or a gains file path")
-    if label in PRESETS[controller]:
-        g = {"working": Gains.working, "paper": Gains.paper, "default": CtmGains}[label]()
-        return g, None
+    presets = registry.get(controller).presets
+    if label in presets:
+        return presets[label](), None
     p = Path(label) if Path(label).is_absolute() else root / label
     if not p.is_file():
         raise ValueError(
             f"config.gains = {label!r} is neither a preset of {controller!r} "
-            f"({', '.join(PRESETS[controller])}) nor a file ({str(p)!r} does not exist)"
+            f"({', '.join(presets)}) nor a file ({str(p)!r} does not exist)"
         )
     return None, str(p.resolve())
 
@@ -264,8 +263,9 @@ def load_config(
     for k in raw:
         if k not in _TOP:
             raise ValueError(f"config.{k} is unknown: allowed {', '.join(_TOP)}")
-    controller = _choice("controller", raw.get("controller", "anfc"), tuple(PRESETS))
-    gains, gains_file = _gains(controller, raw.get("gains", PRESETS[controller][0]), root)
+    controller = _choice("controller", raw.get("controller", "anfc"), registry.names())
+    default_preset = registry.get(controller).default_preset
+    gains, gains_file = _gains(controller, raw.get("gains", default_preset), root)
     sweep_raw: dict[str, Any] = {k: raw[k] for k in _COMMON if k in raw}
     sweep_raw.setdefault("name", stem)
     sweep_raw.setdefault("duration", 3.0)
@@ -302,7 +302,7 @@ def load_config(
     canonical = {
         "name": sweep.name,
         "controller": controller,
-        "gains_label": raw.get("gains", PRESETS[controller][0]),
+        "gains_label": raw.get("gains", default_preset),
         "gains": gains_to_dict(gains),
         "sweep": {k: sweep.canonical[k] for k in (*_COMMON, "success", "space")},
         "box": box.to_dict(),
@@ -313,7 +313,7 @@ def load_config(
         name=sweep.name,
         controller=controller,
         gains=gains,
-        gains_label=str(raw.get("gains", PRESETS[controller][0])),
+        gains_label=str(raw.get("gains", default_preset)),
         sweep=sweep,
         box=box,
         base=base,

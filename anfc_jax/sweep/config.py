@@ -51,7 +51,7 @@ from typing import Any
 import jax.numpy as jnp
 
 from anfc_jax._pytree import cast_floats
-from anfc_jax.controllers import CtmGains, Gains
+from anfc_jax.controllers import registry
 from anfc_jax.gains_io import gains_to_dict, load_gains
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.sweep.design import check_size
@@ -60,7 +60,6 @@ from anfc_jax.sweep.space import ParameterSpace
 INTEGRATORS = ("semi_implicit_euler", "rk4")
 DTYPES = ("float32", "float64")
 FORMATS = ("parquet", "npz")
-CONTROLLER_KINDS = ("anfc", "ctm")
 _FLOAT_METRICS = tuple(m for m in METRIC_NAMES if m != "diverged")
 DEFAULTS: dict[str, Any] = {
     "name": None,
@@ -97,7 +96,7 @@ class ControllerSpec:
         """The gains (the kind's default preset if none were given), cast to `dtype`."""
         g = self.gains
         if g is None:
-            g = Gains.working() if self.kind == "anfc" else CtmGains()
+            g = registry.get(self.kind).default_gains()
         return cast_floats(g, dtype)
 
 
@@ -239,18 +238,22 @@ def _controllers(v: Any, root: Path) -> tuple[ControllerSpec, ...]:
                     f"config.controllers.{label}.{k} is unknown: allowed controller, gains"
                 )
         kind = _choice(
-            f"controllers.{label}.controller", t.get("controller", label), CONTROLLER_KINDS
+            f"controllers.{label}.controller", t.get("controller", label), registry.names()
         )
         path = t.get("gains")
         gains = None
-        if path is not None:
+        if isinstance(path, str) and path in registry.get(kind).presets:
+            gains, path = registry.get(kind).preset(path), None
+        elif path is not None:
             if not isinstance(path, str):
-                raise ValueError(f"config.controllers.{label}.gains must be a file path")
+                raise ValueError(
+                    f"config.controllers.{label}.gains must be a preset name or a file path"
+                )
             p = Path(path) if Path(path).is_absolute() else root / path
             if not p.is_file():
                 raise ValueError(f"config.controllers.{label}.gains: no such file {str(p)!r}")
             gains = load_gains(p)
-            got = "anfc" if type(gains).__name__ == "Gains" else "ctm"
+            got = registry.kind_of(gains)
             if got != kind:
                 raise ValueError(
                     f"config.controllers.{label}.gains holds {got} gains, but the controller "

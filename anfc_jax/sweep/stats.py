@@ -633,7 +633,6 @@ def metric_gradients(
     import jax.numpy as jnp
 
     from anfc_jax._pytree import cast_floats
-    from anfc_jax.controllers import CtmGains, Gains
 
     spec = cfg.controllers[0] if label is None else {s.label: s for s in cfg.controllers}[label]
     for m in metrics:
@@ -644,9 +643,7 @@ def metric_gradients(
     sc, values, keys = cfg.space.sample_with_keys(cfg.seed, np.asarray(indices, np.int64))
     if x is None:
         x = np.stack([np.asarray(values[n], float) for n in names], axis=-1)
-    gains = spec.gains
-    if gains is None:
-        gains = Gains.working() if spec.kind == "anfc" else CtmGains()
+    gains = spec.gains_in(dtype)
     fn = _program(
         spec.kind, cfg.n_steps, cfg.integrator, cfg.space.may_be_noisy, names,
         tuple(SMOOTH[m] for m in metrics),

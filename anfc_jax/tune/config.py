@@ -19,7 +19,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from anfc_jax.controllers import CONTROLLERS, CtmGains, Gains
+from anfc_jax.controllers import registry
 from anfc_jax.gains_io import load_gains
 from anfc_jax.sim import DTYPES, INTEGRATORS
 from anfc_jax.sweep.space import ParameterSpace
@@ -78,7 +78,7 @@ class TuneConfig:
     """A validated tuning config; `raw` is the resolved dict (defaults and overrides applied)."""
 
     raw: dict[str, Any]
-    start_gains: Gains | CtmGains
+    start_gains: Any
     space: ParamSpace
     plants: ParameterSpace
     loss: LossSpec
@@ -143,20 +143,18 @@ def apply_overrides(d: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
     return d
 
 
-def _start_gains(controller: str, start: str, base_dir: Path) -> Gains | CtmGains:
-    presets = {
-        "anfc": {"paper": Gains.paper, "working": Gains.working},
-        "ctm": {"default": CtmGains},
-    }[controller]
+def _start_gains(controller: str, start: str, base_dir: Path) -> Any:
+    presets = registry.get(controller).presets
     if start in presets:
         return presets[start]()
     path = Path(start) if Path(start).exists() else base_dir / start
     if not path.exists():
         raise ValueError(f"start = {start!r} is neither a preset ({', '.join(presets)}) nor a file")
     gains = load_gains(path)
-    expected = Gains if controller == "anfc" else CtmGains
-    if not isinstance(gains, expected):
-        raise ValueError(f"start = {start!r} holds gains of the other controller")
+    if registry.kind_of(gains) != controller:
+        raise ValueError(
+            f"start = {start!r} holds {registry.kind_of(gains)} gains, not {controller} gains"
+        )
     return gains
 
 
@@ -174,8 +172,10 @@ def build_config(d: dict[str, Any], base_dir: Path = Path(".")) -> TuneConfig:
             if isinstance(v, dict) and k not in ("params", "space")
             else copy.deepcopy(d.get(k, v))
         )
-    if raw["controller"] not in CONTROLLERS:
-        raise ValueError(f"controller = {raw['controller']!r}: allowed {', '.join(CONTROLLERS)}")
+    if raw["controller"] not in registry.names():
+        raise ValueError(
+            f"controller = {raw['controller']!r}: allowed {', '.join(registry.names())}"
+        )
     if raw["integrator"] not in INTEGRATORS:
         raise ValueError(f"integrator = {raw['integrator']!r}: allowed {', '.join(INTEGRATORS)}")
     if raw["dtype"] not in DTYPES:

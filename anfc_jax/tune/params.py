@@ -1,4 +1,4 @@
-"""Parameterisation of the tuned gains: a flat vector u in a box <-> a `Gains` / `CtmGains`.
+"""Parameterisation of the tuned gains: a flat vector u in a box <-> a controller's gains.
 
 Each tuned field (a dot path into the gains dataclass, e.g. ``"K"`` or
 ``"memberships.s_widths"``) has a transform and bounds [lo, hi] on its value:
@@ -22,12 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax.controllers import CtmGains, Gains
-
 Array = jax.Array
 
 TRANSFORMS = ("log", "linear")
-_NESTED = ("memberships", "estimator")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,12 +63,12 @@ def _replace(gains: Any, name: str, value: Any) -> Any:
     return dataclasses.replace(gains, **{head: value})
 
 
-def tunable_fields(gains: Gains | CtmGains) -> tuple[str, ...]:
+def tunable_fields(gains: Any) -> tuple[str, ...]:
     """Dot paths of the fields that can be tuned (the float arrays of the gains)."""
     out = []
     for f in dataclasses.fields(gains):
         v = getattr(gains, f.name)
-        if f.name in _NESTED:
+        if dataclasses.is_dataclass(v):
             out += [f"{f.name}.{g.name}" for g in dataclasses.fields(v)]
         else:
             out.append(f.name)
@@ -85,7 +82,7 @@ class ParamSpace:
     specs: tuple[ParamSpec, ...]
 
     @classmethod
-    def build(cls, table: dict[str, dict[str, Any]], start: Gains | CtmGains) -> ParamSpace:
+    def build(cls, table: dict[str, dict[str, Any]], start: Any) -> ParamSpace:
         """Validate a config table ``{name: {transform, lo, hi}}`` against the start gains.
 
         Raises:
@@ -177,14 +174,14 @@ class ParamSpace:
             out[s.name] = jnp.exp(v) if s.transform == "log" else s.lo + (s.hi - s.lo) * v
         return out
 
-    def to_gains(self, u: Array, base: Gains | CtmGains) -> Gains | CtmGains:
+    def to_gains(self, u: Array, base: Any) -> Any:
         """`base` with the tuned fields set from u (differentiable; works on tracers)."""
         gains = base
         for name, v in self.values(u).items():
             gains = _replace(gains, name, v.astype(jnp.asarray(_get(base, name)).dtype))
         return gains
 
-    def from_gains(self, gains: Gains | CtmGains, dtype: Any = jnp.float32) -> Array:
+    def from_gains(self, gains: Any, dtype: Any = jnp.float32) -> Array:
         """The flat u of given gains (inverse of `to_gains` on the tuned fields)."""
         parts = []
         for s in self.specs:

@@ -10,6 +10,7 @@ from anfc_jax.controllers.registry import ControllerKind
 
 for _module in (_anfc, _ctm):
     registry.register(_module.KIND)
+registry.load_packaged_presets()  # anfc_jax/presets/KIND.PRESET.json (e.g. the tuned gains)
 
 CONTROLLERS = {name: registry.get(name).controller for name in registry.names()}
 

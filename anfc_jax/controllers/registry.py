@@ -11,7 +11,8 @@ all look controllers up here, so a new controller is one module plus one line in
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
+from pathlib import Path
 from types import ModuleType
 from typing import Any
 
@@ -36,7 +37,7 @@ class ControllerKind:
 
     name: str
     gains_cls: type
-    presets: Mapping[str, Callable[[], Any]]
+    presets: dict[str, Callable[[], Any]]
     fast: ModuleType
     controller: Controller
     knows: str
@@ -67,6 +68,9 @@ class ControllerKind:
 
 
 _KINDS: dict[str, ControllerKind] = {}
+# Gains files shipped with the package, loadable as presets: `presets/KIND.PRESET.json` (e.g.
+# `pid_force.tuned.json`, written by `anfc tune`); `load_packaged_presets` registers them.
+PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
 
 
 def register(kind: ControllerKind) -> ControllerKind:
@@ -108,3 +112,28 @@ def check_gains(name: str, gains: Any) -> Any:
             f"got {type(gains).__name__}"
         )
     return gains
+
+
+def _packaged(path: Path) -> Callable[[], Any]:
+    def load() -> Any:
+        from anfc_jax.gains_io import load_gains  # late: gains_io imports the controllers
+
+        return load_gains(path)
+
+    load.__doc__ = f"The gains in {path.name} (shipped with the package)."
+    return load
+
+
+def load_packaged_presets(directory: Path = PRESET_DIR) -> tuple[str, ...]:
+    """Register every `KIND.PRESET.json` in `directory` as preset PRESET of kind KIND (files of
+    unknown kinds are skipped; a file never replaces a preset defined in code). Returns the
+    "KIND:PRESET" labels added."""
+    added = []
+    for path in sorted(Path(directory).glob("*.*.json")):
+        kind_name, preset = path.name[: -len(".json")].split(".", 1)
+        kind = _KINDS.get(kind_name)
+        if kind is None or preset in kind.presets:
+            continue
+        kind.presets[preset] = _packaged(path)
+        added.append(f"{kind_name}:{preset}")
+    return tuple(added)

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
+    Kinematics,
     coriolis_vector,
     gravity_terms,
     jacobian_dot_qd,
@@ -30,7 +31,7 @@ from anfc_jax.arm import (
     tip_position,
     tip_velocity,
 )
-from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, Vec3
 from anfc_jax.controllers.registry import ControllerKind
 
 Array = jax.Array
@@ -114,13 +115,33 @@ def flat_step(
 
 
 def _torque(meas, ref, gains, model, kin, x1, x2, v1, v2, v3):  # noqa: ANN001, ANN202
+    a = hybrid_acceleration(meas, ref, gains, x1, x2, v1, v2, v3)
+    tau = computed_torque(meas, model, kin, a)
+    return command(meas, ref, gains, tau, v1, v2, v3), ()
+
+
+def hybrid_acceleration(
+    meas: Measurement, ref: Reference, gains: CtmGains, x1: Array, x2: Array, v1: Array,
+    v2: Array, v3: Array,
+) -> Vec3:  # fmt: skip
+    """The commanded Cartesian acceleration a (m/s^2) of the PD law (module docstring)."""
     kp, kd = gains.Kp, gains.Kd
-    e3 = -(ref.f_d - meas.f_e) / gains.k_nominal
-    a = (
+    e3 = hybrid_force_error(meas, ref, gains)
+    return (
         ref.xdd_d[0] + kd[0] * (ref.xd_d[0] - v1) + kp[0] * (ref.x_d[0] - x1),
         ref.xdd_d[1] + kd[1] * (ref.xd_d[1] - v2) + kp[1] * (ref.x_d[1] - x2),
         kp[2] * e3 - kd[2] * v3,
     )
+
+
+def hybrid_force_error(meas: Measurement, ref: Reference, gains: CtmGains) -> Array:
+    """e3 = -(f_d - f_e) / k_nominal (m): the x3 offset that would give f_d."""
+    return -(ref.f_d - meas.f_e) / gains.k_nominal
+
+
+def computed_torque(meas: Measurement, model: ArmParams, kin: Kinematics, a: Vec3) -> Vec3:
+    """tau = M qdd_ref + C qd + G + D - J^T [0, 0, f_e] (N m), qdd_ref = J^{-1}(a - Jdot qd),
+    on the nominal `model` at the measured angles (`kin`) and rates, a in m/s^2."""
     jdqd = jacobian_dot_qd(model, kin, *meas.qd)
     qdd = jacobian_inverse_apply(model, kin, *(a[i] - jdqd[i] for i in range(3)))
     m = mass_entries(model, kin)
@@ -130,15 +151,23 @@ def _torque(meas, ref, gains, model, kin, x1, x2, v1, v2, v3):  # noqa: ANN001, 
     dq = joint_friction_terms(model, *meas.qd)
     # J^T [0, 0, -f_e]: the contact force cancelled
     contact = (0.0, -kin.rho * meas.f_e, -model.l3 * kin.c23 * meas.f_e)
-    tau = (
+    return (
         inertial[0] + cq[0] + gq[0] + dq[0],
         inertial[1] + cq[1] + gq[1] + dq[1] + contact[1],
         inertial[2] + cq[2] + gq[2] + dq[2] + contact[2],
     )
+
+
+def command(
+    meas: Measurement, ref: Reference, gains: CtmGains, tau: Vec3, v1: Array, v2: Array,
+    v3: Array,
+) -> Command:  # fmt: skip
+    """The `Command` of torques tau with computed torque's diagnostics (velocity errors as s,
+    k_nominal as the stiffness estimate, no friction estimate)."""
     zero = jnp.zeros_like(meas.f_e)
     s = (ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3)
     k_nom = jnp.broadcast_to(jnp.asarray(gains.k_nominal), jnp.shape(zero))
-    return Command(tau=tau, s=s, k_hat=k_nom, f_s_hat=(zero, zero)), ()
+    return Command(tau=tau, s=s, k_hat=k_nom, f_s_hat=(zero, zero))
 
 
 KIND = ControllerKind(

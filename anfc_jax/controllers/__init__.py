@@ -2,13 +2,17 @@
 
 from anfc_jax.controllers import anfc as _anfc
 from anfc_jax.controllers import ctm as _ctm
+from anfc_jax.controllers import impedance as _impedance
 from anfc_jax.controllers import registry
+from anfc_jax.controllers import slotine_li as _slotine_li
 from anfc_jax.controllers.anfc import ANFC, AnfcState, Gains, Memberships, StiffnessEstimator
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
 from anfc_jax.controllers.ctm import CTM, CtmGains
+from anfc_jax.controllers.impedance import IMPEDANCE, ImpedanceGains
 from anfc_jax.controllers.registry import ControllerKind
+from anfc_jax.controllers.slotine_li import SLOTINE_LI, SlotineLiGains
 
-for _module in (_anfc, _ctm):
+for _module in (_anfc, _ctm, _impedance, _slotine_li):
     registry.register(_module.KIND)
 registry.load_packaged_presets()  # anfc_jax/presets/KIND.PRESET.json (e.g. the tuned gains)
 
@@ -24,8 +28,12 @@ __all__ = [
     "ControllerKind",
     "CtmGains",
     "Gains",
+    "IMPEDANCE",
+    "ImpedanceGains",
     "Measurement",
     "Memberships",
     "Reference",
+    "SLOTINE_LI",
+    "SlotineLiGains",
     "StiffnessEstimator",
 ]

@@ -22,7 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax._pytree import as_array_fields, check_range, concrete, pytree_dataclass
+from anfc_jax.actuators import ActuatorModel
 from anfc_jax.arm import ArmParams
+from anfc_jax.sensors import SensorModel
 from anfc_jax.surface import SurfaceParams
 
 Array = jax.Array
@@ -43,6 +45,10 @@ class Scenario:
       angle_noise_scale: joint-angle noise standard deviation per unit `noise` (rad).
       radius: circle radius (m). force: desired normal force f_d (N).
       angular_speed: final angular speed on the circle (rad/s). ramp_time: ramp-in (s).
+      sensors: encoders, estimated joint rates, force-sensor bias, lag and delay, sensing delay
+        (`anfc_jax.sensors.SensorModel`; default: the paper's exact sensors).
+      actuators: torque saturation and rate limits, motor lag, control period
+        (`anfc_jax.actuators.ActuatorModel`; default: the paper's ideal actuators at 1 step).
     """
 
     arm: ArmParams = dataclasses.field(default_factory=ArmParams)
@@ -58,6 +64,8 @@ class Scenario:
     force: Array = 10.0
     angular_speed: Array = 0.5
     ramp_time: Array = 1.0
+    sensors: SensorModel = dataclasses.field(default_factory=SensorModel)
+    actuators: ActuatorModel = dataclasses.field(default_factory=ActuatorModel)
 
     def __post_init__(self) -> None:
         as_array_fields(self)
@@ -141,9 +149,69 @@ def stack_scenarios(scenarios: list[Scenario]) -> Scenario:
     """One Scenario whose every numeric field has a leading batch axis."""
     if not scenarios:
         raise ValueError("stack_scenarios needs at least one scenario")
+    scenarios = _common_options(scenarios)
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *scenarios)
 
 
 def batch_size(sc: Scenario) -> int | None:
     """The leading batch size of a stacked scenario, or None for a single one."""
     return None if jnp.ndim(sc.radius) == 0 else int(jnp.shape(sc.radius)[0])
+
+
+def _common_options(scenarios: list[Scenario]) -> list[Scenario]:
+    """Members whose sensor or actuator options differ get the union switched on (an option at
+    its "off" value changes nothing), so that they stack into one pytree."""
+    out = list(scenarios)
+    for part in ("sensors", "actuators"):
+        union = sorted({a for sc in out for a in getattr(sc, part).active})
+        if any(list(getattr(sc, part).active) != union for sc in out):
+            out = [dataclasses.replace(sc, **{part: dataclasses.replace(
+                getattr(sc, part), enable=tuple(union))}) for sc in out]  # fmt: skip
+    return out
+
+
+# ------------------------------------------------------------- issue 14: sensors, actuators
+# Named scenarios beyond the paper's world: the nominal case with one realistic sensor,
+# actuator or timing feature each (`realistic_scenario`). Kept in one block.
+
+SENSING_CASES = (
+    "encoders",
+    "encoders_alpha_beta",
+    "force_sensor_lag",
+    "sensing_delay",
+    "torque_limited",
+    "motor_lag",
+    "control_250hz",
+)
+
+
+def sensing_scenario(name: str) -> Scenario:
+    """The nominal paper case with one sensor, actuator or timing feature (issue 14, part A).
+
+    "encoders": 4096-count encoders, rates by finite difference and a 5 ms low-pass;
+    "encoders_alpha_beta": the same encoders, rates by the alpha-beta filter;
+    "force_sensor_lag": force sensor with a 5 ms low-pass, a 2-step delay and a 0.2 N bias;
+    "sensing_delay": every sensor 2 steps late;
+    "torque_limited": |tau_j| <= 12 N m and |dtau_j/dt| <= 500 N m/s on every joint;
+    "motor_lag": a 5 ms first-order motor lag;
+    "control_250hz": the controller every 4 physics steps (250 Hz at dt = 1 ms).
+    """
+    cases = {
+        "encoders": {"sensors": SensorModel(encoder_counts=4096.0,
+                                            rate_estimator="finite_difference")},
+        "encoders_alpha_beta": {"sensors": SensorModel(encoder_counts=4096.0,
+                                                       rate_estimator="alpha_beta")},
+        "force_sensor_lag": {"sensors": SensorModel(force_time_constant=5.0e-3,
+                                                    force_delay_steps=2, force_bias=0.2)},
+        "sensing_delay": {"sensors": SensorModel(delay_steps=2)},
+        "torque_limited": {"actuators": ActuatorModel(torque_limit=12.0,
+                                                      torque_rate_limit=500.0)},
+        "motor_lag": {"actuators": ActuatorModel(motor_time_constant=5.0e-3)},
+        "control_250hz": {"actuators": ActuatorModel(control_period_steps=4)},
+    }  # fmt: skip
+    if name not in cases:
+        raise ValueError(f"scenario name {name!r} is unknown: allowed {', '.join(SENSING_CASES)}")
+    return Scenario(**cases[name])
+
+
+# --------------------------------------------------------- end issue 14: sensors, actuators

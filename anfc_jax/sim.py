@@ -22,7 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
+from anfc_jax import actuators as _act
 from anfc_jax import export_cache
+from anfc_jax import sensors as _sens
 from anfc_jax._pytree import cast_floats, concrete, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
@@ -38,7 +40,7 @@ from anfc_jax.arm import (
     tip_velocity,
 )
 from anfc_jax.batching import default_tile, shard_batch, tiled
-from anfc_jax.controllers import CONTROLLERS, Measurement, registry
+from anfc_jax.controllers import CONTROLLERS, Command, Measurement, registry
 from anfc_jax.metrics import finalize_metrics, init_metrics, update_metrics
 from anfc_jax.noise import sensor_noise
 from anfc_jax.reference import circle_reference
@@ -249,6 +251,81 @@ def sense(
     return Measurement(q=q_meas, qd=plant.qd, f_e=f_meas), pre
 
 
+def _world(sc: Scenario, impl: Any, gains: Any, dt: Array, key: Array, noisy: bool,
+           record: bool, bshape: tuple, dtype: Any) -> tuple[Any, dict[str, Any]]:  # fmt: skip
+    """The closed loop's sensor-to-torque path with `Scenario.sensors` and `.actuators` (issue
+    14): `(world_step, world0)`, where `world_step(w, cstate, plant, con, ref, i)` returns
+    (command, new controller state, applied torque, measurement, (kin, x, xdot) of it, new w)
+    and `world0` is the initial carry of that path (its filters and delay lines are filled
+    with the first reading at step 0).
+
+    Per physics step: the force low-pass and the delay lines (`sensors.physics_read`); every
+    `control_period_steps` steps (`lax.cond`, else the held command and state): encoders,
+    bias, noise (as in `sense`), the rate estimator and the controller at dt_c = period * dt;
+    then the drive and motor (`actuators.actuate`) at every step."""
+    sm, am = sc.sensors, sc.actuators
+    period = am.control_period_steps
+    dt_c = dt * period
+    prepared = impl.prepare(gains, dt_c)
+    z = jnp.zeros(bshape, dtype)
+    z3 = (z, z, z)
+    exact_pre = (sm.rate_estimator == "true" and not sm.delay_steps
+                 and "encoders" not in sm.active and not noisy)  # fmt: skip
+    w0: dict[str, Any] = {
+        "sens": _sens.init_state(sm, z3, z3, z),
+        "est": _sens.rate_init(sm, z3),
+        "act": _act.init_state(am, z3),
+    }
+    if period > 1:  # the held command (and what the record shows of its measurement)
+        w0["cmd"] = Command(tau=z3, s=z3, k_hat=z, f_s_hat=(z, z))
+        w0["rec"] = (z3, z) if record else ()
+
+    def first(i, fresh, state):  # step 0 fills a state with its first value
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(i == 0, a, b), fresh, state)
+
+    def world_step(w, cstate, plant, con, ref, i):  # noqa: ANN001, ANN202
+        kin, _, v, f_e, _ = con
+        sens = first(i, _sens.init_state(sm, plant.q, plant.qd, f_e), w["sens"])
+        (q_r, qd_r, f_r), sens = _sens.physics_read(sm, sens, plant.q, plant.qd, f_e, dt)
+
+        def control(cstate, est):
+            q_m, f_m = _sens.digitize(sm, q_r, f_r)
+            if noisy:  # the Gaussian noise of `sense`, added last
+                n = sensor_noise(key, i, dtype)
+                q_m = tuple(q_m[j] + sc.noise * sc.angle_noise_scale * n[j] for j in range(3))
+                f_m = f_m + sc.noise * sc.force * n[3]
+            est = first(i, _sens.rate_init(sm, q_m), est)
+            qd_m, est = _sens.rate_step(sm, est, q_m, qd_r, dt_c)
+            if exact_pre:
+                pre = (kin, con[1], v)
+            else:
+                kin_m = kinematics(sc.arm, *q_m)
+                pre = (kin_m, tip_position(kin_m), tip_velocity(sc.arm, kin_m, *qd_m))
+            meas = Measurement(q=q_m, qd=qd_m, f_e=f_m)
+            cmd, cstate = impl.flat_step(cstate, meas, ref, gains, dt_c, sc.arm, pre, prepared)
+            return cmd, cstate, est, ((pre[1], f_m) if record else ())
+
+        if period == 1:
+            cmd, cstate_new, est, rec = control(cstate, w["est"])
+        else:
+
+            def hold(cstate, est):
+                return w["cmd"], cstate, est, w["rec"]
+
+            cmd, cstate_new, est, rec = jax.lax.cond(i % period == 0, control, hold, cstate,
+                                                     w["est"])  # fmt: skip
+        act = first(i, _act.init_state(am, _act.saturate(am, cmd.tau)), w["act"])
+        tau, act = _act.actuate(am, act, cmd.tau, dt)
+        new = {"sens": sens, "est": est, "act": act}
+        if period > 1:
+            new["cmd"], new["rec"] = cmd, rec
+        meas_r = Measurement(q=None, qd=None, f_e=rec[1] if record else None)
+        pre_r = (None, rec[0] if record else None, None)
+        return cmd, cstate_new, tau, meas_r, pre_r, new
+
+    return world_step, w0
+
+
 def runaway_check(tau: Vec3, qd: Vec3, x3: Array) -> tuple[Array, Array]:
     """(ok, max |tau|): False once the torque, a joint rate or the penetration runs away
     (`RUNAWAY`). NaN fails every comparison, and the bounds on the torque and the joint rates
@@ -317,8 +394,9 @@ def _scan_steps(step: Any, carry0: Any, n_steps: int, remat: str, segment_steps:
 
     def segment(carry, start, length):
         if truncate:  # truncated backpropagation: the plant and controller state cut
-            plant, cstate, acc, extra = carry
-            carry = (jax.lax.stop_gradient(plant), jax.lax.stop_gradient(cstate), acc, extra)
+            plant, cstate, acc, extra, *world = carry  # world: sensor/actuator state, if any
+            carry = (jax.lax.stop_gradient(plant), jax.lax.stop_gradient(cstate), acc, extra,
+                     *jax.lax.stop_gradient(world))  # fmt: skip
         return jax.lax.scan(step, carry, start + jnp.arange(length))
 
     # an outer scan over (checkpointed) segments of an inner scan, then the remainder
@@ -418,25 +496,40 @@ def rollout(
               batched(init_metrics(dtype)), extra0)  # fmt: skip
 
     prepared = impl.prepare(gains, dt)  # gain-derived constants, once, outside the loop
+    if not (sc.sensors.ideal and sc.actuators.ideal):  # issue 14: real sensors and actuators
+        world_step, world0 = _world(sc, impl, gains, dt, key, noisy, record, bshape, dtype)
+        carry0 = (*carry0, world0)
 
     def step(carry, i):
-        plant, cstate, acc, extra = carry
+        plant, cstate, acc, extra, *world = carry
         t = i.astype(dtype) * dt
         arm_t, surf_t = sc.plant_at(t)
         con = contact(arm_t, surf_t, plant.q, plant.qd)
         x, f_e = con[1], con[3]
-        meas, pre = sense(sc, plant, con, key, i, noisy)
+        if not world:
+            meas, pre = sense(sc, plant, con, key, i, noisy)
         ref = circle_reference(t, sc.radius, sc.angular_speed, sc.ramp_time, sc.force)
-        cmd, cstate_new = impl.flat_step(cstate, meas, ref, gains, dt, sc.arm, pre, prepared)
-        plant_new = integrate(integrator, arm_t, surf_t, plant, cmd.tau, dt, con)
+        if world:  # the torque the plant receives, `tau`, may differ from the command
+            cmd, cstate_new, tau, meas, pre, world_new = world_step(world[0], cstate, plant,
+                                                                    con, ref, i)  # fmt: skip
+        else:
+            cmd, cstate_new = impl.flat_step(cstate, meas, ref, gains, dt, sc.arm, pre, prepared)
+            tau = cmd.tau
+        plant_new = integrate(integrator, arm_t, surf_t, plant, tau, dt, con)
 
         ok, tau_max = runaway_check(cmd.tau, plant_new.qd, x[2])
+        if world:  # the runaway check on the command, the peak torque on what is applied
+            tau_max = functools.reduce(jnp.maximum, [jnp.abs(a) for a in tau])
+            cmd = cmd._replace(tau=tau)
         if generic:  # a user's controller state may go non-finite on its own
             leaves = jax.tree_util.tree_leaves((plant_new, cstate_new))
             ok = ok & functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a)) for a in leaves])
         keep = ok & acc.alive  # freeze the state from the divergence on
         plant_next = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), plant_new, plant)
         cstate_next = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), cstate_new, cstate)
+        if world:
+            world = [jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), world_new,
+                                            world[0])]  # fmt: skip
 
         pos_sq = (x[0] - ref.x_d[0]) ** 2 + (x[1] - ref.x_d[1]) ** 2
         force_err = f_e - ref.f_d
@@ -453,7 +546,7 @@ def rollout(
         if record:
             out = _record_step(impl, cstate, cmd, con, pre, meas, ref, arm_t, surf_t,
                                acc_new.alive, bshape, n_w, n_t)  # fmt: skip
-        return (plant_next, cstate_next, acc_new, extra), out
+        return (plant_next, cstate_next, acc_new, extra, *world), out
 
     carry, records = _scan_steps(step, carry0, n_steps, remat, segment_steps, truncate)
     acc, extra = carry[2], carry[3]

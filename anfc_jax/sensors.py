@@ -159,9 +159,11 @@ class SensorModel:
 
 
 def quantize(q: Array, counts: Array) -> Array:
-    """An encoder's reading of angle q (rad): the nearest of `counts` counts per revolution."""
-    delta = 2.0 * np.pi / counts
-    return delta * jnp.round(q / delta)
+    """An encoder's reading of angle q (rad): the nearest of `counts` counts per revolution;
+    infinite counts read q exactly."""
+    exact = jnp.isinf(counts)
+    delta = 2.0 * np.pi / jnp.where(exact, 1.0, counts)
+    return jnp.where(exact, q, delta * jnp.round(q / delta))
 
 
 def lowpass_gain(dt: Array, time_constant: Array) -> Array:

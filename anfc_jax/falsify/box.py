@@ -169,6 +169,12 @@ def box_from_space(
         raise ValueError(f"{where}.space: the box is empty: give at least one field low and high")
     stacked = space.build(fixed, 1)
     base = jax.tree_util.tree_map(lambda a: np.asarray(a)[0], stacked)
+    # the searched fields' options switched on (a sensor or actuator option at its "off" value
+    # is compiled out, see `anfc_jax.sensors`): the structure of the box's two corners
+    ends = {n: np.asarray([lo, hi]) for n, lo, hi in zip(names, low, high, strict=True)}
+    corners = space.build({**{k: np.repeat(v, 2) for k, v in fixed.items()}, **ends}, 2)
+    base = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(corners),
+                                        jax.tree_util.tree_leaves(base))  # fmt: skip
     nominal = dict(nominal or {})
     for k in nominal:
         if k not in names:

@@ -66,7 +66,11 @@ from anfc_jax.sweep.dists import DISTRIBUTIONS, Dist, parse_spec, transform, uni
 
 __all__ = ["DESIGNS", "DISTRIBUTIONS", "Design", "Dist", "ParameterSpace", "allowed_names"]
 
-_SUB = ("arm", "surface")
+# the nested parameter groups (arm, surface, sensors, actuators, ...): their array fields are
+# addressed as "group.field"; their static fields (kinds, step counts) are not sampled
+_SUB = tuple(
+    f.name for f in dataclasses.fields(Scenario) if dataclasses.is_dataclass(f.default_factory)
+)
 _COUPLED = ("radius", "arm.l2", "arm.l3")  # the reach constraint couples these
 _NOISE_TAG = zlib.crc32(b"__noise__")
 _PICK_TAG = zlib.crc32(b"__component__")  # importance design: mixture component of a row
@@ -88,7 +92,8 @@ def allowed_names(base: Scenario | None = None) -> tuple[str, ...]:
     for f in dataclasses.fields(base):
         v = getattr(base, f.name)
         if f.name in _SUB:
-            out += [f"{f.name}.{g.name}" for g in dataclasses.fields(v)]
+            out += [f"{f.name}.{g.name}" for g in dataclasses.fields(v)
+                    if not g.metadata.get("static", False)]  # fmt: skip
         elif not dataclasses.is_dataclass(v):
             out.append(f.name)
     return (*out, "case")

@@ -93,8 +93,9 @@ class SensorModel:
       encoder_counts: encoder resolution, counts per revolution (inf: exact angles).
       rate_estimator: "true", "finite_difference" or "alpha_beta" (static).
       rate_time_constant: low-pass after the finite difference (s; 0: none).
-      alpha, beta: the alpha-beta filter's gains (dimensionless; 0 < alpha <= 1,
-        0 < beta < 4 - 2 alpha for stability; the default is near critical damping).
+      alpha, beta: the alpha-beta filter's gains (dimensionless; 0 < alpha <= 1 and
+        0 < beta < 2, inside its stability region beta < 4 - 2 alpha; the default is near
+        critical damping, beta = 2 - alpha - 2 sqrt(1 - alpha)).
       force_bias: constant offset of the force reading (N).
       force_time_constant: the force sensor's first-order lag (s; 0: none).
       force_delay_steps: the force sensor's delay (whole physics steps, static).
@@ -127,12 +128,6 @@ class SensorModel:
         check_range(own, "rate_time_constant", self.rate_time_constant, 0.0, 1.0)
         check_range(own, "alpha", self.alpha, 0.0, 1.0, lo_open=True)
         check_range(own, "beta", self.beta, 0.0, 2.0, lo_open=True, hi_open=True)
-        a, b = concrete(self.alpha), concrete(self.beta)
-        if a is not None and b is not None and np.any(b >= 4.0 - 2.0 * a):
-            raise ValueError(
-                f"{own}.beta = {np.ravel(b)[0]:g} is out of range: allowed (0, 4 - 2 alpha) "
-                f"= (0, {np.ravel(4.0 - 2.0 * a)[0]:g}) for a stable alpha-beta filter"
-            )
         check_range(own, "force_bias", self.force_bias, -1e4, 1e4)
         check_range(own, "force_time_constant", self.force_time_constant, 0.0, 10.0)
         check_steps(own, "force_delay_steps", self.force_delay_steps, 0, MAX_DELAY_STEPS)

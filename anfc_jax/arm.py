@@ -144,17 +144,53 @@ def jacobian_transpose_apply(
     )
 
 
+# Singularity-robust inverse (damped least squares: Nakamura & Hanafusa 1986, in Chiaverini's
+# 1997 form). J = R(q1) blockdiag(rho, J2) is block diagonal in cylindrical coordinates: the
+# waist block (singular value rho, zero on the waist axis: the shoulder singularity) and the
+# shoulder-elbow block J2 (det = l2 l3 s3, zero with the elbow straight or folded: the workspace
+# boundaries). Each block is damped by its own normalised manipulability mu (rho / (l2 + l3),
+# |s3|): lambda^2 = lambda_max^2 (1 - (mu / mu0)^2) for mu < mu0, else 0 (the exact inverse).
+DLS_THRESHOLD = 0.1  # mu0: |s3| < 0.1 is the elbow within 5.7 deg of straight or folded
+DLS_DAMPING = 0.05  # lambda_max (m): |J^# v| <= |v| / (2 lambda_max) on a singular block
+
+
 def jacobian_inverse_apply(
-    arm: ArmParams, k: Kinematics, v1: Array, v2: Array, v3: Array
+    arm: ArmParams,
+    k: Kinematics,
+    v1: Array,
+    v2: Array,
+    v3: Array,
+    threshold: Array = DLS_THRESHOLD,
+    damping: Array = DLS_DAMPING,
 ) -> tuple[Array, Array, Array]:
-    """J^{-1} v: the joint rates that produce tip velocity v. Singular at rho = 0 or s3 = 0."""
+    """J^# v (rad/s for v in m/s): the damped least-squares inverse J^T (J J^T + lambda^2)^{-1}
+    per block (see `DLS_THRESHOLD`). Away from the singularities (mu >= threshold) it is the
+    exact J^{-1} v, the same float operations; `damping = 0` is the exact inverse everywhere
+    (singular at rho = 0 or s3 = 0). threshold: mu0 (dimensionless); damping: lambda_max (m)."""
     v_rho = k.c1 * v1 + k.s1 * v2
+    v_t = k.c1 * v2 - k.s1 * v1
     det = arm.l2 * arm.l3 * k.s3
-    return (
-        (k.c1 * v2 - k.s1 * v1) / k.rho,
-        arm.l3 * (k.c23 * v_rho + k.s23 * v3) / det,
-        -(k.rho * v_rho + k.z * v3) / det,
-    )
+    # the waist block
+    mu_w = jnp.abs(k.rho) / (arm.l2 + arm.l3)
+    near_w = mu_w < threshold
+    lam_w = damping**2 * (1.0 - (mu_w / threshold) ** 2)
+    rho = jnp.where(near_w, 1.0, k.rho)  # the exact branch never divides by a vanishing rho
+    qd1 = jnp.where(near_w, k.rho * v_t / (k.rho**2 + lam_w), v_t / rho)
+    # the shoulder-elbow block J2 = [[-z, -l3 s23], [rho, l3 c23]]: J2^# = (det adj J2 +
+    # lambda^2 J2^T) / (det^2 + lambda^2 |J2|_F^2 + lambda^4), exactly J2^{-1} at lambda = 0
+    mu_e = jnp.abs(k.s3)
+    near_e = mu_e < threshold
+    lam_e = damping**2 * (1.0 - (mu_e / threshold) ** 2)
+    det_e = jnp.where(near_e, 1.0, det)
+    fro = k.rho**2 + k.z**2 + arm.l3**2
+    den = det**2 + lam_e * fro + lam_e**2
+    adj2 = arm.l3 * (k.c23 * v_rho + k.s23 * v3)  # (adj J2 v)_2, (adj J2 v)_3
+    adj3 = -(k.rho * v_rho + k.z * v3)
+    jt2 = -k.z * v_rho + k.rho * v3  # (J2^T v)_2, (J2^T v)_3
+    jt3 = arm.l3 * (k.c23 * v3 - k.s23 * v_rho)
+    qd2 = jnp.where(near_e, (det * adj2 + lam_e * jt2) / den, adj2 / det_e)
+    qd3 = jnp.where(near_e, (det * adj3 + lam_e * jt3) / den, adj3 / det_e)
+    return qd1, qd2, qd3
 
 
 # ------------------------------------------------------------------ dynamics, component-wise

@@ -43,7 +43,7 @@ from anfc_jax.batching import default_tile, shard_batch, tiled
 from anfc_jax.controllers import CONTROLLERS, Command, Measurement, registry
 from anfc_jax.metrics import finalize_metrics, init_metrics, update_metrics
 from anfc_jax.noise import sensor_noise
-from anfc_jax.reference import circle_reference
+from anfc_jax.paths import reference, start_point
 from anfc_jax.scenario import Scenario, batch_size
 from anfc_jax.surface import SurfaceParams, normal_force, stribeck_friction
 
@@ -187,8 +187,10 @@ def integrate(
 
 
 def initial_state(sc: Scenario) -> PlantState:
-    """At rest on the surface at (R, 0), pressed in to the static penetration f_d / k_e."""
-    x0 = jnp.stack([sc.radius, jnp.zeros_like(sc.radius), -sc.force / sc.surface.stiffness])
+    """At rest on the surface at the path's start (`paths.start_point`: (R, 0) on the circle),
+    pressed in to the static penetration f_d / k_e."""
+    x1, x2 = start_point(sc)
+    x0 = jnp.stack([x1, x2, -sc.force / sc.surface.stiffness])
     q = inverse_kinematics(sc.arm, x0)
     z = jnp.zeros_like(sc.radius)
     return PlantState(q=(q[0], q[1], q[2]), qd=(z, z, z))
@@ -369,6 +371,7 @@ def _record_step(impl: Any, cstate: Any, cmd: Any, con: tuple, pre: tuple, meas:
     return {
         "x": live(stack(x)),
         "x_des": stack((ref.x_d[0], ref.x_d[1], -ref.f_d / surf_t.stiffness)),
+        "f_des": jnp.broadcast_to(ref.f_d, jnp.shape(f_e)),
         "f_e": live(f_e),
         "tau": live(stack(cmd.tau)),
         "x_meas": live(stack(pre[1])),
@@ -508,7 +511,7 @@ def rollout(
         x, f_e = con[1], con[3]
         if not world:
             meas, pre = sense(sc, plant, con, key, i, noisy)
-        ref = circle_reference(t, sc.radius, sc.angular_speed, sc.ramp_time, sc.force)
+        ref = reference(sc, t)  # the circle's `circle_reference` by default (anfc_jax.paths)
         if world:  # the torque the plant receives, `tau`, may differ from the command
             cmd, cstate_new, tau, meas, pre, world_new = world_step(world[0], cstate, plant,
                                                                     con, ref, i)  # fmt: skip
@@ -653,10 +656,8 @@ def _derived(records: dict[str, Array], sc: Scenario, gains: Any, dt: Array, n_s
         sKs = -jnp.sum(jnp.asarray(gains.K) * s * s, axis=-1)
     else:
         sKs = jnp.zeros_like(V)
-    force = jnp.asarray(sc.force)[..., None]
     return {
         "t": jnp.arange(n_steps, dtype=dtype) * dt,
-        "f_des": jnp.broadcast_to(force, records["f_e"].shape),
         "V_s_dot": jnp.gradient(V, dt, axis=-1),
         "sKs": sKs,
     }

@@ -8,6 +8,8 @@ Position channels: a_i = xdd_di + Kd_i (xd_di - xdot_i) + Kp_i (x_di - x_i).
 Force channel, in the same hybrid error as the ANFC with the nominal stiffness k_nominal:
 e3 = -(f_d - f_e) / k_nominal (the x3 offset that would give f_d), a_3 = Kp_3 e3 - Kd_3 xdot_3.
 Then qdd_ref = J^{-1}(a - Jdot qd) and tau = M qdd_ref + C qd + G + D - J^T [0, 0, f_e].
+J^{-1} is the damped least-squares inverse `arm.jacobian_inverse_apply` (issue 14): the exact
+inverse away from the singularities, damped near them by `dls_threshold` and `dls_damping`.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ import jax.numpy as jnp
 
 from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
 from anfc_jax.arm import (
+    DLS_DAMPING,
+    DLS_THRESHOLD,
     ArmParams,
     Kinematics,
     coriolis_vector,
@@ -44,17 +48,24 @@ class CtmGains:
     Attributes:
       Kp: proportional gains (1/s^2), Kd: derivative gains (1/s), per Cartesian channel.
       k_nominal: the surface stiffness the baseline assumes (N/m).
+      dls_threshold, dls_damping: the Jacobian inverse's damping (`arm.DLS_THRESHOLD`, the
+        normalised manipulability below which it starts, and `arm.DLS_DAMPING`, lambda_max in
+        m); dls_damping = 0 is the exact inverse (unbounded at a singularity).
     """
 
     Kp: Array = (400.0, 400.0, 400.0)
     Kd: Array = (40.0, 40.0, 40.0)
     k_nominal: Array = 1.0e4
+    dls_threshold: Array = DLS_THRESHOLD
+    dls_damping: Array = DLS_DAMPING
 
     def __post_init__(self) -> None:
         as_array_fields(self)
         check_range("CtmGains", "Kp", self.Kp, 0.0, 1e9)
         check_range("CtmGains", "Kd", self.Kd, 0.0, 1e9)
         check_range("CtmGains", "k_nominal", self.k_nominal, 0.0, 1e9, lo_open=True)
+        check_range("CtmGains", "dls_threshold", self.dls_threshold, 0.0, 1.0, lo_open=True)
+        check_range("CtmGains", "dls_damping", self.dls_damping, 0.0, 1.0)
 
 
 def init(model: ArmParams, gains: CtmGains) -> ArmParams:
@@ -116,7 +127,7 @@ def flat_step(
 
 def _torque(meas, ref, gains, model, kin, x1, x2, v1, v2, v3):  # noqa: ANN001, ANN202
     a = hybrid_acceleration(meas, ref, gains, x1, x2, v1, v2, v3)
-    tau = computed_torque(meas, model, kin, a)
+    tau = computed_torque(meas, model, kin, a, gains.dls_threshold, gains.dls_damping)
     return command(meas, ref, gains, tau, v1, v2, v3), ()
 
 
@@ -139,11 +150,16 @@ def hybrid_force_error(meas: Measurement, ref: Reference, gains: CtmGains) -> Ar
     return -(ref.f_d - meas.f_e) / gains.k_nominal
 
 
-def computed_torque(meas: Measurement, model: ArmParams, kin: Kinematics, a: Vec3) -> Vec3:
+def computed_torque(
+    meas: Measurement, model: ArmParams, kin: Kinematics, a: Vec3,
+    dls_threshold: Array = DLS_THRESHOLD, dls_damping: Array = DLS_DAMPING,
+) -> Vec3:  # fmt: skip
     """tau = M qdd_ref + C qd + G + D - J^T [0, 0, f_e] (N m), qdd_ref = J^{-1}(a - Jdot qd),
-    on the nominal `model` at the measured angles (`kin`) and rates, a in m/s^2."""
+    on the nominal `model` at the measured angles (`kin`) and rates, a in m/s^2; J^{-1} damped
+    near the singularities (`arm.jacobian_inverse_apply` with dls_threshold, dls_damping)."""
     jdqd = jacobian_dot_qd(model, kin, *meas.qd)
-    qdd = jacobian_inverse_apply(model, kin, *(a[i] - jdqd[i] for i in range(3)))
+    qdd = jacobian_inverse_apply(model, kin, *(a[i] - jdqd[i] for i in range(3)),
+                                 dls_threshold, dls_damping)  # fmt: skip
     m = mass_entries(model, kin)
     inertial = (m.m11 * qdd[0], m.m22 * qdd[1] + m.m23 * qdd[2], m.m23 * qdd[1] + m.m33 * qdd[2])
     cq = coriolis_vector(model, kin, *meas.qd)

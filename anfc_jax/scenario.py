@@ -26,7 +26,7 @@ from anfc_jax.actuators import ActuatorModel
 from anfc_jax.arm import ArmParams
 from anfc_jax.paths import ForceProfile, PathSpec, fourier_from_waypoints, path_radius_range
 from anfc_jax.sensors import SensorModel
-from anfc_jax.surface import SurfaceParams
+from anfc_jax.surface import SurfaceParams, nominal_surface
 
 Array = jax.Array
 
@@ -50,6 +50,11 @@ class Scenario:
         `radius`); every kind runs on the phase of `angular_speed` and `ramp_time`.
       force_profile: f_d over time from `force` at t = 0 (`anfc_jax.paths.ForceProfile`;
         default: constant). `force` also scales the force-sensor noise.
+      tilt_error, radius_error, offset_error: the controller's surface model errors (rad, m,
+        m): its nominal surface (`Scenario.nominal_surface`) is the true `surface` tilted,
+        resized and raised by these, anchored at the path's start (`anfc_jax.surface.
+        nominal_surface`). A flat surface with a tilt or offset error is read as a "plane";
+        radius_error applies to spheres and cylinders only.
       sensors: encoders, estimated joint rates, force-sensor bias, lag and delay, sensing delay
         (`anfc_jax.sensors.SensorModel`; default: the paper's exact sensors).
       actuators: torque saturation and rate limits, motor lag, control period
@@ -71,6 +76,9 @@ class Scenario:
     ramp_time: Array = 1.0
     path: PathSpec = dataclasses.field(default_factory=PathSpec)
     force_profile: ForceProfile = dataclasses.field(default_factory=ForceProfile)
+    tilt_error: Array = 0.0
+    radius_error: Array = 0.0
+    offset_error: Array = 0.0
     sensors: SensorModel = dataclasses.field(default_factory=SensorModel)
     actuators: ActuatorModel = dataclasses.field(default_factory=ActuatorModel)
 
@@ -90,6 +98,7 @@ class Scenario:
         check_range("Scenario", "angular_speed", self.angular_speed, 0.0, 10.0)
         check_range("Scenario", "ramp_time", self.ramp_time, 0.0, 1e3)
         _check_reach(self)
+        _check_surface_model(self)
 
     def plant_at(self, t: Array) -> tuple[ArmParams, SurfaceParams]:
         """The true arm and surface at time t (s): factors applied from change_time on."""
@@ -120,6 +129,47 @@ class Scenario:
             g2=self.surface.g2 * fs,
         )
         return arm, surface
+
+    def nominal_surface(self) -> SurfaceParams:
+        """The controller's model of the surface: the true one (before any change) with the
+        model errors `tilt_error`, `radius_error`, `offset_error`, anchored at the path's start
+        (`anfc_jax.paths.start_point`; `anfc_jax.surface.nominal_surface`). The flat default:
+        the surface itself."""
+        from anfc_jax.paths import start_point
+
+        start = start_point(self)
+        return nominal_surface(self.surface, start, self.tilt_error, self.radius_error,
+                               self.offset_error)  # fmt: skip
+
+
+def _check_surface_model(sc: Scenario) -> None:
+    """The nominal surface's errors: ranges, the kinds they apply to, flat -> plane."""
+    check_range("Scenario", "tilt_error", sc.tilt_error, -0.5, 0.5)
+    check_range("Scenario", "radius_error", sc.radius_error, -10.0, 10.0)
+    check_range("Scenario", "offset_error", sc.offset_error, -0.1, 0.1)
+    kind = sc.surface.kind
+    errs = {n: concrete(getattr(sc, n)) for n in ("tilt_error", "radius_error", "offset_error")}
+    nonzero = {n for n, v in errs.items() if v is not None and np.any(v != 0.0)}
+    if "radius_error" in nonzero and kind not in ("sphere", "cylinder"):
+        raise ValueError(f"Scenario.radius_error = {np.ravel(errs['radius_error'])[0]:g} is out "
+                         f"of range for a {kind!r} surface: allowed 0 (spheres and cylinders "
+                         "only)")  # fmt: skip
+    if "tilt_error" in nonzero and kind not in ("flat", "plane"):
+        raise ValueError(f"Scenario.tilt_error = {np.ravel(errs['tilt_error'])[0]:g} is out of "
+                         f"range for a {kind!r} surface: allowed 0 (planes only)")  # fmt: skip
+    r, dr = concrete(sc.surface.shape_radius), errs["radius_error"]
+    curved = kind in ("sphere", "cylinder")
+    if curved and r is not None and dr is not None and np.any(r + dr < 0.05):
+        raise ValueError(f"Scenario.radius_error = {np.min(dr):g} is out of range: allowed "
+                         "shape_radius + radius_error >= 0.05 m")  # fmt: skip
+    tilt = concrete(sc.surface.tilt)
+    if tilt is not None and errs["tilt_error"] is not None and np.any(
+        np.abs(tilt + errs["tilt_error"]) > 1.0
+    ):
+        raise ValueError("Scenario.tilt_error is out of range: allowed |surface.tilt + "
+                         "tilt_error| <= 1 rad")  # fmt: skip
+    if kind == "flat" and nonzero & {"tilt_error", "offset_error"}:
+        object.__setattr__(sc, "surface", dataclasses.replace(sc.surface, kind="plane"))
 
 
 def _check_reach(sc: Scenario) -> None:
@@ -174,6 +224,10 @@ def stack_scenarios(scenarios: list[Scenario]) -> Scenario:
     """One Scenario whose every numeric field has a leading batch axis."""
     if not scenarios:
         raise ValueError("stack_scenarios needs at least one scenario")
+    kinds = {(sc.surface.kind, sc.surface.concave) for sc in scenarios}
+    if len(kinds) > 1:  # static: one compiled program per surface shape
+        raise ValueError(f"stack_scenarios: surface.kind (and concave) must be the same in every "
+                         f"member, got {sorted(kinds)}")  # fmt: skip
     scenarios = _common_options(scenarios)
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *scenarios)
 
@@ -307,3 +361,62 @@ def sensing_scenario(name: str) -> Scenario:
 
 
 # --------------------------------------------------------- end issue 14: sensors, actuators
+
+
+# ---------------------------------------------------------------- issue 14: surfaces
+# Named scenarios on curved and tilted surfaces, and with a wrong surface model: the nominal
+# paper case (10 N on the R = 1 m circle) on another surface (`surface_scenario`). Kept in one
+# block. Each shape is placed so that the path's start (1, 0) lies on it: the arm starts there.
+
+SURFACE_CASES = (
+    "tilted_5deg",
+    "tilt_error_0p1deg",
+    "tilt_error_2deg",
+    "tilted_5deg_tilt_error_2deg",
+    "sphere_convex",
+    "sphere_concave",
+    "cylinder_convex",
+    "cylinder_concave",
+    "radius_error_sphere",
+    "wavy",
+)
+
+
+def surface_scenario(name: str) -> Scenario:
+    """The nominal paper case on one of the `SURFACE_CASES` surfaces (issue 14, part B).
+
+    "tilted_5deg": a plane through the origin, its normal 5 deg from vertical, leaning towards
+    +x1 (the path climbs and falls by 8.7 cm); "tilt_error_0p1deg", "tilt_error_2deg": the flat
+    surface, the controller's model tilted 0.1 or 2 deg (towards +x1, anchored at the start:
+    3.5 mm or 7 cm wrong across the circle); "tilted_5deg_tilt_error_2deg": both;
+    "sphere_convex" / "sphere_concave": a dome / a bowl of radius 10 m whose top / bottom is the
+    path's start (the far side of the circle is 20 cm lower / higher); "cylinder_convex" /
+    "cylinder_concave": a horizontal rod / trough of radius 5 m, axis along x1 through x2 = 0
+    (10 cm lower / higher at x2 = +-1); "radius_error_sphere": the dome, modelled with radius
+    8 m; "wavy": x3 = 1 cm sin(10 x1) (slope 0.1).
+    """
+    deg = np.pi / 180.0
+    cases = {
+        "tilted_5deg": dict(surface=SurfaceParams(kind="plane", tilt=5 * deg)),
+        "tilt_error_0p1deg": dict(tilt_error=0.1 * deg),
+        "tilt_error_2deg": dict(tilt_error=2 * deg),
+        "tilted_5deg_tilt_error_2deg": dict(surface=SurfaceParams(kind="plane", tilt=5 * deg),
+                                            tilt_error=2 * deg),
+        "sphere_convex": dict(surface=SurfaceParams(kind="sphere", centre=(1.0, 0.0, -10.0),
+                                                    shape_radius=10.0)),
+        "sphere_concave": dict(surface=SurfaceParams(kind="sphere", concave=True,
+                                                     centre=(1.0, 0.0, 10.0), shape_radius=10.0)),
+        "cylinder_convex": dict(surface=SurfaceParams(kind="cylinder", centre=(0.0, 0.0, -5.0),
+                                                      shape_radius=5.0)),
+        "cylinder_concave": dict(surface=SurfaceParams(kind="cylinder", concave=True,
+                                                       centre=(0.0, 0.0, 5.0), shape_radius=5.0)),
+        "radius_error_sphere": dict(surface=SurfaceParams(kind="sphere", centre=(1.0, 0.0, -10.0),
+                                                          shape_radius=10.0), radius_error=-2.0),
+        "wavy": dict(surface=SurfaceParams(kind="wavy", amplitude=0.01, wavenumber=10.0)),
+    }  # fmt: skip
+    if name not in cases:
+        raise ValueError(f"scenario name {name!r} is unknown: allowed {', '.join(SURFACE_CASES)}")
+    return Scenario(**cases[name])
+
+
+# ------------------------------------------------------------ end issue 14: surfaces

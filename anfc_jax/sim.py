@@ -41,11 +41,23 @@ from anfc_jax.arm import (
 )
 from anfc_jax.batching import default_tile, shard_batch, tiled
 from anfc_jax.controllers import CONTROLLERS, Command, Measurement, registry
+from anfc_jax.controllers.base import SurfaceFrame
 from anfc_jax.metrics import finalize_metrics, init_metrics, update_metrics
 from anfc_jax.noise import sensor_noise
 from anfc_jax.paths import reference, start_point
 from anfc_jax.scenario import Scenario, batch_size
-from anfc_jax.surface import SurfaceParams, normal_force, stribeck_friction
+from anfc_jax.surface import (
+    SurfaceContact,
+    SurfaceParams,
+    contact_tip_force,
+    depth_and_normal,
+    lift,
+    normal_force,
+    stribeck_friction,
+    surface_contact,
+    surface_height,
+    tangents,
+)
 
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]
@@ -117,10 +129,16 @@ def contact(
     arm: ArmParams, surface: SurfaceParams, q: Vec3, qd: Vec3
 ) -> tuple[Any, Vec3, Vec3, Array, tuple[Array, Array]]:
     """Kinematics, tip position (m) and velocity (m/s), normal force f_e (N, eq. 8) and surface
-    friction f_s (N, eq. 9) at joint angles q (rad) and rates qd (rad/s)."""
+    friction f_s (N, eq. 9) at joint angles q (rad) and rates qd (rad/s).
+
+    On the flat surface f_s = (f_s1, f_s2) along x1, x2; on any other `SurfaceParams.kind` it is
+    a `anfc_jax.surface.SurfaceContact` (friction along the local tangents t1, t2, the normal
+    and the penetration along it), whose [0], [1] are the friction along t1, t2."""
     kin = kinematics(arm, *q)
     x = tip_position(kin)
     v = tip_velocity(arm, kin, *qd)
+    if surface.kind != "flat":  # issue 14: the true local normal and tangent plane
+        return (kin, x, v, *surface_contact(surface, x, v))
     f_e = normal_force(surface, x[2], v[2])
     f_s = stribeck_friction(surface, v[0], v[1], f_e)
     return kin, x, v, f_e, f_s
@@ -139,7 +157,9 @@ def _acceleration(
     """qdd; with `implicit_dt`, the joint friction is taken linearly implicitly over that step:
     (M + dt dD/dqd) qdd = rhs, so that qd + dt qdd is a backward-Euler step in the friction."""
     kin, _, _, f_e, f_s = con
-    rhs = joint_force_balance(arm, kin, qd, tau, (-f_s[0], -f_s[1], f_e))
+    force = contact_tip_force(f_e, f_s) if isinstance(f_s, SurfaceContact) else (
+        -f_s[0], -f_s[1], f_e)  # fmt: skip
+    rhs = joint_force_balance(arm, kin, qd, tau, force)
     m = mass_entries(arm, kin)
     if implicit_dt is not None:
         m = damped_mass(m, implicit_dt, joint_friction_slopes(arm, *qd))
@@ -191,6 +211,11 @@ def initial_state(sc: Scenario) -> PlantState:
     pressed in to the static penetration f_d / k_e."""
     x1, x2 = start_point(sc)
     x0 = jnp.stack([x1, x2, -sc.force / sc.surface.stiffness])
+    if sc.surface.kind != "flat":  # on the true surface above the start, along its normal
+        p = (x1, x2, surface_height(sc.surface, x1, x2))
+        _, n = depth_and_normal(sc.surface, p)
+        depth = sc.force / sc.surface.stiffness
+        x0 = jnp.stack([p[i] - depth * n[i] for i in range(3)])
     q = inverse_kinematics(sc.arm, x0)
     z = jnp.zeros_like(sc.radius)
     return PlantState(q=(q[0], q[1], q[2]), qd=(z, z, z))
@@ -354,6 +379,82 @@ def _loss_step(extra: tuple, counted: Array, pos_sq: Array, force_err: Array, ta
     return tuple(e + jnp.where(counted, v, 0.0) for e, v in zip(extra, terms, strict=True))
 
 
+# ------------------------------------------------------- issue 14: surfaces and their frame
+
+
+def desired_point(surface: SurfaceParams, ref: Any) -> Vec3:
+    """The recorded `x_des` (m): the path point projected vertically onto the true surface and
+    pressed in along its normal to the depth f_d / k_e at which the surface gives f_d (on the
+    flat surface (x_d1, x_d2, -f_d / k_e))."""
+    if surface.kind == "flat":
+        return ref.x_d[0], ref.x_d[1], -ref.f_d / surface.stiffness
+    p = (ref.x_d[0], ref.x_d[1], surface_height(surface, ref.x_d[0], ref.x_d[1]))
+    _, n = depth_and_normal(surface, p)
+    depth = ref.f_d / surface.stiffness
+    return tuple(p[i] - depth * n[i] for i in range(3))
+
+
+def _tangential_error_sq(surface: SurfaceParams, con: tuple, ref: Any) -> Array:
+    """|e - (e.n) n|^2 (m^2) for e = `desired_point` - x and n the true normal at the tip: the
+    position error in the tangent plane (on the flat surface, the x1-x2 distance)."""
+    x, n = con[1], con[4].normal
+    e = tuple(d - xi for d, xi in zip(desired_point(surface, ref), x, strict=True))
+    e_n = e[0] * n[0] + e[1] * n[1] + e[2] * n[2]
+    return e[0] ** 2 + e[1] ** 2 + e[2] ** 2 - e_n * e_n
+
+
+def _height(con: tuple) -> Array:
+    """The tip's height above the true surface (m): x3 on the flat one, -penetration else."""
+    return -con[4].depth if isinstance(con[4], SurfaceContact) else con[1][2]
+
+
+def surface_frame(nominal: SurfaceParams, x: Vec3, ref: Any) -> SurfaceFrame:
+    """The controller's nominal `SurfaceFrame` at the measured tip x (m): the normal, tangents
+    and penetration there, and the path point lifted onto the nominal surface."""
+    depth, n = depth_and_normal(nominal, x)
+    t1, t2 = tangents(n)
+    x_d, xd_d, xdd_d = lift(nominal, ref.x_d, ref.xd_d, ref.xdd_d)
+    return SurfaceFrame(normal=n, t1=t1, t2=t2, depth=depth, x_d=x_d, xd_d=xd_d, xdd_d=xdd_d)
+
+
+class _Framed:
+    """A fast path (see `_fast`) whose step is given the nominal `SurfaceFrame` at the measured
+    tip in `Reference.frame` (a non-flat surface; the controller supports frames)."""
+
+    def __init__(self, impl: Any, nominal: SurfaceParams) -> None:
+        self.impl, self.nominal = impl, nominal
+
+    def prepare(self, gains: Any, dt: Array) -> Any:
+        return self.impl.prepare(gains, dt)
+
+    def flat_init(self, model: ArmParams, gains: Any) -> Any:
+        return self.impl.flat_init(model, gains)
+
+    def flat_weights(self, state: Any, n_w: int, n_t: int) -> tuple[Any, Any]:
+        return self.impl.flat_weights(state, n_w, n_t)
+
+    def flat_step(self, state, meas, ref, gains, dt, model, pre=None, c=None):  # noqa: ANN001, ANN201
+        if pre is None:
+            kin = kinematics(model, *meas.q)
+            pre = (kin, tip_position(kin), tip_velocity(model, kin, *meas.qd))
+        ref = ref._replace(frame=surface_frame(self.nominal, pre[1], ref))
+        return self.impl.flat_step(state, meas, ref, gains, dt, model, pre, c)
+
+
+def _check_surface_frame(controller: str, surface: SurfaceParams) -> None:
+    """A non-flat surface needs a controller that works in the surface frame (before tracing)."""
+    if surface.kind == "flat":
+        return
+    names = registry.names()
+    if controller not in names or not registry.get(controller).supports_surface_frame:
+        ok = [n for n in names if registry.get(n).supports_surface_frame]
+        raise ValueError(
+            f"controller {controller!r} does not support a non-flat surface (surface.kind = "
+            f"{surface.kind!r}): allowed kind 'flat', or a controller with a surface frame: "
+            f"{', '.join(ok)}"
+        )
+
+
 def _record_step(impl: Any, cstate: Any, cmd: Any, con: tuple, pre: tuple, meas: Measurement,
                  ref: Any, arm_t: ArmParams, surf_t: SurfaceParams, alive: Array,
                  bshape: tuple, n_w: int, n_t: int) -> dict[str, Array]:  # fmt: skip
@@ -368,22 +469,26 @@ def _record_step(impl: Any, cstate: Any, cmd: Any, con: tuple, pre: tuple, meas:
         return jnp.stack(xs, axis=-1)
 
     w, theta = impl.flat_weights(cstate, n_w, n_t)
+    s_cart = (cmd.s[0], cmd.s[1], -cmd.s[2])
+    if isinstance(f_s, SurfaceContact):  # issue 14: s along the true tangents and normal
+        s_cart = tuple(cmd.s[0] * f_s.t1[i] + cmd.s[1] * f_s.t2[i] - cmd.s[2] * f_s.normal[i]
+                       for i in range(3))  # fmt: skip
     return {
         "x": live(stack(x)),
-        "x_des": stack((ref.x_d[0], ref.x_d[1], -ref.f_d / surf_t.stiffness)),
+        "x_des": stack(desired_point(surf_t, ref)),
         "f_des": jnp.broadcast_to(ref.f_d, jnp.shape(f_e)),
         "f_e": live(f_e),
         "tau": live(stack(cmd.tau)),
         "x_meas": live(stack(pre[1])),
         "f_meas": live(meas.f_e),
-        "f_s": live(stack(f_s)),
+        "f_s": live(stack(f_s[:2])),
         "f_s_hat": live(stack(cmd.f_s_hat)),
         "k_hat": live(cmd.k_hat),
         "stiffness": surf_t.stiffness,
         "s": live(stack(cmd.s)),
         "w": live(jnp.zeros(bshape + (3, n_w), dtype) if w is None else w),
         "theta": live(jnp.zeros(bshape + (2, n_t), dtype) if theta is None else theta),
-        "V_s": live(cartesian_energy(arm_t, kin, (cmd.s[0], cmd.s[1], -cmd.s[2]))),
+        "V_s": live(cartesian_energy(arm_t, kin, s_cart)),
     }
 
 
@@ -473,6 +578,7 @@ def rollout(
     if int(segment_steps) < 1:
         raise ValueError(f"segment_steps = {segment_steps} is out of range: allowed >= 1")
     impl = _fast(controller)
+    _check_surface_frame(controller, sc.surface)
     generic = isinstance(impl, _Generic)
     bshape = () if batch_size(sc) is None else (batch_size(sc),)
     if bshape and generic:
@@ -488,6 +594,8 @@ def rollout(
     if bshape:
         sc = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1) if a.ndim > 1 else a, sc)
     dtype = jnp.asarray(sc.radius).dtype
+    if sc.surface.kind != "flat":  # issue 14: the controller works in its nominal surface frame
+        impl = _Framed(impl, sc.nominal_surface())
 
     def batched(tree: Any) -> Any:  # per-scenario scalars -> (B,); unbatched: as they are
         if not bshape:
@@ -520,7 +628,7 @@ def rollout(
             tau = cmd.tau
         plant_new = integrate(integrator, arm_t, surf_t, plant, tau, dt, con)
 
-        ok, tau_max = runaway_check(cmd.tau, plant_new.qd, x[2])
+        ok, tau_max = runaway_check(cmd.tau, plant_new.qd, _height(con))
         if world:  # the runaway check on the command, the peak torque on what is applied
             tau_max = functools.reduce(jnp.maximum, [jnp.abs(a) for a in tau])
             cmd = cmd._replace(tau=tau)
@@ -534,7 +642,10 @@ def rollout(
             world = [jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), world_new,
                                             world[0])]  # fmt: skip
 
-        pos_sq = (x[0] - ref.x_d[0]) ** 2 + (x[1] - ref.x_d[1]) ** 2
+        if isinstance(con[4], SurfaceContact):  # issue 14: tangential, to the true surface
+            pos_sq = _tangential_error_sq(surf_t, con, ref)
+        else:
+            pos_sq = (x[0] - ref.x_d[0]) ** 2 + (x[1] - ref.x_d[1]) ** 2
         force_err = f_e - ref.f_d
         if loss_terms:  # the loss terms carry the gradient, the metrics none
             pos_sq_m, force_err_m = jax.lax.stop_gradient((pos_sq, force_err))
@@ -544,7 +655,8 @@ def rollout(
                                  tau_max, ok)  # fmt: skip
         if loss_terms:
             counted = acc_new.alive & (t >= transient)  # the metrics' window
-            extra = _loss_step(extra, counted, pos_sq, force_err, cmd.tau, x[2], surf_t.stiffness)
+            extra = _loss_step(extra, counted, pos_sq, force_err, cmd.tau, _height(con),
+                               surf_t.stiffness)  # fmt: skip
         out = None
         if record:
             out = _record_step(impl, cstate, cmd, con, pre, meas, ref, arm_t, surf_t,

@@ -307,24 +307,36 @@ def flat_step(
         pre = (kin, tip_position(kin), tip_velocity(geometry, kin, *meas.qd))
     kin, (x1, x2, x3), (v1, v2, v3) = pre
     f_e, est = meas.f_e, gains.estimator
+    # the surface frame (issue 14): None is the flat surface, x3 up, penetration -x3; else the
+    # hybrid coordinates are (t1, t2, -n) of the nominal frame at the measured tip
+    fr = getattr(ref, "frame", None)
+    pen = -x3 if fr is None else fr.depth
 
     # eq. (10), guarded, then low-passed with the time constant est.time_constant
     k_raw = stiffness_estimate(
-        flat.k_hat, f_e, -x3, min_penetration=est.min_penetration, min_force=est.min_force,
+        flat.k_hat, f_e, pen, min_penetration=est.min_penetration, min_force=est.min_force,
         k_min=est.k_min, k_max=est.k_max,
     )  # fmt: skip
     k_hat = flat.k_hat + c.alpha * (k_raw - flat.k_hat)
 
     # eqs (13)-(14): hybrid error and sliding vector
-    e = (ref.x_d[0] - x1, ref.x_d[1] - x2, (ref.f_d - f_e) / k_hat)
-    e_dot = (ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3)
+    if fr is None:
+        e = (ref.x_d[0] - x1, ref.x_d[1] - x2, (ref.f_d - f_e) / k_hat)
+        e_dot = (ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3)
+        v_t = (v1, v2)
+    else:  # tangential errors to the desired point on the nominal surface; de3/dt = v.n
+        dx = (fr.x_d[0] - x1, fr.x_d[1] - x2, fr.x_d[2] - x3)
+        dv = (fr.xd_d[0] - v1, fr.xd_d[1] - v2, fr.xd_d[2] - v3)
+        e = (_dot(dx, fr.t1), _dot(dx, fr.t2), (ref.f_d - f_e) / k_hat)
+        e_dot = (_dot(dv, fr.t1), _dot(dv, fr.t2), _dot((v1, v2, v3), fr.normal))
+        v_t = (_dot((v1, v2, v3), fr.t1), _dot((v1, v2, v3), fr.t2))
     s = tuple(e_dot[i] + gains.Lambda[i] * e[i] for i in range(3))
 
     # eqs (24)-(27): memberships of ||x|| and of each s_i (table 1), and eq. (29) of the tip
     # velocity along x1, x2 (table 2), as (e, inv): normalised membership e_j * inv
     e_p, inv_p = fuzzy.membership_terms(jnp.sqrt(x1 * x1 + x2 * x2 + x3 * x3), c.norm_sets)
     e_n = [fuzzy.membership_terms(s[i], c.s_sets[i]) for i in range(3)]
-    e_v = [fuzzy.membership_terms(v, c.v_sets) for v in (v1, v2)]
+    e_v = [fuzzy.membership_terms(v, c.v_sets) for v in v_t]
     n_p, n_v = len(e_p), len(e_v[0][0])
     n_r = len(e_n[0][0]) * n_p
     w = [flat.w[i * n_r : (i + 1) * n_r] for i in range(3)]
@@ -347,7 +359,11 @@ def flat_step(
         for i in range(3)
     )  # fmt: skip
     # eqs (5), (11): tau = J^T f, back from hybrid coordinates (the third channel pushes down)
-    tau = jacobian_transpose_apply(geometry, kin, f_h[0], f_h[1], -f_h[2])
+    if fr is None:
+        tau = jacobian_transpose_apply(geometry, kin, f_h[0], f_h[1], -f_h[2])
+    else:  # f = f1 t1 + f2 t2 - f3 n: the third channel pushes into the nominal surface
+        tau = jacobian_transpose_apply(geometry, kin, *(
+            f_h[0] * fr.t1[i] + f_h[1] * fr.t2[i] - f_h[2] * fr.normal[i] for i in range(3)))
 
     # eq. (46), one explicit Euler step: dw_i = Gamma_i s_i eta_i, dtheta_i = Phi_i s_i f_e xi_i,
     # with optional sigma-leakage towards w0, theta0; the row factor dt Gamma_i s_i n_a once
@@ -379,5 +395,6 @@ KIND = ControllerKind(
     fast=sys.modules[__name__],
     controller=ANFC,
     knows="none",
+    supports_surface_frame=True,
     summary="the paper's adaptive neuro-fuzzy controller (model-free, adaptive)",
 )

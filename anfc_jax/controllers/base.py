@@ -22,17 +22,39 @@ class Measurement(NamedTuple):
     f_e: Array
 
 
+class SurfaceFrame(NamedTuple):
+    """The controller's (nominal) surface frame at the measured tip, on a non-flat surface.
+
+    normal, t1, t2: the nominal surface's unit outward normal and tangents at the measured tip
+    ((t1, t2, normal) is (x1, x2, x3) on the flat surface); depth: the measured tip's nominal
+    penetration along the normal (m); x_d, xd_d, xdd_d: the desired point, the path point
+    (`Reference.x_d`) projected vertically onto the nominal surface, with its velocity and
+    acceleration (m, m/s, m/s^2), 3 components each.
+    """
+
+    normal: Vec3
+    t1: Vec3
+    t2: Vec3
+    depth: Array
+    x_d: Vec3
+    xd_d: Vec3
+    xdd_d: Vec3
+
+
 class Reference(NamedTuple):
     """The desired motion and force at one step.
 
     x_d, xd_d, xdd_d: desired tip position (m), velocity (m/s), acceleration (m/s^2) in the
-    x1-x2 plane; f_d: desired normal force (N).
+    x1-x2 plane; f_d: desired normal force (N); frame: the nominal `SurfaceFrame` on a non-flat
+    surface, None on the flat one (today's horizontal frame: x3 up, penetration -x3). Only
+    controllers whose `ControllerKind.supports_surface_frame` is True are given a frame.
     """
 
     x_d: tuple[Array, Array]
     xd_d: tuple[Array, Array]
     xdd_d: tuple[Array, Array]
     f_d: Array
+    frame: SurfaceFrame | None = None
 
 
 class Command(NamedTuple):

@@ -29,6 +29,7 @@ from anfc_jax.arm import (
     gravity_terms,
     jacobian_dot_qd,
     jacobian_inverse_apply,
+    jacobian_transpose_apply,
     joint_friction_terms,
     kinematics,
     mass_entries,
@@ -115,7 +116,15 @@ def flat_step(
     pre: tuple | None = None,
     c: None = None,
 ) -> tuple[Command, tuple]:
-    """`step` on the nominal `model`; `pre` = (kinematics, x, xdot) of `meas` if known."""
+    """`step` on the nominal `model`; `pre` = (kinematics, x, xdot) of `meas` if known.
+
+    With a surface frame (`Reference.frame`, issue 14) the channels are those of the frame:
+    `_torque_in_frame`."""
+    if getattr(ref, "frame", None) is not None:
+        if pre is None:
+            kin = kinematics(model, *meas.q)
+            pre = (kin, tip_position(kin), tip_velocity(model, kin, *meas.qd))
+        return _torque_in_frame(meas, ref, gains, model, *pre)
     if pre is None:
         kin = kinematics(model, *meas.q)
         x1, x2, _ = tip_position(kin)
@@ -186,6 +195,35 @@ def command(
     return Command(tau=tau, s=s, k_hat=k_nom, f_s_hat=(zero, zero))
 
 
+def _torque_in_frame(meas, ref, gains, model, kin, x, v):  # noqa: ANN001, ANN202
+    """Computed torque in the nominal surface frame (t1, t2, n) at the measured tip (issue 14):
+    the tangential channels track the desired point on the nominal surface
+    (`SurfaceFrame.x_d`), a_i = xdd_d.t_i + Kd_i (xd_d - xdot).t_i + Kp_i (x_d - x).t_i
+    (i = 1, 2); the normal one a_n = xdd_d.n + Kp_3 e3 - Kd_3 xdot.n with the same e3, the
+    desired point's normal acceleration (the surface's curvature) as feed-forward; the measured
+    force is cancelled along the nominal normal, -J^T (f_e n)."""
+    fr, kp, kd = ref.frame, gains.Kp, gains.Kd
+
+    def dot(a, b):  # noqa: ANN001, ANN202
+        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+    dx = tuple(fr.x_d[i] - x[i] for i in range(3))
+    dv = tuple(fr.xd_d[i] - v[i] for i in range(3))
+    a_t = tuple(dot(fr.xdd_d, t) + kd[i] * dot(dv, t) + kp[i] * dot(dx, t)
+                for i, t in enumerate((fr.t1, fr.t2)))  # fmt: skip
+    v_n = dot(v, fr.normal)
+    a_n = dot(fr.xdd_d, fr.normal) + kp[2] * hybrid_force_error(meas, ref, gains) - kd[2] * v_n
+    a = tuple(a_t[0] * fr.t1[i] + a_t[1] * fr.t2[i] + a_n * fr.normal[i] for i in range(3))
+    zero = jnp.zeros_like(meas.f_e)
+    free = computed_torque(meas._replace(f_e=zero), model, kin, a, gains.dls_threshold,
+                           gains.dls_damping)  # fmt: skip
+    contact = jacobian_transpose_apply(model, kin, *(-meas.f_e * fr.normal[i] for i in range(3)))
+    tau = tuple(free[i] + contact[i] for i in range(3))
+    s = (dot(dv, fr.t1), dot(dv, fr.t2), v_n)
+    k_nom = jnp.broadcast_to(jnp.asarray(gains.k_nominal), jnp.shape(zero))
+    return Command(tau=tau, s=s, k_hat=k_nom, f_s_hat=(zero, zero)), ()
+
+
 KIND = ControllerKind(
     name="ctm",
     gains_cls=CtmGains,
@@ -193,5 +231,6 @@ KIND = ControllerKind(
     fast=sys.modules[__name__],
     controller=CTM,
     knows="nominal model",
+    supports_surface_frame=True,
     summary="the paper's computed-torque baseline (nominal model, no integral action)",
 )

@@ -33,6 +33,9 @@ class ControllerKind:
       controller: the plain `Controller(init, step)` pair.
       knows: what it assumes about the plant: "none", "nominal model" or "model structure".
       summary: one line for --help and the docs.
+      supports_surface_frame: whether its fast step works in the nominal surface frame it is
+        given (`controllers.base.SurfaceFrame` in `Reference.frame`); the simulator refuses a
+        non-flat surface for a controller without it.
     """
 
     name: str
@@ -42,6 +45,7 @@ class ControllerKind:
     controller: Controller
     knows: str
     summary: str
+    supports_surface_frame: bool = False
 
     def __post_init__(self) -> None:
         if not self.presets:

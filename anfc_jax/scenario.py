@@ -324,8 +324,10 @@ SENSING_CASES = (
     "encoders",
     "encoders_alpha_beta",
     "force_sensor_lag",
+    "force_sensor_bias",
     "sensing_delay",
     "torque_limited",
+    "torque_rate_limited",
     "motor_lag",
     "control_250hz",
 )
@@ -336,9 +338,11 @@ def sensing_scenario(name: str) -> Scenario:
 
     "encoders": 4096-count encoders, rates by finite difference and a 5 ms low-pass;
     "encoders_alpha_beta": the same encoders, rates by the alpha-beta filter;
-    "force_sensor_lag": force sensor with a 5 ms low-pass, a 2-step delay and a 0.2 N bias;
+    "force_sensor_lag": force sensor with a 5 ms low-pass and a 2-step delay;
+    "force_sensor_bias": force sensor reading 0.5 N high;
     "sensing_delay": every sensor 2 steps late;
-    "torque_limited": |tau_j| <= 12 N m and |dtau_j/dt| <= 500 N m/s on every joint;
+    "torque_limited": |tau_j| <= 8 N m on every joint (the working ANFC peaks near 10 N m);
+    "torque_rate_limited": |dtau_j/dt| <= 100 N m/s on every joint;
     "motor_lag": a 5 ms first-order motor lag;
     "control_250hz": the controller every 4 physics steps (250 Hz at dt = 1 ms).
     """
@@ -348,10 +352,11 @@ def sensing_scenario(name: str) -> Scenario:
         "encoders_alpha_beta": {"sensors": SensorModel(encoder_counts=4096.0,
                                                        rate_estimator="alpha_beta")},
         "force_sensor_lag": {"sensors": SensorModel(force_time_constant=5.0e-3,
-                                                    force_delay_steps=2, force_bias=0.2)},
+                                                    force_delay_steps=2)},
+        "force_sensor_bias": {"sensors": SensorModel(force_bias=0.5)},
         "sensing_delay": {"sensors": SensorModel(delay_steps=2)},
-        "torque_limited": {"actuators": ActuatorModel(torque_limit=12.0,
-                                                      torque_rate_limit=500.0)},
+        "torque_limited": {"actuators": ActuatorModel(torque_limit=8.0)},
+        "torque_rate_limited": {"actuators": ActuatorModel(torque_rate_limit=100.0)},
         "motor_lag": {"actuators": ActuatorModel(motor_time_constant=5.0e-3)},
         "control_250hz": {"actuators": ActuatorModel(control_period_steps=4)},
     }  # fmt: skip

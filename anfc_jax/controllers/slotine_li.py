@@ -6,14 +6,17 @@ M(q) u + C(q, qd) v + G(q) + D(qd) = Y(q, qd, v, u) a (`anfc_jax.regressor`); th
 knows Y (the structure), not a: its estimate a_hat starts from the nominal model's a.
 
 Reference velocity, from the task space (x1, x2 position; x3 force, in the ANFC's hybrid units):
-  e_i = x_i - x_di (i = 1, 2),   e_f = (f_meas - f_d) / k_nominal (m),   I' = e_f,
+  e_i = x_i - x_di (i = 1, 2),   e_f = (f_meas - f_d) / k_nominal (m),   I' = e_f, |I| <= i_max,
   xd_r  = (xd_d1 - Lambda_1 e_1,  xd_d2 - Lambda_2 e_2,  Lambda_3 e_f + Lambda_i I),
-  xdd_r = (xdd_d1 - Lambda_1 (xdot_1 - xd_d1),  xdd_d2 - Lambda_2 (xdot_2 - xd_d2),
-           -Lambda_3 xdot_3 [f_meas > 0] + Lambda_i e_f),
-the force channel's rate f_e' taken as -k_nominal xdot_3 while in contact (0 off the surface,
-exact there). s_x = xdot - xd_r = 0 is then x1, x2 error dynamics e' = -Lambda e and, on a
-surface f_e = k_e (-x3), a PI force loop f' = -(k_e / k_nominal)(Lambda_3 (f - f_d) + ...);
-I is clamped to |I| <= i_max (anti-windup).
+  xdd_r = (xdd_d1 - Lambda_1 (xdot_1 - xd_d1),  xdd_d2 - Lambda_2 (xdot_2 - xd_d2),  Lambda_i I').
+s_x = xdot - xd_r = 0 is then x1, x2 error dynamics e' = -Lambda e and, on a surface
+f_e = k_e (-x3), a PI force loop f' = -(k_e / k_nominal) (Lambda_3 (f - f_d) + Lambda_i k_nominal I)
+(Lambda_i = Lambda_3^2 / 4 is critically damped on the nominal surface). I is clamped
+(anti-windup) and I' is the clamped integrator's own rate, so xdd_r is the exact derivative of
+xd_r except for the force-rate term Lambda_3 f_e' / k_nominal, which is left out: it needs a
+differentiated force signal (-k_nominal xdot_3 stands in for it only on the nominal surface, and
+switched at contact with a noisy sensor it made the loop blow up on light arms). Off the surface
+(f_e = 0) the reference is exact.
 Joint space: qr_d = J^{-1} xd_r, qr_dd = J^{-1} (xdd_r - Jdot(q, qd) qr_d), s_q = qd - qr_d.
 
 Control and adaptation (Slotine-Li):
@@ -23,9 +26,11 @@ K_D = J^T K_x J (state-dependent, positive definite off the singularities) inste
 constant joint-space K_D: the proof is the same (V' = -s_q^T K_D(q) s_q = -s_x^T K_x s_x), the
 gains are per Cartesian channel like every other controller's, and a constant joint damping
 large enough for the heavy joints would break explicit stability on the light elbow
-(M^{-1}_33 ~ 48 / kg m^2 here). The term -J^T (0, 0, f_meas) cancels the measured contact force
-(the surface's push +f_e on the tip), so that the remaining plant is Y a; the surface friction
-is not in Y and acts as a disturbance on the s_x loop.
+(M^{-1}_33 ~ 48 / kg m^2 here). K_x3 is bounded the same way: K_x3 dt / m_x3 < 2 with
+m_x3 ~ 0.56 kg along x3 (0.28 kg on a half-mass arm; K_x3 = 400 already diverges there).
+The term -J^T (0, 0, f_meas) cancels the measured contact force (the surface's push +f_e on
+the tip), so that the remaining plant is Y a; the surface friction is not in Y and acts as a
+disturbance on the s_x loop.
 
 Lyapunov function (free motion, exact structure): V = 1/2 s_q^T M s_q + 1/2 a~^T Gamma^{-1} a~,
 a~ = a_hat - a, V' = -s_q^T K_D s_q <= 0 (dM/dt - 2C skew). Projection: for a diagonal Gamma,
@@ -78,9 +83,8 @@ class SlotineLiGains:
         channel's proportional rate (per m of hybrid force error (f - f_d) / k_nominal).
       Lambda_i: the force channel's integral gain (1/s^2).
       K: Cartesian gains on s_x = xdot - xd_r (N s/m), per channel (K_D = J^T diag(K) J).
-      Gamma: adaptation gains, one per parameter of `anfc_jax.regressor.PARAM_NAMES`
-        (units: parameter^2 / (N m s), i.e. (unit of a_j) / (s * N m * rad/s)... per step
-        a_j' = -Gamma_j (Y^T s_q)_j).
+      Gamma: adaptation gains, one per parameter of `anfc_jax.regressor.PARAM_NAMES`, in
+        a_j' = -Gamma_j (Y^T s_q)_j (unit: that of a_j^2 / J, since Y_j a_j . s_q is a power).
       box_lo, box_hi: projection box of a_hat, as factors of the nominal parameters.
       i_max: anti-windup bound of the force integral I (m s).
       k_nominal: the surface stiffness the force channel assumes (N/m).
@@ -88,7 +92,7 @@ class SlotineLiGains:
 
     Lambda: Array = (20.0, 20.0, 100.0)
     Lambda_i: Array = 2500.0
-    K: Array = (300.0, 300.0, 500.0)
+    K: Array = (300.0, 300.0, 250.0)
     Gamma: Array = _GAMMA
     box_lo: Array = 0.1
     box_hi: Array = 5.0
@@ -207,7 +211,7 @@ def flat_step(
     a_hat, i_f = flat
     lam, K = gains.Lambda, gains.K
     e_f = (meas.f_e - ref.f_d) / gains.k_nominal
-    in_contact = (meas.f_e > 0.0).astype(e_f.dtype)
+    i_new = jnp.clip(i_f + dt * e_f, -gains.i_max, gains.i_max)  # anti-windup: clamped
     xd_r = (
         ref.xd_d[0] - lam[0] * (x[0] - ref.x_d[0]),
         ref.xd_d[1] - lam[1] * (x[1] - ref.x_d[1]),
@@ -216,7 +220,7 @@ def flat_step(
     xdd_r = (
         ref.xdd_d[0] - lam[0] * (v[0] - ref.xd_d[0]),
         ref.xdd_d[1] - lam[1] * (v[1] - ref.xd_d[1]),
-        -lam[2] * v[2] * in_contact + gains.Lambda_i * e_f,
+        gains.Lambda_i * (i_new - i_f) / dt,  # the force-rate term omitted (see docstring)
     )
     qd = meas.qd
     qr_d = jacobian_inverse_apply(model, kin, *xd_r)
@@ -229,7 +233,6 @@ def flat_step(
         model, kin, -K[0] * s_x[0], -K[1] * s_x[1], -K[2] * s_x[2] - meas.f_e
     )
     tau = tuple(tau_model[i] + fb[i] for i in range(3))
-    i_new = jnp.clip(i_f + dt * e_f, -gains.i_max, gains.i_max)
     zero = jnp.zeros_like(meas.f_e)
     k_nom = jnp.broadcast_to(jnp.asarray(gains.k_nominal), jnp.shape(zero))
     s = (-s_x[0], -s_x[1], s_x[2])  # the record's sign convention (ctm: xd_d - xdot, xdot_3)

@@ -246,6 +246,7 @@ def test_gradients_match_central_differences(gradcheck_proc):
         (CtmIGains, "Ki", [1.0, -1.0, 1.0]),
         (CtmIGains, "integral_limit", float("inf")),
         (CtmIGains, "k_nominal", 0.0),
+        (CtmIGains, "dls_threshold", 0.0),
         (CtmIGains, "Ki", [1.0, 2.0]),  # 3 channels
     ],
 )

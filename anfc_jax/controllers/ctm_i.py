@@ -1,25 +1,26 @@
 """Computed torque with integral action (issue 12's fair version of the paper's baseline).
 
-The literal baseline `controllers.ctm` (Craig, *Introduction to Robotics*, ch. 10, the
-computed-torque / model-based partitioning; in Cartesian form Khatib 1987) plus a PID integral
-term on each channel, clamped (anti-windup), as in Craig sec. 10.7 and Siciliano & Villani,
-*Robot Force Control* (1999) ch. 5 for the force channel. With the hybrid errors of `ctm`,
-e_i = x_di - x_i (m, i = 1, 2) and e3 = -(f_d - f_e) / k_nominal (m, the x3 offset that would
-give f_d; our choice: the force channel integrates this hybrid error, so that every channel's
-Ki has the unit 1/s^3 and the same pole-placement meaning):
+The literal baseline `controllers.ctm` (computed torque, the model-based partitioning of
+Craig, *Introduction to Robotics*; in Cartesian form Khatib 1987) plus a clamped (anti-windup)
+integral term on each channel, the PID form of the same textbook, and on the force channel the
+integral force feedback of Siciliano & Villani, *Robot Force Control* (1999). With the hybrid
+errors of `ctm`, e_i = x_di - x_i (m, i = 1, 2) and e3 = -(f_d - f_e) / k_nominal (m, the x3
+offset that would give f_d; our choice: the force channel integrates this hybrid error, so that
+every channel's Ki has the unit 1/s^3 and the same pole-placement meaning):
 
   z_i = clip(z_i + Ki_i e_i dt, -a_max_i, a_max_i)                 (m/s^2, i = 1, 2, 3)
   a_i = xdd_di + Kd_i (xd_di - xdot_i) + Kp_i e_i + z_i            (i = 1, 2)
   a_3 = Kp_3 e3 - Kd_3 xdot_3 + z_3
   tau = M qdd_ref + C qd + G + D - J^T [0, 0, f_e],  qdd_ref = J^{-1}(a - Jdot qd)
 
-(`ctm.computed_torque`, on the nominal model). The integral holds its term z (an acceleration)
-rather than the integrated error, so the clamp a_max is the integral's authority in m/s^2 and
-Ki = 0 is exactly the literal `ctm`. On the exact model each channel's error obeys
-e''' + Kd e'' + Kp e' + Ki e = 0 while unclamped: stable (Routh-Hurwitz) for Ki < Kp Kd; with
-the defaults (Kp = 400, Kd = 40, Ki = 2000) the poles are about -5.5 and -17 +- 9i (1/s). The
-integral removes the constant bias the literal baseline keeps, such as its 4.4 mm error from
-the surface friction it does not model.
+(`ctm.computed_torque`, on the nominal model, J^{-1} damped near the singularities as in
+`ctm`). The integral holds its term z (an acceleration) rather than the integrated error, so
+the clamp a_max is the integral's authority in m/s^2 and Ki = 0 is the literal `ctm` law (equal
+to float32 rounding: XLA fuses the two programs differently). On the exact model each channel's
+error obeys e''' + Kd e'' + Kp e' + Ki e = 0 while unclamped: stable (Routh-Hurwitz) for
+Ki < Kp Kd; with the defaults (Kp = 400, Kd = 40, Ki = 2000) the poles are about -28 and
+-5.8 +- 6.1i (1/s). The integral removes the constant bias the literal baseline keeps, such as
+its 4.4 mm lag from the surface friction it does not model.
 
 Assumptions (`knows="nominal model"`): as `ctm`, the whole nominal arm model (M, C, G, joint
 friction D) and a nominal stiffness k_nominal; no surface-friction model.
@@ -34,7 +35,14 @@ import jax
 import jax.numpy as jnp
 
 from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
-from anfc_jax.arm import ArmParams, kinematics, tip_position, tip_velocity
+from anfc_jax.arm import (
+    DLS_DAMPING,
+    DLS_THRESHOLD,
+    ArmParams,
+    kinematics,
+    tip_position,
+    tip_velocity,
+)
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
 from anfc_jax.controllers.ctm import (
     command,
@@ -60,6 +68,12 @@ class CtmIGains:
         per Cartesian channel (x1, x2, force), shape (3,).
       integral_limit: the clamp a_max of each integral term (m/s^2), shape (3,).
       k_nominal: the surface stiffness the controller assumes (N/m).
+      dls_threshold, dls_damping: the Jacobian inverse's damping near the singularities, as in
+        `CtmGains` (`arm.DLS_THRESHOLD`, `arm.DLS_DAMPING`; dls_damping = 0: the exact inverse).
+
+    The default preset is `ctm`'s PD (20 rad/s, critically damped) plus Ki = 2000 on every
+    channel and a 20 m/s^2 clamp, hand-chosen: on the six paper cases (4 s, the change at 2 s)
+    it tracks the nominal plant to 0.44 mm and 0.03 N RMS against `ctm`'s 4.36 mm.
     """
 
     Kp: Array = (400.0, 400.0, 400.0)
@@ -67,6 +81,8 @@ class CtmIGains:
     Ki: Array = (2000.0, 2000.0, 2000.0)
     integral_limit: Array = (20.0, 20.0, 20.0)
     k_nominal: Array = 1.0e4
+    dls_threshold: Array = DLS_THRESHOLD
+    dls_damping: Array = DLS_DAMPING
 
     def __post_init__(self) -> None:
         as_array_fields(self)
@@ -74,6 +90,8 @@ class CtmIGains:
         for name in ("Kp", "Kd", "Ki", "integral_limit"):
             check_range("CtmIGains", name, getattr(self, name), 0.0, 1e9)
         check_range("CtmIGains", "k_nominal", self.k_nominal, 0.0, 1e9, lo_open=True)
+        check_range("CtmIGains", "dls_threshold", self.dls_threshold, 0.0, 1.0, lo_open=True)
+        check_range("CtmIGains", "dls_damping", self.dls_damping, 0.0, 1.0)
 
 
 PRESETS = {"default": CtmIGains}
@@ -151,7 +169,7 @@ def flat_step(
     )  # fmt: skip
     a_pd = hybrid_acceleration(meas, ref, gains, x1, x2, v1, v2, v3)
     a = tuple(a_pd[i] + z[i] for i in range(3))
-    tau = computed_torque(meas, model, kin, a)
+    tau = computed_torque(meas, model, kin, a, gains.dls_threshold, gains.dls_damping)
     return command(meas, ref, gains, tau, v1, v2, v3), CtmIState(*z)
 
 

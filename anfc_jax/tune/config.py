@@ -4,8 +4,9 @@ Top-level keys: ``controller`` ("anfc" or "ctm"), ``start`` ("paper", "working",
 gains file), ``dt`` (s), ``integrator``, ``dtype``. Tables: ``[params]`` (see
 `anfc_jax.tune.params`), ``[space]`` (plant variations, `anfc_jax.sweep.space.ParameterSpace`),
 ``[batch]``, ``[loss]`` (`LossSpec`), ``[grad]`` (`GradSpec`), ``[optimizer]``, ``[loop]``,
-``[[stages]]`` (the horizon curriculum) and ``[evaluate]``. Every key is checked before anything
-runs; an unknown key or a value out of range raises ValueError naming it.
+``[[stages]]`` (the horizon curriculum), ``[evaluate]`` and, with ``loss.objective =
+"worst_case"``, ``[minmax]`` (`anfc_jax.tune.minmax.MinmaxSpec`). Every key is checked before
+anything runs; an unknown key or a value out of range raises ValueError naming it.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from anfc_jax.gains_io import load_gains
 from anfc_jax.sim import DTYPES, INTEGRATORS
 from anfc_jax.sweep.space import ParameterSpace
 from anfc_jax.tune.loss import GradSpec, LossSpec
+from anfc_jax.tune.minmax import MINMAX_DEFAULTS, MinmaxSpec, minmax_spec
 from anfc_jax.tune.params import ParamSpace
 
 OPTIMIZERS = ("adam", "sgd")
@@ -59,6 +61,7 @@ DEFAULTS: dict[str, Any] = {
     "loop": {"checkpoint_every": 10, "validate_every": 5, "patience": 4, "min_delta": 0.0},
     "stages": [],
     "evaluate": {"durations": [10.0], "transient": 2.0, "paper_cases": True, "seed": 0},
+    "minmax": dict(MINMAX_DEFAULTS),
 }
 _STAGE_KEYS = {"duration": None, "steps": None, "transient": 0.0, "learning_rate": None}
 
@@ -84,6 +87,7 @@ class TuneConfig:
     loss: LossSpec
     grad: GradSpec
     stages: tuple[Stage, ...]
+    minmax: MinmaxSpec | None = None
 
     def __getitem__(self, key: str) -> Any:
         return self.raw[key]
@@ -93,6 +97,11 @@ class TuneConfig:
         """sha256 of everything that shapes the training (all but ``[evaluate]``): a resumed run
         must have the same, and a finished run can be resumed to re-evaluate it differently."""
         train = {k: v for k, v in self.raw.items() if k != "evaluate"}
+        # keys added with min-max tuning leave the hash of every earlier config unchanged
+        if train["loss"].get("objective") is None:
+            train["loss"] = {k: v for k, v in train["loss"].items() if k != "objective"}
+        if self.minmax is None:
+            train.pop("minmax", None)
         text = json.dumps(train, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()
 
@@ -232,7 +241,12 @@ def build_config(d: dict[str, Any], base_dir: Path = Path(".")) -> TuneConfig:
     _num("evaluate.seed", e["seed"], 0, 2**31, integer=True)
     if not isinstance(e["paper_cases"], bool):
         raise ValueError("evaluate.paper_cases must be true or false")
-    return TuneConfig(raw, start, space, plants, loss, grad, tuple(stages))
+    minmax = None
+    if loss.kind == "worst_case" or "minmax" in d:  # checked if given; used by worst_case only
+        minmax = minmax_spec(raw["minmax"], plants)
+    if loss.kind != "worst_case":
+        minmax = None
+    return TuneConfig(raw, start, space, plants, loss, grad, tuple(stages), minmax)
 
 
 def load_config(path: str | Path, overrides: list[str] | None = None) -> TuneConfig:

@@ -9,6 +9,10 @@ stage ends early after ``patience`` validations without improvement and hands it
 parameters to the next stage. The tuner state is checkpointed every ``checkpoint_every`` steps
 (and at the end of each stage) by an atomic write, so ``resume=True`` continues a killed run
 exactly where the last checkpoint left it.
+
+With ``loss.objective = "worst_case"`` a worst-case search refreshes a pool of adversarial
+plants every ``[minmax].every`` steps and each step trains on the batch plus the pool
+(`anfc_jax.tune.minmax`); the pool and the search log are part of the checkpoint.
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import numpy as np
 import optax
 
 from anfc_jax._pytree import cast_floats
+from anfc_jax.tune import minmax as mmx
 from anfc_jax.tune.config import Stage, TuneConfig
 from anfc_jax.tune.evaluate import batch_cost
 from anfc_jax.tune.loss import SimSpec, batch_value_and_grad
@@ -62,6 +67,9 @@ class TunerState:
       opt_leaves: the optimiser state's leaves (rebuilt on the structure of `opt.init`).
       history: one dict per step (HISTORY_KEYS, plus ``values``: the tuned gains in their own
         units, in `ParamSpace.labels` order); stages: one dict per finished stage.
+      pool: min-max tuning's adversarial plants (n, d) in the unit cube of the tuning box
+        (None without ``[minmax]``); searches: one dict per search (step, stage, worst rho
+        found, plants added).
     """
 
     stage: int
@@ -74,6 +82,8 @@ class TunerState:
     opt_leaves: list[np.ndarray] | None
     history: list[dict[str, Any]]
     stages: list[dict[str, Any]]
+    pool: np.ndarray | None = None
+    searches: list[dict[str, Any]] = dataclasses.field(default_factory=list)
 
 
 def _schedule(cfg: TuneConfig, stage: Stage) -> Any:
@@ -137,6 +147,8 @@ def save_checkpoint(out: Path, state: TunerState, config_hash: str) -> None:
     arrays = {"u": state.u, "best_u": state.best_u}
     for i, leaf in enumerate(state.opt_leaves or []):
         arrays[f"opt_{i}"] = np.asarray(leaf)
+    if state.pool is not None:
+        arrays["pool"] = np.asarray(state.pool, np.float64)
     meta = {
         "config_hash": config_hash,
         "stage": state.stage,
@@ -149,6 +161,8 @@ def save_checkpoint(out: Path, state: TunerState, config_hash: str) -> None:
         "history": state.history,
         "stages": state.stages,
     }
+    if state.pool is not None:
+        meta["searches"] = state.searches
     buf = io.BytesIO()
     np.savez(buf, meta=np.asarray(json.dumps(meta)), **arrays)
     _atomic_write(out / CHECKPOINT, buf.getvalue())
@@ -176,6 +190,8 @@ def load_checkpoint(out: Path, config_hash: str) -> TunerState:
             leaves,
             meta["history"],
             meta["stages"],
+            pool=np.asarray(z["pool"]) if "pool" in z else None,
+            searches=meta.get("searches", []),
         )
 
 
@@ -224,6 +240,8 @@ def tune(
     else:
         u0 = np.asarray(space.from_gains(start, dtype))
         state = TunerState(0, 0, 0, u0, u0, math.inf, 0, None, [], [])
+        if cfg.minmax is not None:
+            state.pool = np.zeros((0, cfg.minmax.box.dim))
     total = sum(s.steps for s in cfg.stages)
     done_before = sum(s.steps for s in cfg.stages[: state.stage]) + state.stage_step
     bar = _progress(total, done_before, quiet)
@@ -234,14 +252,18 @@ def tune(
             n_steps = int(round(stage.duration / cfg["dt"]))
             train = plant_batch(cfg, "train", stage.duration)
             val = plant_batch(cfg, "validation", stage.duration)
+            mm = cfg.minmax
             sim = SimSpec(
                 cfg["controller"],
                 cfg["dt"],
                 n_steps,
                 stage.transient,
                 cfg["integrator"],
-                train.noisy,
+                train.noisy or (mm is not None and cfg.plants.may_be_noisy),
             )
+            if mm is not None:
+                box = mmx.stage_box(cfg, stage.duration)
+                batch = mmx.pool_batch(cfg, state.pool, box, train)
             val_sim = dataclasses.replace(sim, noisy=val.noisy)
             opt, sched = make_optimizer(cfg, stage), _schedule(cfg, stage)
             u = jnp.asarray(state.u, dtype)
@@ -265,16 +287,35 @@ def tune(
             early = False
             while state.stage_step < stage.steps:
                 t0 = time.perf_counter()
-                loss, g, info = vg(
-                    u,
-                    base,
-                    train.scenarios,
-                    train.keys,
-                    space=space,
-                    loss=cfg.loss,
-                    sim=sim,
-                    grad=cfg.grad,
-                )
+                searched = None
+                if mm is not None and state.step % mm.every == 0:
+                    new, rho = mmx.search(
+                        cfg, space.to_gains(u, base), box, n_steps=n_steps,
+                        transient=stage.transient, round_index=state.step // mm.every,
+                    )  # fmt: skip
+                    state.pool = mmx.push(state.pool, new, mm.pool)
+                    batch = mmx.pool_batch(cfg, state.pool, box, train)
+                    searched = float(rho[0]) if len(rho) else math.nan
+                    state.searches.append(
+                        {"step": state.step, "stage": state.stage, "worst_rho": searched,
+                         "added": len(new), "rho": rho.tolist()}
+                    )  # fmt: skip
+                if mm is None:
+                    loss, g, info = vg(
+                        u,
+                        base,
+                        train.scenarios,
+                        train.keys,
+                        space=space,
+                        loss=cfg.loss,
+                        sim=sim,
+                        grad=cfg.grad,
+                    )
+                else:
+                    loss, g, info = vg(
+                        u, base, batch[0], batch[1], space=space, loss=cfg.loss, sim=sim,
+                        grad=cfg.grad, valid=batch[2],
+                    )  # fmt: skip
                 lr = float(sched(state.stage_step))
                 u, opt_state, skipped = apply_update(opt, project, u, opt_state, g)
                 state.stage_step += 1
@@ -292,6 +333,9 @@ def tune(
                     "validation": math.nan,
                     "values": _values(space, u),
                 }
+                if mm is not None:
+                    row["pool"] = len(state.pool)
+                    row["search_rho"] = math.nan if searched is None else searched
                 if (
                     state.stage_step % loop["validate_every"] == 0
                     or state.stage_step == stage.steps

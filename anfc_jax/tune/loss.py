@@ -6,6 +6,9 @@ with w_x in 1/m^2, w_f in 1/N^2, w_tau in 1/(N m)^2, w_c in 1/N^2 (the defaults 
 the paper-case thresholds, 5 mm and 0.5 N, cost 1 + 1). A diverged plant costs the finite
 `divergence_penalty` with zero gradient, so one bad plant does not poison the batch. The batch
 loss is the mean of L, or its CVaR at level alpha (the mean of the worst ceil((1 - alpha) B)).
+With ``objective = "worst_case"`` (min-max tuning, `anfc_jax.tune.minmax`) the batch is the
+random training plants plus a pool of adversarial plants found by a worst-case search, the pool's
+empty slots masked out (``valid``), and the same mean or CVaR is taken over the union.
 
 Smooth twins: training runs the ANFC's robust term Q sgn(s) (eq. 58) with a boundary layer of
 `boundary_layer + smooth_width` through `anfc_jax.arm.smooth_sign` (tanh), so gradients flow
@@ -38,6 +41,7 @@ from anfc_jax.tune.params import ParamSpace
 Array = jax.Array
 
 GRAD_MODES = ("reverse", "forward")
+OBJECTIVES = ("mean", "cvar", "worst_case")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +54,10 @@ class LossSpec:
       cvar_alpha: 0 is the batch mean; in (0, 1) the CVaR (mean of the worst 1 - alpha).
       divergence_penalty: loss of a diverged plant (dimensionless, zero gradient).
       smooth_width: added to the boundary layer of sgn(s) in training (m/s).
+      objective: None (the default: "cvar" if cvar_alpha > 0, else "mean", as before this key
+        existed), "mean" (needs cvar_alpha = 0), "cvar" (needs cvar_alpha > 0) or "worst_case"
+        (the mean or CVaR, by cvar_alpha, over the training batch plus the adversarial pool
+        of ``[minmax]``).
     """
 
     position_weight: float = 4.0e4
@@ -59,13 +67,32 @@ class LossSpec:
     cvar_alpha: float = 0.0
     divergence_penalty: float = 1.0e4
     smooth_width: float = 0.005
+    objective: str | None = None
 
     def __post_init__(self) -> None:
+        if self.objective is not None and self.objective not in OBJECTIVES:
+            raise ValueError(
+                f"loss.objective = {self.objective!r} is unknown: allowed {', '.join(OBJECTIVES)}"
+            )
+        if self.objective == "mean" and self.cvar_alpha != 0:
+            raise ValueError(
+                f"loss.objective = 'mean' needs loss.cvar_alpha = 0, not {self.cvar_alpha!r} "
+                "(use objective = 'cvar')"
+            )
+        if self.objective == "cvar" and self.cvar_alpha == 0:
+            raise ValueError("loss.objective = 'cvar' needs loss.cvar_alpha in (0, 1), not 0")
         for name in ("position_weight", "force_weight", "torque_weight", "contact_weight"):
             _check("loss", name, getattr(self, name), 0.0, 1e12)
         _check("loss", "cvar_alpha", self.cvar_alpha, 0.0, 1.0, hi_open=True)
         _check("loss", "divergence_penalty", self.divergence_penalty, 0.0, 1e30, lo_open=True)
         _check("loss", "smooth_width", self.smooth_width, 0.0, 10.0)
+
+    @property
+    def kind(self) -> str:
+        """The objective, resolved: "mean", "cvar" or "worst_case"."""
+        if self.objective is not None:
+            return self.objective
+        return "cvar" if self.cvar_alpha > 0 else "mean"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,6 +219,18 @@ def batch_weights(losses: Array, cvar_alpha: float) -> Array:
     return jnp.zeros((b,), losses.dtype).at[idx].set(1.0 / k)
 
 
+def masked_batch_weights(losses: Array, valid: Array, cvar_alpha: float) -> Array:
+    """`batch_weights` over the rows where `valid` is True (the others get weight 0): 1/n on
+    the n valid rows for the mean, 1/k on the worst k = ceil((1 - alpha) n) for the CVaR."""
+    n = jnp.sum(valid)
+    if cvar_alpha == 0:
+        return jnp.where(valid, 1.0 / jnp.maximum(n, 1), 0.0).astype(losses.dtype)
+    k = jnp.maximum(1, jnp.ceil((1.0 - cvar_alpha) * n))
+    ranked = jnp.where(valid, losses, -jnp.inf)
+    rank = jnp.argsort(jnp.argsort(-ranked, stable=True), stable=True)
+    return jnp.where(valid & (rank < k), 1.0 / k, 0.0).astype(losses.dtype)
+
+
 @functools.partial(jax.jit, static_argnames=("space", "loss", "sim", "grad"))
 def batch_value_and_grad(
     u: Array,
@@ -203,8 +242,12 @@ def batch_value_and_grad(
     loss: LossSpec,
     sim: SimSpec,
     grad: GradSpec,
+    valid: Array | None = None,
 ) -> tuple[Array, Array, dict[str, Array]]:
     """Batch loss, its gradient w.r.t. u and diagnostics, for a stacked scenario and (B, 2) keys.
+
+    `valid` (B,) bool, if given, masks rows out of the loss (min-max tuning's empty pool slots;
+    see `masked_batch_weights`); None is the whole batch.
 
     Returns:
       (loss, grad, info): info has ``losses`` (B,), ``diverged`` (B,), ``masked`` (B,) (plants
@@ -226,18 +269,26 @@ def batch_value_and_grad(
 
         (values, aux), grads = jax.vmap(value_and_jac, in_axes=(None, 0, 0))(u, sc, keys)
     masked = aux["bad"] | ~jnp.all(jnp.isfinite(grads), axis=-1)
-    grads = jnp.where(masked[:, None], 0.0, grads)
+    diverged = aux["diverged"]
+    if valid is not None:
+        masked, diverged = masked & valid, diverged & valid
+    drop = masked if valid is None else masked | ~valid
+    grads = jnp.where(drop[:, None], 0.0, grads)
     if grad.plant_clip > 0:
         norms = jnp.sqrt(jnp.sum(grads * grads, axis=-1))
-        live = jnp.where(masked, jnp.nan, norms)
+        live = jnp.where(drop, jnp.nan, norms)
         cap = grad.plant_clip * jnp.nan_to_num(jnp.nanmedian(live))
         grads = grads * jnp.minimum(1.0, cap / jnp.maximum(norms, 1e-30))[:, None]
-    w = batch_weights(values, loss.cvar_alpha)
+    if valid is None:
+        w = batch_weights(values, loss.cvar_alpha)
+    else:
+        w = masked_batch_weights(values, valid, loss.cvar_alpha)
+        values = jnp.where(valid, values, 0.0)
     total = jnp.sum(w * values)
     g = w @ grads
     info = {
         "losses": values,
-        "diverged": aux["diverged"],
+        "diverged": diverged,
         "masked": masked,
         "grad_norm": jnp.sqrt(jnp.sum(g * g)),
     }

@@ -1,8 +1,8 @@
 """Real actuators and control timing: torque saturation, torque-rate limits, motor lag, and a
 controller that runs slower than the physics.
 
-`ActuatorModel` (the field `Scenario.actuators`) describes the path from the controller's
-command to the torque the plant receives, at every physics step of dt (s):
+`ActuatorModel` (the field ``actuators`` of `anfc_jax.scenario.Scenario`) describes the path
+from the controller's command to the torque the plant receives, at every physics step of dt (s):
 
 1. **zero-order hold**: the controller runs every `control_period_steps` physics steps (static;
    e.g. 4 at dt = 1 ms: a 250 Hz controller on 1 kHz physics), at its own step
@@ -15,12 +15,12 @@ command to the torque the plant receives, at every physics step of dt (s):
    so a unit step gives 1 - exp(-t / T) at the steps).
 
 Both bounds survive the lag (its output is a convex combination of bounded values, and so is its
-increment). The recorded `Trajectory.tau` is the torque the plant receives (after all three).
-At t = 0 the drive and the motor start in the steady state of the first command (the arm was
-held there before t = 0). An option whose fields are "off" (infinite limits, zero time
-constant, a period of 1) adds nothing to the compiled program; `ActuatorModel.active` lists the
-options that are on, derived from the concrete values (a traced value counts as on), and
-`enable` switches options on whatever their values.
+increment). The recorded ``tau`` of `anfc_jax.sim.Trajectory` is the torque the plant receives
+(after all three). At t = 0 the drive and the motor start in the steady state of the first
+command (the arm was held there before t = 0). An option whose fields are "off" (infinite
+limits, zero time constant, a period of 1) adds nothing to the compiled program;
+`ActuatorModel.active` lists the options that are on, derived from the concrete values (a
+traced value counts as on), and `enable` switches options on whatever their values.
 """
 
 from __future__ import annotations

@@ -1,7 +1,8 @@
 """Real sensors: joint encoders, estimated joint rates, a force sensor with bias, lag and delay.
 
-`SensorModel` (the field `Scenario.sensors`) describes what lies between the plant and the
-controller besides the Gaussian noise of `anfc_jax.noise` (which stays as it is, added last):
+`SensorModel` (the field ``sensors`` of `anfc_jax.scenario.Scenario`) describes what lies
+between the plant and the controller besides the Gaussian noise of `anfc_jax.noise` (which
+stays as it is, added last):
 
 - joint **encoders** of `encoder_counts` counts per revolution: each angle is read as the
   nearest count, q_enc = delta round(q / delta), delta = 2 pi / counts (rad); inf = ideal;

@@ -280,11 +280,11 @@ def sense(
 
 def _world(sc: Scenario, impl: Any, gains: Any, dt: Array, key: Array, noisy: bool,
            record: bool, bshape: tuple, dtype: Any) -> tuple[Any, dict[str, Any]]:  # fmt: skip
-    """The closed loop's sensor-to-torque path with `Scenario.sensors` and `.actuators` (issue
-    14): `(world_step, world0)`, where `world_step(w, cstate, plant, con, ref, i)` returns
-    (command, new controller state, applied torque, measurement, (kin, x, xdot) of it, new w)
-    and `world0` is the initial carry of that path (its filters and delay lines are filled
-    with the first reading at step 0).
+    """The closed loop's sensor-to-torque path with the scenario's ``sensors`` and
+    ``actuators`` (issue 14): `(world_step, world0)`, where `world_step(w, cstate, plant,
+    con, ref, i)` returns (command, new controller state, applied torque, measurement,
+    (kin, x, xdot) of it, new w) and `world0` is the initial carry of that path (its filters
+    and delay lines are filled with the first reading at step 0).
 
     Per physics step: the force low-pass and the delay lines (`sensors.physics_read`); every
     `control_period_steps` steps (`lax.cond`, else the held command and state): encoders,

@@ -165,8 +165,9 @@ def limited_runs() -> anfc.Trajectory:
     members = [
         dataclasses.replace(
             anfc.paper_scenario("noise"),
-            actuators=ActuatorModel(torque_limit=lim, torque_rate_limit=rate,
-                                    motor_time_constant=2e-3),
+            actuators=ActuatorModel(
+                torque_limit=lim, torque_rate_limit=rate, motor_time_constant=2e-3
+            ),
         )  # fmt: skip
         for lim, rate in (((6.0, 3.0, 4.0), (50.0, 50.0, 50.0)), (4.0, 200.0))
     ]

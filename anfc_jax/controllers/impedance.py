@@ -3,8 +3,8 @@
 Impedance (Hogan 1985, "Impedance control: an approach to manipulation"): the controller makes
 the tip behave as a spring-damper about a moving reference x_r, here with the arm's own
 Cartesian inertia kept (no inertia shaping, so no tangential force sensor is needed; only f_e is
-measured; Ott, "Cartesian Impedance Control of Redundant and Flexible-Joint Robots", 2008,
-sec. 3.2). With the nominal model's M, C, G, D (eq. 7) and J (eq. 4):
+measured; Ott, "Cartesian Impedance Control of Redundant and Flexible-Joint Robots",
+Springer, 2008). With the nominal model's M, C, G, D (eq. 7) and J (eq. 4):
 
   F   = K (x_r - x) + B (xd_r - xdot)                                      (N, per channel)
   tau = M J^{-1} (a_ff - Jdot qd) + C qd + G + D + J^T F,   a_ff = (xdd_d1, xdd_d2, 0),
@@ -34,6 +34,7 @@ f_e = 0 and the integral runs, the reference goes at most depth_max below the fe
 Knows the nominal model: M, C, G, D and J for the feed-forward and gravity compensation, and
 the nominal stiffness k_nominal for the reference's feed-forward (not for the steady state).
 No surface-friction compensation: the tangential stiffness K takes it (f_s / K of error).
+Finiteness: z is clamped and its update is finite whenever the measured force is.
 """
 
 from __future__ import annotations

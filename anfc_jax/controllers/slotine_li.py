@@ -35,8 +35,9 @@ disturbance on the s_x loop.
 Lyapunov function (free motion, exact structure): V = 1/2 s_q^T M s_q + 1/2 a~^T Gamma^{-1} a~,
 a~ = a_hat - a, V' = -s_q^T K_D s_q <= 0 (dM/dt - 2C skew). Projection: for a diagonal Gamma,
 clipping each a_hat_j into its interval is the Gamma^{-1}-orthogonal projection onto the box,
-which never increases a~^T Gamma^{-1} a~ while the true a is inside the box (Ioannou & Sun,
-Robust Adaptive Control, 1996, sec. 4.6), and keeps a_hat bounded whatever the excitation.
+which never increases a~^T Gamma^{-1} a~ while the true a is inside the box (parameter
+projection: Ioannou & Sun, Robust Adaptive Control, 1996), and keeps a_hat bounded whatever
+the excitation.
 Chosen over sigma-leakage because it leaves the estimate unbiased inside the box.
 Finiteness: a_hat is clipped and I clamped; their updates are finite whenever the torque is,
 since every column of Y and s_q enters the torque.

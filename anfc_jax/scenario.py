@@ -25,6 +25,7 @@ from anfc_jax._pytree import as_array_fields, check_range, concrete, pytree_data
 from anfc_jax.actuators import ActuatorModel
 from anfc_jax.arm import ArmParams
 from anfc_jax.paths import ForceProfile, PathSpec, fourier_from_waypoints, path_radius_range
+from anfc_jax.paths import ForceProfile, PathSpec, fourier_from_waypoints, path_radius_range
 from anfc_jax.sensors import SensorModel
 from anfc_jax.surface import SurfaceParams, nominal_surface
 
@@ -46,6 +47,10 @@ class Scenario:
       angle_noise_scale: joint-angle noise standard deviation per unit `noise` (rad).
       radius: circle radius (m). force: desired normal force f_d (N).
       angular_speed: final angular speed on the circle (rad/s). ramp_time: ramp-in (s).
+      path: the desired path (`anfc_jax.paths.PathSpec`; default: the paper's circle of
+        `radius`); every kind runs on the phase of `angular_speed` and `ramp_time`.
+      force_profile: f_d over time from `force` at t = 0 (`anfc_jax.paths.ForceProfile`;
+        default: constant). `force` also scales the force-sensor noise.
       path: the desired path (`anfc_jax.paths.PathSpec`; default: the paper's circle of
         `radius`); every kind runs on the phase of `angular_speed` and `ramp_time`.
       force_profile: f_d over time from `force` at t = 0 (`anfc_jax.paths.ForceProfile`;
@@ -74,6 +79,8 @@ class Scenario:
     force: Array = 10.0
     angular_speed: Array = 0.5
     ramp_time: Array = 1.0
+    path: PathSpec = dataclasses.field(default_factory=PathSpec)
+    force_profile: ForceProfile = dataclasses.field(default_factory=ForceProfile)
     path: PathSpec = dataclasses.field(default_factory=PathSpec)
     force_profile: ForceProfile = dataclasses.field(default_factory=ForceProfile)
     tilt_error: Array = 0.0
@@ -228,6 +235,12 @@ def stack_scenarios(scenarios: list[Scenario]) -> Scenario:
     if len(kinds) > 1:  # static: one compiled program per surface shape
         raise ValueError(f"stack_scenarios: surface.kind (and concave) must be the same in every "
                          f"member, got {sorted(kinds)}")  # fmt: skip
+    for part in ("path", "force_profile"):  # static kinds: one compiled program each
+        statics = {jax.tree_util.tree_structure(getattr(sc, part)) for sc in scenarios}
+        if len(statics) > 1:
+            kinds = sorted({repr(getattr(sc, part).kind) for sc in scenarios})
+            raise ValueError(f"stack_scenarios: {part}.kind and its static fields must be the "
+                             f"same in every member, got kinds {', '.join(kinds)}")  # fmt: skip
     scenarios = _common_options(scenarios)
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *scenarios)
 
@@ -235,6 +248,73 @@ def stack_scenarios(scenarios: list[Scenario]) -> Scenario:
 def batch_size(sc: Scenario) -> int | None:
     """The leading batch size of a stacked scenario, or None for a single one."""
     return None if jnp.ndim(sc.radius) == 0 else int(jnp.shape(sc.radius)[0])
+
+
+# ------------------------------------------------------ issue 14: paths, force profiles
+# Named scenarios with another path, a desired-force profile or a pass near a singularity
+# (`path_scenario`): the nominal plant otherwise. Kept in one block (issue 14, part C).
+
+PATH_CASES = (
+    "figure_eight",
+    "rounded_rectangle",
+    "strokes",
+    "waypoints",
+    "force_steps",
+    "force_ramp",
+    "near_boundary",
+    "near_shoulder",
+)
+# a closed triangle of 12 waypoints about (0.8, 0) (m), fitted with 5 harmonics
+_TRIANGLE = np.array([(0.8 + 0.25 * np.cos(a), 0.25 * np.sin(a)) for a in (0, 2.094, 4.189)])
+_WAYPOINTS = np.concatenate(
+    [np.linspace(_TRIANGLE[i], _TRIANGLE[(i + 1) % 3], 4, endpoint=False) for i in range(3)]
+)
+
+
+def path_scenario(name: str) -> Scenario:
+    """The nominal paper case on another path or force profile (issue 14, part C).
+
+    "figure_eight": a lemniscate of Gerono about (0.75, 0) m, lobes along x2 (0.6 m by 0.3 m),
+    1 rad/s (0.42 m/s at the crossing); "rounded_rectangle": a superellipse (n = 4) of half
+    sides 0.15 m (x1) and 0.3 m (x2) about (0.8, 0) m, 1 rad/s; "strokes": 0.5 m strokes along x2
+    through (0.8, 0) m, 2 rad/s (1.6 s a stroke, 0.42 m/s cruising); "waypoints": a 5-harmonic
+    fit to 12 waypoints on a triangle about (0.8, 0) m, 1 rad/s; "force_steps": the circle with
+    f_d 10 -> 15 N at 4 s -> 7 N at 7 s (jumps); "force_ramp": the circle with f_d ramping 10 ->
+    20 N over 3-5 s and back to 10 N by 8 s; "near_boundary": radial strokes from 0.8 m to
+    0.99998 (l2 + l3) (the elbow within 0.7 deg of straight at the far end), 2 rad/s;
+    "near_shoulder": an arm with l2 = l3 = 0.55 m stroking along x2 at x1 = 0.05 m, past the
+    waist axis at 5 cm (the shoulder singularity, the elbow nearly folded), 2 rad/s. The two
+    "near_" cases have no surface friction, so that computed torque's coupling of friction
+    along radial motion into its force channel (it breaks the other paths) does not hide what
+    the Jacobian inverse does; compare `CtmGains()` (damped) with `CtmGains(dls_damping=0)`.
+    """
+    half_pi = float(np.pi / 2)
+    frictionless = SurfaceParams(g0=0.0, g1=0.0, g2=0.0)
+    cases = {
+        "figure_eight": {"path": PathSpec(kind="figure_eight", center_x=0.75, a=0.3, b=0.3,
+                                          angle=half_pi), "angular_speed": 1.0},
+        "rounded_rectangle": {"path": PathSpec(kind="rounded_rectangle", center_x=0.8, a=0.15,
+                                               b=0.3, exponent=4.0), "angular_speed": 1.0},
+        "strokes": {"path": PathSpec(kind="strokes", center_x=0.8, a=0.25, angle=half_pi),
+                    "angular_speed": 2.0},
+        "waypoints": {"path": fourier_from_waypoints(_WAYPOINTS, 5), "angular_speed": 1.0},
+        "force_steps": {"force_profile": ForceProfile(kind="steps", times=(4.0, 7.0),
+                                                      levels=(15.0, 7.0))},
+        "force_ramp": {"force_profile": ForceProfile(kind="ramp", times=(3.0, 5.0, 8.0),
+                                                     levels=(10.0, 20.0, 10.0))},
+        "near_boundary": {"path": PathSpec(kind="strokes", center_x=0.94999, a=0.14999,
+                                           reach_margin=1e-5), "angular_speed": 2.0,
+                          "surface": frictionless},
+        "near_shoulder": {"arm": ArmParams(l2=0.55, l3=0.55),
+                          "path": PathSpec(kind="strokes", center_x=0.05, a=0.4, angle=half_pi),
+                          "angular_speed": 2.0, "surface": frictionless},
+    }  # fmt: skip
+    if name not in cases:
+        raise ValueError(f"scenario name {name!r} is unknown: allowed {', '.join(PATH_CASES)}")
+    return Scenario(**cases[name])
+
+
+# -------------------------------------------------- end issue 14: paths, force profiles
 
 
 # ------------------------------------------------------ issue 14: paths, force profiles

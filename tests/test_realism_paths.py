@@ -278,3 +278,10 @@ def test_bad_fields_raise_naming_the_field_and_range(make, field):
     with pytest.raises(ValueError, match=field.replace(".", r"\.")) as e:
         make()
     assert "allowed" in str(e.value) or "two consecutive" in str(e.value)
+
+
+def test_stacking_members_of_different_path_kinds_is_refused():
+    with pytest.raises(ValueError, match=r"stack_scenarios: path\.kind.*'circle', 'strokes'"):
+        anfc.stack_scenarios([path_scenario("strokes"), anfc.Scenario()])
+    with pytest.raises(ValueError, match=r"stack_scenarios: force_profile\.kind"):
+        anfc.stack_scenarios([path_scenario("force_steps"), anfc.Scenario()])

@@ -25,7 +25,6 @@ from anfc_jax._pytree import as_array_fields, check_range, concrete, pytree_data
 from anfc_jax.actuators import ActuatorModel
 from anfc_jax.arm import ArmParams
 from anfc_jax.paths import ForceProfile, PathSpec, fourier_from_waypoints, path_radius_range
-from anfc_jax.paths import ForceProfile, PathSpec, fourier_from_waypoints, path_radius_range
 from anfc_jax.sensors import SensorModel
 from anfc_jax.surface import SurfaceParams, nominal_surface
 
@@ -47,10 +46,6 @@ class Scenario:
       angle_noise_scale: joint-angle noise standard deviation per unit `noise` (rad).
       radius: circle radius (m). force: desired normal force f_d (N).
       angular_speed: final angular speed on the circle (rad/s). ramp_time: ramp-in (s).
-      path: the desired path (`anfc_jax.paths.PathSpec`; default: the paper's circle of
-        `radius`); every kind runs on the phase of `angular_speed` and `ramp_time`.
-      force_profile: f_d over time from `force` at t = 0 (`anfc_jax.paths.ForceProfile`;
-        default: constant). `force` also scales the force-sensor noise.
       path: the desired path (`anfc_jax.paths.PathSpec`; default: the paper's circle of
         `radius`); every kind runs on the phase of `angular_speed` and `ramp_time`.
       force_profile: f_d over time from `force` at t = 0 (`anfc_jax.paths.ForceProfile`;
@@ -79,8 +74,6 @@ class Scenario:
     force: Array = 10.0
     angular_speed: Array = 0.5
     ramp_time: Array = 1.0
-    path: PathSpec = dataclasses.field(default_factory=PathSpec)
-    force_profile: ForceProfile = dataclasses.field(default_factory=ForceProfile)
     path: PathSpec = dataclasses.field(default_factory=PathSpec)
     force_profile: ForceProfile = dataclasses.field(default_factory=ForceProfile)
     tilt_error: Array = 0.0

@@ -92,9 +92,12 @@ class Trajectory:
 
     Attributes:
       t (T,) s; x (T, 3) true tip position, m; x_des (T, 3) desired position (x3: the height
-      at which the true surface gives f_d), m; f_e, f_des (T,) true and desired normal force, N;
+      at which the true surface gives f_d; on a non-flat surface the path point projected
+      vertically onto the true surface, pressed in along its normal by f_d / k_e:
+      `desired_point`), m; f_e, f_des (T,) true and desired normal force, N;
       tau (T, 3) joint torques, N m; x_meas (T, 3), f_meas (T,) what the sensors reported;
-      f_s, f_s_hat (T, 2) true and estimated surface friction along x1, x2, N;
+      f_s, f_s_hat (T, 2) true and estimated surface friction along x1, x2 (on a non-flat
+      surface along the true and the nominal tangents t1, t2), N;
       k_hat, stiffness (T,) estimated and true k_e, N/m; s (T, 3) sliding vector (hybrid
       coordinates), m/s; w (T, 3, 9), theta (T, 2, 7) adaptive weights (zeros for computed
       torque); V_s (T,) = 1/2 s^T M_x s, J; V_s_dot (T,) its time derivative, W; sKs (T,)
@@ -208,7 +211,8 @@ def integrate(
 
 def initial_state(sc: Scenario) -> PlantState:
     """At rest on the surface at the path's start (`paths.start_point`: (R, 0) on the circle),
-    pressed in to the static penetration f_d / k_e."""
+    pressed in to the static penetration f_d / k_e (on a non-flat surface: at the true surface
+    point above the start, pressed in along its normal)."""
     x1, x2 = start_point(sc)
     x0 = jnp.stack([x1, x2, -sc.force / sc.surface.stiffness])
     if sc.surface.kind != "flat":  # on the true surface above the start, along its normal

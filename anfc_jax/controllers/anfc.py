@@ -5,6 +5,12 @@ third channel pushes *into* the surface. The hybrid error (eq. 13) is
 e = [xd1 - x1, xd2 - x2, (f_d - f_e) / k_hat]; its rate is taken from the tip velocity,
 de3/dt = xdot3 (exact for constant f_d and stiffness), rather than from a differentiated force.
 
+On a non-flat surface (issue 14) the simulator gives the controller its nominal surface frame
+(`controllers.base.SurfaceFrame` in `Reference.frame`): the hybrid coordinates are then the
+tangents t1, t2 and the inward normal -n there, e = ((x_d - x).t1, (x_d - x).t2, (f_d - f_e) /
+k_hat) with x_d the path point on the nominal surface, de3/dt = xdot.n, eq. (10) with the
+nominal penetration, and tau = J^T (f1 t1 + f2 t2 - f3 n) (docs/DEVIATIONS.md B4).
+
 The controller uses no model of the arm or the surface: only the measured joint angles and rates
 (through the Jacobian of eq. 4), the force sensor, the stiffness estimate k_hat (eq. 10) and its
 own adaptive weights w (subcontrollers) and theta (friction subcompensators).

@@ -59,14 +59,22 @@ METRIC_NAMES = (
 
 
 def _fields(obj: Any) -> dict[str, Any]:
-    return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    """The numeric data fields (static choices, such as a surface or path kind, are left out)."""
+    return {
+        f.name: getattr(obj, f.name)
+        for f in dataclasses.fields(obj)
+        if not f.metadata.get("static", False)
+    }
 
 
 def scenario_arrays(scenarios: list[Any], dtype: Any = np.float64) -> dict[str, np.ndarray]:
     """Scenario parameters as a dict of (B,) arrays ((B, 3) for the joint friction vectors)."""
     rows: list[dict[str, np.ndarray]] = []
     for sc in scenarios:
-        d = {k: v for k, v in _fields(sc).items() if k not in ("arm", "surface")}
+        # the reference implements the paper's world only: the richer world's nested options
+        # (sensors, actuators, paths, force profiles) are not read, so they must be defaults
+        d = {k: v for k, v in _fields(sc).items()
+             if k not in ("arm", "surface") and not dataclasses.is_dataclass(v)}  # fmt: skip
         d.update({f"arm_{k}": v for k, v in _fields(sc.arm).items()})
         d.update({f"surf_{k}": v for k, v in _fields(sc.surface).items()})
         rows.append({k: np.asarray(v, dtype=np.float64) for k, v in d.items()})

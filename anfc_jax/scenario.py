@@ -314,6 +314,16 @@ def _common_options(scenarios: list[Scenario]) -> list[Scenario]:
     """Members whose sensor or actuator options differ get the union switched on (an option at
     its "off" value changes nothing), so that they stack into one pytree."""
     out = list(scenarios)
+    statics = {"sensors": ("rate_estimator", "force_delay_steps", "delay_steps"),
+               "actuators": ("control_period_steps",)}  # fmt: skip
+    for part, names in statics.items():
+        for n in names:
+            seen = sorted({repr(getattr(getattr(sc, part), n)) for sc in out})
+            if len(seen) > 1:
+                raise ValueError(
+                    f"stack_scenarios: Scenario.{part}.{n} differs between members "
+                    f"({', '.join(seen)}): allowed one value per stack (it is static)"
+                )
     for part in ("sensors", "actuators"):
         union = sorted({a for sc in out for a in getattr(sc, part).active})
         if any(list(getattr(sc, part).active) != union for sc in out):

@@ -270,6 +270,8 @@ def test_options_are_derived_from_the_values_and_stack():
         assert not (sc.sensors.ideal and sc.actuators.ideal), name
     with pytest.raises(ValueError, match="unknown"):
         sensing_scenario("lidar")
+    with pytest.raises(ValueError, match="Scenario.sensors.rate_estimator differs"):
+        anfc.stack_scenarios([sensing_scenario("encoders"), anfc.Scenario()])
 
 
 def test_sweep_and_falsify_spaces_vary_the_continuous_fields():

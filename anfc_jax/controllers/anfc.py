@@ -187,6 +187,38 @@ class Gains:
             estimator=StiffnessEstimator(time_constant=0.02),
         )
 
+    @classmethod
+    def robust(cls) -> Gains:
+        """The min-max tuned preset (issue 11): `working()` tuned against the worst case of the
+        robustness_100k box by `anfc tune sweeps/tune_minmax.toml` (30 Adam steps, 3 s horizon,
+        32 random plants plus a pool of 8 adversarial ones from a worst-case search every 3
+        steps, the mean loss over both; the best validated step, float32). Checked by
+        `benchmarks/tune_minmax.py` (benchmarks/FALSIFY.md, "Min-max tuning"): a fresh search
+        of that box over 3 s finds no divergence (worst rho -0.36, against -8.3 for `working()`,
+        which diverges); 1 of 2,000 held-out plants fails at 10 s (working: 4.6%); all six
+        paper cases pass the thresholds of tests/test_paper_claims.py. CVaR tuning on the same
+        budget did as well on these checks. Unlike `working()`: exact sgn(s) on channel 1
+        (boundary layer 0), K_1 = 29 (the paper's 30), and the k_hat low-pass at its tuning
+        bound (0.1 s). See docs/DEVIATIONS.md."""
+        return cls(
+            K=(29.179329, 189.2404, 175.00615),
+            Lambda=(46.74747, 46.209183, 147.42119),
+            Gamma=(5083.369, 4480.0894, 16905.938),
+            Phi=(0.50690633, 1.4792714),
+            Q=(0.26294875, 1.4607487, 2.0879638),
+            boundary_layer=(0.0, 0.060266327, 0.05660053),
+            leak_w=(0.21031049, 0.0, 0.0),
+            memberships=Memberships(
+                s_centres=((-0.2, 0.0, 0.2), (-0.2, 0.0, 0.2), (-1.0, 0.0, 1.0)),
+                s_widths=(
+                    (0.11073114, 0.06274089, 0.040529046),
+                    (0.052794307, 0.17234623, 0.050172433),
+                    (0.20099571, 1.1229808, 0.21236716),
+                ),
+            ),
+            estimator=StiffnessEstimator(time_constant=0.1),
+        )
+
 
 @pytree_dataclass
 class AnfcState:
@@ -397,7 +429,7 @@ def flat_step(
 KIND = ControllerKind(
     name="anfc",
     gains_cls=Gains,
-    presets={"working": Gains.working, "paper": Gains.paper},
+    presets={"working": Gains.working, "paper": Gains.paper, "robust": Gains.robust},
     fast=sys.modules[__name__],
     controller=ANFC,
     knows="none",

@@ -170,9 +170,14 @@ def test_pid_force_integral_removes_the_gravity_offset(pid_runs):
     i, t = CASES.index("mass"), np.asarray(pid_runs["default"].t)
     late = t >= 3.0
     arm = anfc.ArmParams()
-    q = anfc.inverse_kinematics(arm, np.asarray(pid_runs["p_only"].x)[i][late].T).T  # (T, 3)
-    jt, g = np.asarray(anfc.jacobian(arm, q)).transpose(0, 2, 1), np.asarray(anfc.gravity(arm, q))
-    tip = np.linalg.solve(jt, g[..., None])[..., 0]  # J^-T G_nominal (N), per step
+
+    @jax.jit  # one program, not one per eager op
+    def jacobian_and_gravity(x):  # x (T, 3) -> J (T, 3, 3), G (T, 3)
+        q = anfc.inverse_kinematics(arm, x.T).T
+        return anfc.jacobian(arm, q), anfc.gravity(arm, q)
+
+    J, g = map(np.asarray, jacobian_and_gravity(np.asarray(pid_runs["p_only"].x)[i][late]))
+    tip = np.linalg.solve(J.transpose(0, 2, 1), g[..., None])[..., 0]  # J^-T G_nominal (N)
     predicted = np.mean(tip[:, 2]) / (1.0 + float(PidForceGains().Kf))
     offset = {k: np.mean(np.asarray(r.f_e)[i][late] - 10.0) for k, r in pid_runs.items()}
     assert predicted > 3.0  # N: a clear offset to remove
@@ -190,30 +195,34 @@ def test_torque_rate_limit_holds(pid_runs):
 
 
 def test_laws_against_the_matrix_forms():
-    """One step at rest at the target, eagerly, against `jacobian`/`gravity`/`mass_matrix`."""
+    """One step at rest at the target against `jacobian`/`gravity`/`mass_matrix` (in NumPy)."""
     arm = anfc.ArmParams()
-    x = np.array([1.0, 0.0, -1e-3])
-    q = anfc.inverse_kinematics(arm, x)
     qd = (0.0, 0.0, 0.0)
     ref = Reference(x_d=(1.0, 0.0), xd_d=(0.0, 0.0), xdd_d=(0.0, 0.0), f_d=10.0)
-    meas = Measurement(q=tuple(q), qd=qd, f_e=12.0)
-    J, G = np.asarray(anfc.jacobian(arm, q)), np.asarray(anfc.gravity(arm, q))
-    g = PidForceGains()
-    cmd, st = pid_force.flat_step(pid_force.flat_init(arm, g), meas, ref, g, DT, arm)
+    g, gi = PidForceGains(), CtmIGains()
+
+    @jax.jit  # one program, not one per eager op
+    def steps_and_matrices(x):
+        q = anfc.inverse_kinematics(arm, x)
+        meas = Measurement(q=tuple(q), qd=qd, f_e=12.0)
+        pid = pid_force.flat_step(pid_force.flat_init(arm, g), meas, ref, g, DT, arm)
+        cti = ctm_i.flat_step(ctm_i.flat_init(arm, gi), meas, ref, gi, DT, arm)
+        mats = (anfc.jacobian(arm, q), anfc.gravity(arm, q), anfc.mass_matrix(arm, q),
+                anfc.joint_friction(arm, qd))  # fmt: skip
+        return pid, cti, mats
+
+    (cmd, st), (cmd_i, st_i), mats = steps_and_matrices(np.array([1.0, 0.0, -1e-3]))
+    J, G, M, D = map(np.asarray, mats)
     z = float(g.Ki) * (10.0 - 12.0) * DT
     f3 = -(10.0 + float(g.Kf) * (10.0 - 12.0) + z)
     np.testing.assert_allclose(cmd.tau, J.T @ [0.0, 0.0, f3] + G, rtol=1e-5, atol=1e-3)
     np.testing.assert_allclose(st.z, z, rtol=1e-6, atol=1e-6)
-    gi = CtmIGains()
-    cmd, st = ctm_i.flat_step(ctm_i.flat_init(arm, gi), meas, ref, gi, DT, arm)
     e3 = -(10.0 - 12.0) / float(gi.k_nominal)
     z3 = float(gi.Ki[2]) * e3 * DT
     a = np.array([0.0, 0.0, float(gi.Kp[2]) * e3 + z3])
-    M = np.asarray(anfc.mass_matrix(arm, q))
-    expected = M @ np.linalg.solve(J, a) + G + np.asarray(anfc.joint_friction(arm, qd))
-    expected -= J.T @ [0.0, 0.0, 12.0]
-    np.testing.assert_allclose(cmd.tau, expected, rtol=1e-5, atol=1e-3)
-    np.testing.assert_allclose(st, (0.0, 0.0, z3), rtol=1e-6, atol=1e-6)
+    expected = M @ np.linalg.solve(J, a) + G + D - J.T @ [0.0, 0.0, 12.0]
+    np.testing.assert_allclose(cmd_i.tau, expected, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(st_i, (0.0, 0.0, z3), rtol=1e-6, atol=1e-6)
 
 
 def test_gradients_match_central_differences(gradcheck_proc):

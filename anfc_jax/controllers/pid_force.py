@@ -15,10 +15,11 @@ Cartesian force on the tip F (N), tip measured from the measured joint angles an
 
 The pressing force points down (-x3): with f_e = f_d and z = 0 the arm holds f_d through the
 feed-forward alone. The integral is conditional (anti-windup by clamping): z stays in
-[-z_max, z_max] N whatever the force error, so it recovers at once after a saturation or a
-contact loss. The first command is never rate limited (the state holds no torque yet); after
-that |tau[k+1] - tau[k]| <= r dt on each joint. r = inf (the default) leaves tau_c bit-for-bit
-(the clip bounds are -inf, inf): the limiter costs six adds and three clips per step.
+[-z_max, z_max] N whatever the force error, so a contact loss cannot wind it up beyond z_max.
+The first command is never rate limited (the state holds no torque yet); after that
+|tau[k+1] - tau[k]| <= r dt on each joint. r = inf (the default) leaves tau_c bit-for-bit (the
+clip bounds are -inf, inf); the limiter then costs three selects, six adds and three clips per
+step (elementwise, against the hundreds of operations of the step).
 
 Assumptions (`knows="nominal model"`): the nominal link lengths (the Jacobian) and the nominal
 gravity vector G (masses, lengths, g) only; no inertia, Coriolis, joint friction or surface

@@ -4,7 +4,9 @@
 is the batch loss and its gradient (reverse mode with checkpointed segments, or forward mode);
 `tune` (loop.py) is the optax loop with its curriculum, validation and checkpoints;
 `evaluate_run` (evaluate.py) the held-out evaluation with the exact model; `run_tuning`
-(run.py) all of it from a config (`load_config`, config.py), as `anfc tune` does.
+(run.py) all of it from a config (`load_config`, config.py), as `anfc tune` does. With
+``loss.objective = "worst_case"`` the loop is min-max (minmax.py): a worst-case search at the
+current gains feeds a pool of adversarial plants that each step trains on with the batch.
 """
 
 from anfc_jax.tune.closed_loop import closed_loop_metrics

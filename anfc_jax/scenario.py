@@ -441,3 +441,25 @@ def surface_scenario(name: str) -> Scenario:
 
 
 # ------------------------------------------------------------ end issue 14: surfaces
+
+
+# --------------------------------------------------------------- all named scenarios
+# The paper's six cases and issue 14's named scenarios, by family, behind one lookup.
+
+WORLD_CASES = {
+    "paper": PAPER_CASES,
+    "paths": PATH_CASES,
+    "sensing": SENSING_CASES,
+    "surfaces": SURFACE_CASES,
+}
+
+
+def named_scenario(name: str) -> Scenario:
+    """Any named scenario: a paper case or one of issue 14's (`WORLD_CASES`)."""
+    makers = {"paper": paper_scenario, "paths": path_scenario, "sensing": sensing_scenario,
+              "surfaces": surface_scenario}  # fmt: skip
+    for family, names in WORLD_CASES.items():
+        if name in names:
+            return makers[family](name)
+    allowed = "; ".join(f"{f}: {', '.join(n)}" for f, n in WORLD_CASES.items())
+    raise ValueError(f"scenario name {name!r} is unknown: allowed {allowed}")

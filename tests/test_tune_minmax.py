@@ -19,13 +19,13 @@ from anfc_jax.tune import batch_value_and_grad, build_config, tune
 from anfc_jax.tune.minmax import noise_key
 from anfc_jax.tune.plants import plant_batch
 
-# Planted: the working preset with K doubled tracks the path better (0.9 mm against 1.1 mm)
-# on every surface but the softest, where it loses contact control (about 4.6 mm and 13 N
-# at 2 kN/m over 0.6 s; below about 2.4 kN/m, 8% of the box on its log scale), through the
-# force channel's K[2]. The loss weighs the path only, and on the two training plants (seed 1,
-# 9-12 kN/m) its gradient in log K[2] is 1e-3 of that on the position channels, so plain SGD
-# on the mean leaves K[2] where it is; the worst-case search must find the soft corner (the
-# spec: 2 mm), whose gradient in K[2] is 1e4 times larger, and lower K[2] for it.
+# Planted: the working preset with K = (200, 200, 500) tracks the path as well as with K3 = 200
+# on stiff surfaces (0.9 mm), but its force channel loses contact control on soft ones: 4-25 mm
+# and 11-45 N below about 3.5 kN/m over 0.6 s (a third of the box on its log scale; float32
+# and float64 agree within 10-40%, measured). The loss weighs the path only, and on the two
+# training plants (seed 1, 9-12 kN/m) its gradient in log K3 is about 1e-3 of that in K1, so
+# plain SGD on the mean leaves K3 where it is; the worst-case search must find the soft corner
+# (the spec: 2 mm), whose gradient in K3 is 1e4 times larger, and lower K3 for it.
 SPACE = {"surface.stiffness": {"dist": "loguniform", "low": 2000.0, "high": 20000.0}}
 DURATION, TRANSIENT = 0.6, 0.2
 
@@ -37,10 +37,11 @@ def _config(start: str, objective: str, **minmax):
         "dt": 1e-3,
         "params": {"K": {"transform": "log", "lo": 10.0, "hi": 1000.0}},
         "space": SPACE,
-        "batch": {"train": 2, "train_seed": 1, "validation": 2, "heldout": 2},
+        # validation (seed 8: 2.1 and 4.0 kN/m) only picks the returned step among the iterates
+        "batch": {"train": 2, "train_seed": 1, "validation": 2, "validation_seed": 8, "heldout": 2},
         "loss": {"position_weight": 4.0e5, "force_weight": 0.0, "objective": objective},
         "grad": {"mode": "forward", "remat": "none"},
-        "optimizer": {"name": "sgd", "learning_rate": 0.02, "clip_norm": 1.0},
+        "optimizer": {"name": "sgd", "learning_rate": 0.03, "clip_norm": 1.0},
         "loop": {"checkpoint_every": 2, "validate_every": 100, "patience": 100},
         "stages": [{"duration": DURATION, "steps": 6, "transient": TRANSIENT}],
         "evaluate": {"durations": [DURATION], "transient": TRANSIENT},
@@ -57,7 +58,7 @@ def _config(start: str, objective: str, **minmax):
 def start_file(tmp_path_factory):
     g = Gains.working()
     path = tmp_path_factory.mktemp("minmax") / "start.json"
-    save_gains(dataclasses.replace(g, K=g.K * 2.0), path)
+    save_gains(dataclasses.replace(g, K=np.array([200.0, 200.0, 500.0], np.float32)), path)
     return str(path)
 
 

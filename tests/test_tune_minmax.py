@@ -216,3 +216,26 @@ def test_the_union_loss_masks_empty_pool_slots(runs):
     l0, l1 = np.asarray(info["losses"])[:2]
     np.testing.assert_allclose(float(loss), (l0 + l1) / 2, rtol=1e-5)
     np.testing.assert_allclose(float(loss2), (2 * l0 + l1) / 3, rtol=1e-5)
+
+
+def test_the_robust_preset_passes_the_paper_claims_thresholds(paper_batch, paper_runs):
+    """Gains.robust() (shipped from benchmarks/tune_minmax.py) keeps the paper cases within
+    tests/test_paper_claims.py's thresholds, and is a registered ANFC preset."""
+    import anfc_jax as anfc
+    from anfc_jax.controllers import registry
+
+    assert "robust" in registry.get("anfc").presets
+    r = anfc.simulate_batch(paper_batch, "anfc", gains=Gains.robust(), key=jax.random.PRNGKey(0))
+    m = {k: np.asarray(v) for k, v in r.metrics.items()}
+    for i, case in enumerate(anfc.PAPER_CASES):
+        assert not m["diverged"][i], case
+        if case == "noise":
+            assert m["rms_position_error"][i] < 1e-2 and m["rms_force_error"][i] < 1.0
+        else:
+            assert m["rms_position_error"][i] < 5e-3, case
+            assert m["rms_force_error"][i] < 0.5, case
+            assert m["contact_loss_fraction"][i] == 0.0, case
+    # and it beats computed torque on position in the mass case, as the working preset does
+    mass = anfc.PAPER_CASES.index("mass")
+    ctm = float(np.asarray(paper_runs["ctm"].metrics["rms_position_error"])[mass])
+    assert m["rms_position_error"][mass] < ctm

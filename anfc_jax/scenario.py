@@ -163,8 +163,10 @@ def _check_surface_model(sc: Scenario) -> None:
         raise ValueError(f"Scenario.radius_error = {np.min(dr):g} is out of range: allowed "
                          "shape_radius + radius_error >= 0.05 m")  # fmt: skip
     tilt = concrete(sc.surface.tilt)
-    if tilt is not None and errs["tilt_error"] is not None and np.any(
-        np.abs(tilt + errs["tilt_error"]) > 1.0
+    if (
+        tilt is not None
+        and errs["tilt_error"] is not None
+        and np.any(np.abs(tilt + errs["tilt_error"]) > 1.0)
     ):
         raise ValueError("Scenario.tilt_error is out of range: allowed |surface.tilt + "
                          "tilt_error| <= 1 rad")  # fmt: skip

@@ -400,8 +400,11 @@ def flat_step(
     if fr is None:
         tau = jacobian_transpose_apply(geometry, kin, f_h[0], f_h[1], -f_h[2])
     else:  # f = f1 t1 + f2 t2 - f3 n: the third channel pushes into the nominal surface
-        tau = jacobian_transpose_apply(geometry, kin, *(
-            f_h[0] * fr.t1[i] + f_h[1] * fr.t2[i] - f_h[2] * fr.normal[i] for i in range(3)))
+        tau = jacobian_transpose_apply(
+            geometry,
+            kin,
+            *(f_h[0] * fr.t1[i] + f_h[1] * fr.t2[i] - f_h[2] * fr.normal[i] for i in range(3)),
+        )
 
     # eq. (46), one explicit Euler step: dw_i = Gamma_i s_i eta_i, dtheta_i = Phi_i s_i f_e xi_i,
     # with optional sigma-leakage towards w0, theta0; the row factor dt Gamma_i s_i n_a once

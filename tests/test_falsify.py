@@ -178,7 +178,7 @@ def test_margin_bisects_and_says_it_is_not_a_proof(cfg):
         ({"margin": {"alpha_max": -1.0}}, "margin.alpha_max"),
         ({"margin": {"steps": 3}}, "margin.steps"),
         ({"controller": "pid"}, "controller"),
-        ({"gains": "robust"}, "gains"),
+        ({"gains": "bogus_preset"}, "gains"),
         ({"dt": 0.5}, "dt"),
         ({"horizon": 3.0}, "horizon"),
         ({"success": {"rms_torque": 1.0}}, "success.rms_torque"),

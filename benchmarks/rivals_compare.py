@@ -49,15 +49,16 @@ def install_tuned(runs: Path) -> list[str]:
 
 
 def entries(kinds: list[str]) -> list[tuple[str, str, str]]:
-    """(label, kind, preset) for the literal and tuned gains of each kind."""
+    """(label, kind, preset) for the literal, robust (if any) and tuned gains of each kind."""
     from anfc_jax.controllers import registry
 
     out = []
     for k in kinds:
         kind = registry.get(k)
         out.append((k, k, kind.default_preset))
-        if "tuned" in kind.presets:
-            out.append((f"{k}_tuned", k, "tuned"))
+        for preset in ("robust", "tuned"):  # the ANFC's min-max preset (issue 11), then tuned
+            if preset in kind.presets:
+                out.append((f"{k}_{preset}", k, preset))
     return out
 
 

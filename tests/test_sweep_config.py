@@ -256,3 +256,18 @@ def test_overrides_reach_dotted_and_quoted_keys_and_change_the_hash(tmp_path):
         load_config(path, ["n=many"])
     with pytest.raises(ValueError, match="is a value, not a table"):
         apply_overrides({"n": 3}, ["n.x=1"])
+
+
+def test_space_base_names_the_scenario_every_unvaried_field_comes_from():
+    from anfc_jax.sweep.space import ParameterSpace
+
+    space = ParameterSpace.from_dict(
+        {"base": "figure_eight", "mass_factor": {"dist": "uniform", "low": 0.5, "high": 2.0}}
+    )
+    sc, values, _ = space.sample_with_keys(0, np.arange(4))
+    assert sc.path.kind == "figure_eight"  # a static kind, from the named scenario
+    np.testing.assert_allclose(np.asarray(sc.mass_factor), values["mass_factor"], rtol=1e-6)
+    with pytest.raises(ValueError, match="space.base: scenario name 'nope' is unknown"):
+        ParameterSpace.from_dict({"base": "nope"})
+    with pytest.raises(ValueError, match="space.base must be the name"):
+        ParameterSpace.from_dict({"base": 3})

@@ -14,7 +14,14 @@ A space maps *names* to *specs*. Names address `Scenario` fields with dots:
 - ``case``: one of the paper's six cases (`anfc_jax.scenario.PAPER_CASES`), which sets the
   change factors and the noise of that case; it cannot be combined with those five names.
 
-The list is derived from the dataclasses (`allowed_names()`), so new fields are picked up.
+The list is derived from the dataclasses (`allowed_names()`), so new fields are picked up
+(the nested options ``sensors.<field>``, ``actuators.<field>``, ``path.<field>`` and
+``force_profile.<field>`` of issue 14 among them).
+
+The base scenario, which every unvaried field comes from, is `Scenario()` unless the table
+names one: ``base = "figure_eight"`` (any name of `anfc_jax.scenario.named_scenario`: a paper
+case, a path, sensing or surface scenario). That is how a sweep, a tuning run or a worst-case
+search runs on another path, surface, sensor or actuator model: their kinds are static.
 
 Specs (TOML inline tables; a nested table ``[space.surface]`` works like the dotted name):
 
@@ -60,7 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax.scenario import Scenario, paper_scenario
+from anfc_jax.scenario import Scenario, named_scenario, paper_scenario
 from anfc_jax.sweep.design import DESIGNS, Design, parse_design
 from anfc_jax.sweep.dists import DISTRIBUTIONS, Dist, parse_spec, transform, unit_uniforms
 
@@ -168,8 +175,16 @@ class ParameterSpace:
         """
         if not isinstance(d, Mapping):
             raise ValueError(f"space must be a table, got {type(d).__name__}")
-        base = Scenario() if base is None else base
         d = dict(d)
+        base_name = d.pop("base", None)
+        if base_name is not None:
+            if not isinstance(base_name, str):
+                raise ValueError("space.base must be the name of a scenario")
+            try:
+                base = named_scenario(base_name)
+            except ValueError as e:
+                raise ValueError(f"space.base: {e}") from None
+        base = Scenario() if base is None else base
         design_spec = d.pop("design", None)
         flat = _flatten(d, allowed_names(base))
         dists = {n: parse_spec(n, s) for n, s in flat.items()}

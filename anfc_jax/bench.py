@@ -195,10 +195,15 @@ def _run_spec(spec: dict[str, Any], tree: Path | None = None) -> list[dict[str, 
         [sys.executable, "-m", "anfc_jax.bench_worker", json.dumps(spec)],
         env=env, capture_output=True, text=True, check=False, cwd=tree,
     )  # fmt: skip
-    fusion = xla_flags.FUSION_OPTION in env.get("XLA_FLAGS", "")
+    # a worker reports the fusion state it ran with; an older tree's worker does not: then
+    # fusion was on if the flag was passed or the tree turns it on itself (it has xla_flags)
+    fusion = xla_flags.FUSION_OPTION in env.get("XLA_FLAGS", "") or (
+        tree is not None and (Path(tree) / "anfc_jax" / "xla_flags.py").is_file()
+    )
     for line in reversed(out.stdout.splitlines()):
         if line.startswith(bench_worker.MARK):
-            return [{**r, "fusion": fusion} for r in json.loads(line[len(bench_worker.MARK) :])]
+            rows = json.loads(line[len(bench_worker.MARK) :])
+            return [{"fusion": fusion, **r} for r in rows]
     tail = (out.stderr or out.stdout)[-2000:]
     raise RuntimeError(f"bench worker {spec['kind']} failed (exit {out.returncode}):\n{tail}")
 

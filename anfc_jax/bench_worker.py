@@ -294,6 +294,9 @@ def main(argv: list[str]) -> int:
     fn = {"throughput": throughput, "numpy": numpy_rows, "grad": grad, "memory": memory,
           "cache": cache}[spec["kind"]]  # fmt: skip
     rows = fn(spec)
+    from anfc_jax import xla_flags
+
+    rows = [{**r, "fusion": xla_flags.fusion_enabled()} for r in rows]  # as the worker saw it
     print(MARK + json.dumps(rows, default=float), flush=True)
     return 0
 

@@ -1,7 +1,9 @@
 """The paper's simulation study (sec. 6) from one call: six cases, ANFC against computed torque.
 
-`run_paper_study` simulates the six cases with three controllers (ANFC with the working preset or
-user gains, ANFC with the printed gains, computed torque), one compiled `vmap` per controller,
+`run_paper_study` simulates the six cases with the paper's three controllers (ANFC with the
+working preset or user gains, ANFC with the printed gains, computed torque) and, by default,
+the four rivals of `anfc_jax.controllers` (computed torque with integral action, PD/PI force,
+impedance, Slotine-Li), one compiled batch per controller,
 writes the metrics table (CSV and JSON) and the figures, and returns the table rows.
 `register` adds the `anfc paper` subcommand.
 """
@@ -25,7 +27,9 @@ from anfc_jax.scenario import PAPER_CASES, paper_scenario, stack_scenarios
 from anfc_jax.sim import INTEGRATORS, Trajectory, simulate_batch
 
 # (label, controller kind, gains); gains None means the default for that kind
-DEFAULT_CONTROLLERS = ("anfc", "anfc_paper", "ctm")
+# the paper's three, then the rivals of issue 12 (each its default preset): every comparison
+# figure shows them all
+DEFAULT_CONTROLLERS = ("anfc", "anfc_paper", "ctm", "ctm_i", "pid_force", "impedance", "slotine_li")
 
 
 def _controllers(gains: Any) -> dict[str, tuple[str, Any]]:
@@ -188,8 +192,10 @@ def register(sub: Any) -> None:
         description=(
             "Simulate the paper's six cases (nominal, +100%% stiffness, mass, joint friction, "
             "surface friction at t = 5 s, and 10%% sensor noise) with ANFC (working preset or "
-            "--gains), ANFC with the printed gains, and computed torque. Writes metrics.csv, "
-            "metrics.json and figures/ to --out and prints the table."
+            "--gains), ANFC with the printed gains, computed torque, and the four rival "
+            "controllers (ctm_i, pid_force, impedance, slotine_li; see --controllers). Writes "
+            "metrics.csv, metrics.json and figures/ (one 3x3 panel per case and controller, one "
+            "comparison per case with every controller) to --out and prints the table."
         ),
     )
     p.add_argument("--out", type=Path, default=Path("anfc-paper"), help="output directory")

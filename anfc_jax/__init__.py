@@ -11,6 +11,7 @@ xla_flags.configure()
 
 # ruff: noqa: E402 (the flag goes into XLA_FLAGS before anything can start a JAX backend)
 
+from anfc_jax.actuators import ActuatorModel
 from anfc_jax.arm import (
     ArmParams,
     bias_forces,
@@ -31,12 +32,25 @@ from anfc_jax.controllers import (
     CTM,
     Controller,
     CtmGains,
+    CtmIGains,
     Gains,
+    ImpedanceGains,
     Memberships,
+    PidForceGains,
+    SlotineLiGains,
     StiffnessEstimator,
 )
 from anfc_jax.metrics import METRIC_NAMES
-from anfc_jax.scenario import PAPER_CASES, Scenario, paper_scenario, stack_scenarios
+from anfc_jax.paths import ForceProfile, PathSpec
+from anfc_jax.scenario import (
+    PAPER_CASES,
+    WORLD_CASES,
+    Scenario,
+    named_scenario,
+    paper_scenario,
+    stack_scenarios,
+)
+from anfc_jax.sensors import SensorModel
 from anfc_jax.sim import Trajectory, rollout, simulate, simulate_batch
 from anfc_jax.surface import SurfaceParams, normal_force, stiffness_estimate, stribeck_friction
 
@@ -47,12 +61,21 @@ __all__ = [
     "CTM",
     "METRIC_NAMES",
     "PAPER_CASES",
+    "WORLD_CASES",
+    "ActuatorModel",
     "ArmParams",
     "Controller",
     "CtmGains",
+    "CtmIGains",
+    "ForceProfile",
     "Gains",
+    "ImpedanceGains",
     "Memberships",
+    "PathSpec",
+    "PidForceGains",
     "Scenario",
+    "SensorModel",
+    "SlotineLiGains",
     "StiffnessEstimator",
     "SurfaceParams",
     "Trajectory",
@@ -67,6 +90,7 @@ __all__ = [
     "joint_friction",
     "kinetic_energy",
     "mass_matrix",
+    "named_scenario",
     "normal_force",
     "paper_scenario",
     "potential_energy",

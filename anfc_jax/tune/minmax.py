@@ -11,8 +11,8 @@ plants (greedily, at least ``min_distance`` apart in the unit cube, L-inf) join 
 pool holds at most ``pool`` plants; when full, the *oldest* are dropped (first in, first out),
 so the pool follows the current gains and a plant that still fails is found again by a later
 search. The outer step is the batch loss (`anfc_jax.tune.loss`: mean, or CVaR at the
-[loss] table's cvar_alpha) over the union of the training batch and the pool, in one compiled call of
-fixed size (train + pool slots; the empty slots masked out).
+[loss] table's cvar_alpha) over the union of the training batch and the pool, in one compiled
+call of fixed size (train + pool slots; the empty slots masked out).
 
 Search round r uses trial index r of ``method`` with ``seed`` (`anfc_jax.falsify.methods.
 trial_rng`), and the pool is stored in the checkpoint in unit-cube coordinates (the stage's box

@@ -93,6 +93,31 @@ def add_run_arguments(p: argparse.ArgumentParser, *, config: str, resume: str, e
     )
 
 
+def add_distributed_arguments(p: argparse.ArgumentParser) -> None:
+    """The multi-process arguments (`jax.distributed`) of the subcommands that split their work
+    over processes: --coordinator HOST:PORT --num-processes P --process-id p, or --distributed."""
+    p.add_argument("--coordinator", help="jax.distributed coordinator HOST:PORT")
+    p.add_argument("--num-processes", type=int, help="jax.distributed process count")
+    p.add_argument("--process-id", type=int, help="jax.distributed index of this process")
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="call jax.distributed.initialize() with cluster auto-detection",
+    )
+
+
+def init_distributed(args: argparse.Namespace) -> None:
+    """Call `jax.distributed.initialize` if `add_distributed_arguments`' flags ask for it."""
+    if args.coordinator or args.distributed:
+        import jax
+
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator,
+            num_processes=args.num_processes,
+            process_id=args.process_id,
+        )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="anfc",

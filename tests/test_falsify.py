@@ -229,3 +229,44 @@ def test_cli_runs_a_search(search, tmp_path, capsys):
     assert all(s["trials"] == 1 for s in summary["methods"].values())
     printed = capsys.readouterr().out
     assert "falsified" in printed and str(out / "report.md") in printed
+
+
+def test_two_process_distributed_search_gives_the_same_rows(tmp_path):
+    """Two `anfc falsify` processes on localhost (jax.distributed): process p runs the groups
+    g with g % 2 == p and process 0 merges; every evaluation equals a one-process run's."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    path = tmp_path / "planted.toml"
+    path.write_text(CONFIG_TOML)
+    sets = ['falsify.methods=["random", "sobol"]', "falsify.budget=16"]
+    find_worst(path, tmp_path / "one", overrides=sets, witnesses=False)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        addr = f"127.0.0.1:{s.getsockname()[1]}"
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    env.update(JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
+    out = tmp_path / "two"
+    cmd = [sys.executable, "-m", "anfc_jax.cli", "--no-cache", "falsify", str(path), "--out",
+           str(out), "--quiet", *(a for s in sets for a in ("--set", s)), "--coordinator", addr,
+           "--num-processes", "2", "--process-id"]  # fmt: skip
+    procs = [
+        subprocess.Popen(
+            [*cmd, str(i)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        for i in (1, 0)
+    ]
+    logs = [p.communicate(timeout=300)[0] for p in procs]
+    for p, log in zip(procs, logs, strict=True):
+        assert p.returncode == 0, log
+    assert json.loads((out / "summary.json").read_text())["processes"] == 2
+    assert sorted(x.name for x in (out / "groups").iterdir()) == [
+        "random-0000.parquet", "random-0001.parquet", "sobol-0000.parquet", "sobol-0001.parquet"
+    ]  # fmt: skip
+    a = read_table(tmp_path / "one" / "evaluations.parquet")
+    b = read_table(out / "evaluations.parquet")
+    assert a.keys() == b.keys() and len(a["index"]) > 0
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)

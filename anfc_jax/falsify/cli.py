@@ -1,16 +1,23 @@
-"""`anfc falsify CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...] [--margin]`."""
+"""`anfc falsify CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...] [--margin]`.
+
+Multi-process: add ``--coordinator HOST:PORT --num-processes P --process-id p`` on each
+process (or ``--distributed``), as for `anfc sweep`; see `anfc_jax.falsify.run`.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from anfc_jax.cli import add_run_arguments
+from anfc_jax.cli import add_distributed_arguments, add_run_arguments, init_distributed
 
 EXAMPLE = """example:
   anfc falsify sweeps/falsify_smoke.toml --out runs/falsify_smoke
   anfc falsify sweeps/falsify_ctm_50pct.toml --out runs/margin_ctm --margin
   anfc --host-devices 2 falsify sweeps/falsify_working.toml --out runs/fw --set falsify.trials=5
+  # two processes (on two hosts, or twice here), sharing DIR; process 0 writes the report:
+  anfc falsify sweeps/falsify_smoke.toml --out runs/fs2 --coordinator HOST0:12345 \\
+      --num-processes 2 --process-id 0   # and --process-id 1 on the other
 """
 
 
@@ -39,6 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="find the robustness margin (bisection on the box scale) instead; writes "
         "DIR/margin.json and the witness",
     )
+    add_distributed_arguments(p)
     p.set_defaults(run=_run)
 
 
@@ -47,12 +55,18 @@ def _run(args: argparse.Namespace) -> int:
 
     from anfc_jax.falsify.config import load_config
 
+    init_distributed(args)
     try:
         cfg = load_config(args.config, args.overrides)
         if cfg.sweep.dtype == "float64":
             jax.config.update("jax_enable_x64", True)
         if args.margin:
             from anfc_jax.falsify.margin import robustness_margin
+
+            if jax.process_count() > 1:
+                raise ValueError(
+                    "--margin runs in one process: drop --coordinator/--num-processes/--distributed"
+                )
 
             if (args.out / "margin.json").exists() and not args.resume:
                 raise ValueError(
@@ -75,6 +89,8 @@ def _run(args: argparse.Namespace) -> int:
         )
         print(f"note: {res['note']}")
         print(f"results: {args.out / 'margin.json'}")
+        return 0
+    if jax.process_index() != 0:
         return 0
     if not args.quiet:
         for m, s in summary["methods"].items():

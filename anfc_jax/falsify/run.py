@@ -6,6 +6,17 @@ interrupted search without repeating a finished group, and the rows equal those 
 uninterrupted run (each trial's randomness comes only from (seed, trial, method); each row's
 result only from its plant, the tile and the dtype, on the same devices; resume on the same
 device count for bitwise-equal rows, see `anfc_jax.falsify.evaluate`).
+
+Multi-process (``jax.distributed``), as sweeps (`anfc_jax.sweep.run`): process p of P runs the
+groups with index % P == p (numbered method by method) on its own devices and writes them to
+the shared output directory; process 0 writes the manifest first, waits for every group (a
+TimeoutError if none arrives for ``wait_timeout_s``), then summarises and writes the report and
+the witnesses; the other processes return after their groups. The rows equal a one-process
+run's (with as many devices per process); ``--margin`` stays in one process::
+
+    # on each host (or twice on one machine), p = 0 .. P-1:
+    anfc falsify sweeps/falsify_working.toml --out runs/fw \\
+        --coordinator HOST0:12345 --num-processes P --process-id p
 """
 
 from __future__ import annotations
@@ -26,7 +37,7 @@ from anfc_jax.falsify.methods import TrialLog, run_trials
 from anfc_jax.falsify.objective import normalised
 from anfc_jax.falsify.store import FalsifyStore
 from anfc_jax.metrics import METRIC_NAMES
-from anfc_jax.sweep.store import concat_tables, write_table
+from anfc_jax.sweep.store import concat_tables, wait_done, write_table
 
 
 def dtype_of(cfg: FalsifyConfig) -> Any:
@@ -120,6 +131,8 @@ def find_worst(
     quiet: bool = True,
     witnesses: bool = True,
     on_group: Callable[[str, int], None] | None = None,
+    manifest_timeout_s: float = 600.0,
+    wait_timeout_s: float | None = 3600.0,
 ) -> dict[str, Any]:
     """Search the config's box for the plants that violate the spec worst, with every method.
 
@@ -132,6 +145,9 @@ def find_worst(
       quiet: no progress bar (also off when stderr is not a terminal).
       witnesses: re-simulate each method's worst plant with its time series and plot it.
       on_group: called as on_group(method, group) after each stored group (for tests).
+      manifest_timeout_s: (processes > 0) how long to wait for process 0's manifest.
+      wait_timeout_s: (process 0 of several) how long to wait without a new group from the
+        other processes before giving up (None: wait on).
 
     Returns:
       The summary (also in ``summary.json``): per method ``falsification_rate`` (fraction of
@@ -142,7 +158,9 @@ def find_worst(
       ``n_simulations`` (simulation-equivalents spent). ``evaluations.parquet`` holds every
       evaluated plant: method, trial, index, phase, cost, cumulative ``sims``, the unit-cube
       point ``u.<field>``, the field values, the noise key (key0, key1), every metric, the
-      normalised metrics ``n_<metric>``, ``objective`` (rho) and ``falsified``.
+      normalised metrics ``n_<metric>``, ``objective`` (rho) and ``falsified``. With several
+      processes, process 0 returns the summary and the others ``{"process": p, "processes":
+      P, "groups": [[method, group], ...]}`` (the groups that are theirs).
     """
     from anfc_jax import __version__
     from anfc_jax.sweep.run import _progress
@@ -151,17 +169,23 @@ def find_worst(
     cfg = config if isinstance(config, FalsifyConfig) else load_config(config, overrides)
     ev = make_evaluator(cfg)
     store = FalsifyStore(out_dir)
-    resumed = store.create(
-        cfg, resume, {"package_version": __version__, "jax_version": jax.__version__}
-    )
+    process, n_processes = jax.process_index(), jax.process_count()
+    if process == 0:
+        resumed = store.create(
+            cfg, resume, {"package_version": __version__, "jax_version": jax.__version__}
+        )
+    else:
+        store.wait_manifest(cfg, manifest_timeout_s)
+        resumed = resume
     done = store.done()
     groups = _groups(cfg)
+    mine = [grp for i, grp in enumerate(groups) if i % n_processes == process]
     budget = cfg.search.budget
-    total = sum(len(t) for _, _, t in groups) * budget
-    finished = sum(len(t) for m, g, t in groups if (m, g) in done) * budget
+    total = sum(len(t) for _, _, t in mine) * budget
+    finished = sum(len(t) for m, g, t in mine if (m, g) in done) * budget
     bar = _progress(total, finished, quiet, cfg.name)
     wall: dict[str, float] = {m: 0.0 for m in cfg.search.methods}
-    for method, g, trials in groups:
+    for method, g, trials in mine:
         if (method, g) in done:
             continue
         t0 = time.perf_counter()
@@ -174,6 +198,11 @@ def find_worst(
             on_group(method, g)
     if bar is not None:
         bar.close()
+    if process != 0:
+        return {"process": process, "processes": n_processes,
+                "groups": [[m, g] for m, g, _ in mine]}  # fmt: skip
+    want = {(m, g) for m, g, _ in groups}
+    wait_done(lambda: len(want - store.done()), "groups", wait_timeout_s, quiet)
     table = concat_tables([store.read_group(m, g) for m, g, _ in groups])
     write_table(store.root / "evaluations.parquet", table, "parquet")
     summary = summarise(cfg, table)
@@ -182,6 +211,7 @@ def find_worst(
     summary.update(
         config_hash=cfg.hash,
         resumed=resumed,
+        processes=n_processes,
         devices=len(ev.devices),
         device_kind=ev.devices[0].device_kind,
         compiled_calls=dict(ev.calls),

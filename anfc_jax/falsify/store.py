@@ -19,13 +19,20 @@ from __future__ import annotations
 
 import json
 import re
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from anfc_jax.falsify.config import FalsifyConfig
-from anfc_jax.sweep.store import check_same_config, read_table, write_json, write_table
+from anfc_jax.sweep.store import (
+    check_same_config,
+    read_table,
+    wait_manifest,
+    write_json,
+    write_table,
+)
 
 MANIFEST = "manifest.json"
 _GROUP_RE = re.compile(r"^(\w+)-(\d{4,})\.parquet$")
@@ -40,6 +47,10 @@ class FalsifyStore:
 
     def group_path(self, method: str, g: int) -> Path:
         return self.groups_dir / f"{method}-{g:04d}.parquet"
+
+    def wait_manifest(self, cfg: FalsifyConfig, timeout_s: float) -> None:
+        """(Processes other than 0.) Wait for process 0's manifest and check it is this config."""
+        wait_manifest(self.root, cfg.canonical, timeout_s, time.sleep)
 
     def create(self, cfg: FalsifyConfig, resume: bool, versions: dict[str, str]) -> bool:
         """Start or reopen the search; True if it resumes one.

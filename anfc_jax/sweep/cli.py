@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from anfc_jax.cli import add_run_arguments
+from anfc_jax.cli import add_distributed_arguments, add_run_arguments, init_distributed
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -27,14 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         resume="continue the sweep in DIR",
         example="--set n=1000",
     )
-    p.add_argument("--coordinator", help="jax.distributed coordinator HOST:PORT")
-    p.add_argument("--num-processes", type=int, help="jax.distributed process count")
-    p.add_argument("--process-id", type=int, help="jax.distributed index of this process")
-    p.add_argument(
-        "--distributed",
-        action="store_true",
-        help="call jax.distributed.initialize() with cluster auto-detection",
-    )
+    add_distributed_arguments(p)
     p.set_defaults(run=_run_sweep)
 
     r = subparsers.add_parser(
@@ -55,12 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run_sweep(args: argparse.Namespace) -> int:
     import jax
 
-    if args.coordinator or args.distributed:
-        jax.distributed.initialize(
-            coordinator_address=args.coordinator,
-            num_processes=args.num_processes,
-            process_id=args.process_id,
-        )
+    init_distributed(args)
     from anfc_jax.sweep.config import load_config
     from anfc_jax.sweep.run import run_sweep
 

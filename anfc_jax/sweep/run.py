@@ -36,7 +36,14 @@ from anfc_jax._pytree import cast_floats
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.sim import rollout
 from anfc_jax.sweep.config import SweepConfig, load_config
-from anfc_jax.sweep.store import SweepStore, concat_tables, manifest_for, write_json, write_table
+from anfc_jax.sweep.store import (
+    SweepStore,
+    concat_tables,
+    manifest_for,
+    wait_done,
+    write_json,
+    write_table,
+)
 from anfc_jax.sweep.worst import keep_worst
 
 AXIS = "batch"
@@ -304,12 +311,8 @@ def run_sweep(
 
 def _wait_all(store: SweepStore, n_chunks: int, quiet: bool) -> None:
     """Process 0: wait until every chunk file exists (the other processes write theirs)."""
-    told = False
-    while len(store.done_chunks() & set(range(n_chunks))) < n_chunks:
-        if not told and not quiet:
-            print("waiting for the other processes' chunks ...", file=sys.stderr)
-            told = True
-        time.sleep(0.2)
+    want = set(range(n_chunks))
+    wait_done(lambda: len(want - store.done_chunks()), "chunks", None, quiet)
 
 
 def _merged(store: SweepStore, cfg: SweepConfig) -> dict[str, np.ndarray]:

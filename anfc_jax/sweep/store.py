@@ -22,7 +22,9 @@ import contextlib
 import json
 import os
 import re
+import sys
 import tempfile
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
@@ -184,13 +186,7 @@ class SweepStore:
 
     def wait_manifest(self, canonical: dict[str, Any], timeout_s: float, sleep: Callable) -> None:
         """(Processes other than 0.) Wait for process 0's manifest and check it is this config."""
-        waited = 0.0
-        while (old := self.read_manifest()) is None:
-            if waited > timeout_s:
-                raise TimeoutError(f"no {MANIFEST} in {self.root} after {timeout_s:g} s")
-            sleep(0.2)
-            waited += 0.2
-        check_same_config(old, canonical, self.root)
+        wait_manifest(self.root, canonical, timeout_s, sleep)
 
     # ----------------------------------------------------------------------- chunks
 
@@ -225,6 +221,45 @@ class SweepStore:
     def read_all_chunks(self, n_chunks: int) -> dict[str, np.ndarray]:
         """Every chunk's rows, in chunk order."""
         return concat_tables([self.read_chunk(c) for c in range(n_chunks)])
+
+
+def wait_manifest(root: Path, canonical: dict[str, Any], timeout_s: float, sleep: Callable
+                  ) -> None:  # fmt: skip
+    """(Processes other than 0.) Wait for process 0's ``root/manifest.json`` and check that it
+    records this config."""
+    waited = 0.0
+    path = root / MANIFEST
+    while True:
+        try:
+            old = json.loads(path.read_text())
+            break
+        except FileNotFoundError:
+            pass
+        if waited > timeout_s:
+            raise TimeoutError(f"no {MANIFEST} in {root} after {timeout_s:g} s")
+        sleep(0.2)
+        waited += 0.2
+    check_same_config(old, canonical, root)
+
+
+def wait_done(missing: Callable[[], int], what: str, timeout_s: float | None, quiet: bool,
+              sleep: Callable = time.sleep) -> None:  # fmt: skip
+    """(Process 0.) Wait until ``missing()`` (the count of `what` the other processes still
+    owe) is 0; TimeoutError if it has not gone down for `timeout_s` seconds (None: wait on)."""
+    told, left, since = False, missing(), time.monotonic()
+    while left > 0:
+        if not told and not quiet:
+            print(f"waiting for the other processes' {what} ...", file=sys.stderr)
+            told = True
+        sleep(0.2)
+        now = missing()
+        if now < left:
+            left, since = now, time.monotonic()
+        elif timeout_s is not None and time.monotonic() - since > timeout_s:
+            raise TimeoutError(
+                f"{left} {what} still missing after {timeout_s:g} s without progress: did "
+                "another process fail or not start? (rerun every process with --resume)"
+            )
 
 
 def check_same_config(old: dict[str, Any], canonical: dict[str, Any], root: Path) -> None:

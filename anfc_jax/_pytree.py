@@ -127,3 +127,19 @@ def cast_floats(tree: T, dtype: Any) -> T:
         return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
 
     return jax.tree_util.tree_map(cast, tree)
+
+
+def broadcast_channels(obj: object, owner: str, per_channel: dict[str, int]) -> None:
+    """A number in a per-channel field becomes the same value on every channel (in place; from
+    `__post_init__`); another shape than (n,) raises ValueError naming the field."""
+    for name, n in per_channel.items():
+        value = getattr(obj, name)
+        if concrete(value) is None:  # a tracer or a placeholder: left alone
+            continue
+        if jnp.ndim(value) == 0:
+            object.__setattr__(obj, name, jnp.broadcast_to(value, (n,)))
+        elif jnp.shape(value)[-1] != n:
+            raise ValueError(
+                f"{owner}.{name} has shape {jnp.shape(value)}: allowed a number or {n} values, "
+                "one per channel"
+            )

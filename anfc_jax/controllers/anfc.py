@@ -26,7 +26,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax import fuzzy
-from anfc_jax._pytree import as_array_fields, check_range, concrete, pytree_dataclass
+from anfc_jax._pytree import (
+    as_array_fields,
+    broadcast_channels,
+    check_range,
+    pytree_dataclass,
+)
 from anfc_jax.arm import (
     ArmParams,
     jacobian_transpose_apply,
@@ -148,14 +153,7 @@ class Gains:
         if self.estimator is None:
             object.__setattr__(self, "estimator", StiffnessEstimator())
         as_array_fields(self)
-        for name, n in PER_CHANNEL.items():  # a number is the same on every channel
-            value = getattr(self, name)
-            if concrete(value) is not None:
-                if jnp.ndim(value) == 0:
-                    object.__setattr__(self, name, jnp.broadcast_to(value, (n,)))
-                elif jnp.shape(value)[-1] != n:
-                    raise ValueError(f"Gains.{name} has shape {jnp.shape(value)}: allowed a "
-                                     f"number or {n} values, one per channel")  # fmt: skip
+        broadcast_channels(self, "Gains", PER_CHANNEL)  # a number is the same on every channel
         for name in ("K", "Lambda", "Gamma", "Phi", "Q", "boundary_layer"):
             check_range("Gains", name, getattr(self, name), 0.0, 1e9)
         for name in ("leak_w", "leak_theta"):

@@ -80,3 +80,20 @@ class Controller(NamedTuple):
 
     init: Callable[[Any, Any], Any]
     step: Callable[[Any, Measurement, Reference, Any, Array], tuple[Command, Any]]
+
+
+def carrying_nominal_model(flat_init: Callable, flat_step: Callable) -> Controller:
+    """The plain `Controller` of a fast path (`flat_init(model, gains)`, `flat_step(flat, meas,
+    ref, gains, dt, model)`) whose constant is the nominal model: its state is (model, flat), so
+    that `step` works outside the simulator, which passes the model itself."""
+
+    def init(model: Any, gains: Any) -> tuple[Any, Any]:
+        return model, flat_init(model, gains)
+
+    def step(state: tuple[Any, Any], meas: Measurement, ref: Reference, gains: Any,
+             dt: Array) -> tuple[Command, tuple[Any, Any]]:  # fmt: skip
+        model, flat = state
+        cmd, flat = flat_step(flat, meas, ref, gains, dt, model)
+        return cmd, (model, flat)
+
+    return Controller(init=init, step=step)

@@ -34,7 +34,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
+from anfc_jax._pytree import as_array_fields, broadcast_channels, check_range, pytree_dataclass
 from anfc_jax.arm import (
     DLS_DAMPING,
     DLS_THRESHOLD,
@@ -43,14 +43,13 @@ from anfc_jax.arm import (
     tip_position,
     tip_velocity,
 )
-from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+from anfc_jax.controllers.base import Command, Measurement, Reference, carrying_nominal_model
 from anfc_jax.controllers.ctm import (
     command,
     computed_torque,
     hybrid_acceleration,
     hybrid_force_error,
 )
-from anfc_jax.controllers.pid_force import broadcast_channels
 from anfc_jax.controllers.registry import ControllerKind
 
 Array = jax.Array
@@ -105,27 +104,6 @@ class CtmIState(NamedTuple):
     z3: Array
 
 
-def init(model: ArmParams, gains: CtmIGains) -> tuple[ArmParams, CtmIState]:
-    """The nominal model (constant) and zero integrals."""
-    return model, flat_init(model, gains)
-
-
-def step(
-    state: tuple[ArmParams, CtmIState],
-    meas: Measurement,
-    ref: Reference,
-    gains: CtmIGains,
-    dt: Array,
-) -> tuple[Command, tuple[ArmParams, CtmIState]]:
-    """One control period (module docstring)."""
-    model, flat = state
-    cmd, flat = flat_step(flat, meas, ref, gains, dt, model)
-    return cmd, (model, flat)
-
-
-CTM_I = Controller(init=init, step=step)
-
-
 # ------------------------------------------------------------------ the fast path (internal)
 
 
@@ -155,7 +133,8 @@ def flat_step(
     pre: tuple | None = None,
     c: None = None,
 ) -> tuple[Command, CtmIState]:
-    """`step` on the nominal `model`; `pre` = (kinematics, x, xdot) of `meas` if known."""
+    """One control period (module docstring) on the nominal `model`; `pre` = (kinematics, x,
+    xdot) of `meas` if known."""
     if pre is None:
         kin = kinematics(model, *meas.q)
         pre = (kin, tip_position(kin), tip_velocity(model, kin, *meas.qd))
@@ -172,6 +151,8 @@ def flat_step(
     tau = computed_torque(meas, model, kin, a, gains.dls_threshold, gains.dls_damping)
     return command(meas, ref, gains, tau, v1, v2, v3), CtmIState(*z)
 
+
+CTM_I = carrying_nominal_model(flat_init, flat_step)
 
 KIND = ControllerKind(
     name="ctm_i",

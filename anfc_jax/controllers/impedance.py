@@ -58,7 +58,7 @@ from anfc_jax.arm import (
     tip_position,
     tip_velocity,
 )
-from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+from anfc_jax.controllers.base import Command, Measurement, Reference, carrying_nominal_model
 from anfc_jax.controllers.registry import ControllerKind
 
 Array = jax.Array
@@ -97,24 +97,6 @@ class ImpedanceGains:
 def pure_impedance() -> ImpedanceGains:
     """The default gains without the force loop (k_i = 0): a fixed reference penetration."""
     return ImpedanceGains(k_i=0.0)
-
-
-def init(model: ArmParams, gains: ImpedanceGains) -> tuple[ArmParams, tuple]:
-    """The state: the nominal model and (z,), the integral shift of the reference (m), 0."""
-    return model, flat_init(model, gains)
-
-
-def step(
-    state: tuple[ArmParams, tuple],
-    meas: Measurement,
-    ref: Reference,
-    gains: ImpedanceGains,
-    dt: Array,
-) -> tuple[Command, tuple[ArmParams, tuple]]:
-    """One impedance step on the nominal model carried in the state (see `flat_step`)."""
-    model, flat = state
-    cmd, flat_new = flat_step(flat, meas, ref, gains, dt, model)
-    return cmd, (model, flat_new)
 
 
 # ------------------------------------------------------------------ the fast path (internal)
@@ -179,7 +161,7 @@ def flat_step(
     return Command(tau=tau, s=s, k_hat=k_nom, f_s_hat=(zero, zero)), (z_new,)
 
 
-IMPEDANCE = Controller(init=init, step=step)
+IMPEDANCE = carrying_nominal_model(flat_init, flat_step)
 
 KIND = ControllerKind(
     name="impedance",

@@ -37,7 +37,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax._pytree import as_array_fields, check_range, concrete, pytree_dataclass
+from anfc_jax._pytree import (
+    as_array_fields,
+    broadcast_channels,
+    check_range,
+    concrete,
+    pytree_dataclass,
+)
 from anfc_jax.arm import (
     ArmParams,
     gravity_terms,
@@ -46,29 +52,13 @@ from anfc_jax.arm import (
     tip_position,
     tip_velocity,
 )
-from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+from anfc_jax.controllers.base import Command, Measurement, Reference, carrying_nominal_model
 from anfc_jax.controllers.registry import ControllerKind
 
 Array = jax.Array
 
 # gains with one value per channel: x1, x2 (Kp); x1, x2, normal (Kd); joints 1-3 (tau_rate_max)
 PER_CHANNEL = {"Kp": 2, "Kd": 3, "tau_rate_max": 3}
-
-
-def broadcast_channels(obj: object, owner: str, per_channel: dict[str, int]) -> None:
-    """A number in a per-channel field becomes the same value on every channel (in place, as
-    `anfc.Gains` does); another shape than (n,) raises ValueError naming the field."""
-    for name, n in per_channel.items():
-        value = getattr(obj, name)
-        if concrete(value) is None:  # a tracer or a placeholder: left alone
-            continue
-        if jnp.ndim(value) == 0:
-            object.__setattr__(obj, name, jnp.broadcast_to(value, (n,)))
-        elif jnp.shape(value)[-1] != n:
-            raise ValueError(
-                f"{owner}.{name} has shape {jnp.shape(value)}: allowed a number or {n} values, "
-                "one per channel"
-            )
 
 
 @pytree_dataclass
@@ -128,27 +118,6 @@ class PidForceState(NamedTuple):
     started: Array
 
 
-def init(model: ArmParams, gains: PidForceGains) -> tuple[ArmParams, PidForceState]:
-    """The nominal model (constant) and the zero integral."""
-    return model, flat_init(model, gains)
-
-
-def step(
-    state: tuple[ArmParams, PidForceState],
-    meas: Measurement,
-    ref: Reference,
-    gains: PidForceGains,
-    dt: Array,
-) -> tuple[Command, tuple[ArmParams, PidForceState]]:
-    """One control period (module docstring)."""
-    model, flat = state
-    cmd, flat = flat_step(flat, meas, ref, gains, dt, model)
-    return cmd, (model, flat)
-
-
-PID_FORCE = Controller(init=init, step=step)
-
-
 # ------------------------------------------------------------------ the fast path (internal)
 # The interface of `anfc.flat_*` (see `controllers.ctm`): the nominal model is a constant of the
 # rollout, the state is `PidForceState`.
@@ -180,7 +149,8 @@ def flat_step(
     pre: tuple | None = None,
     c: None = None,
 ) -> tuple[Command, PidForceState]:
-    """`step` on the nominal `model`; `pre` = (kinematics, x, xdot) of `meas` if known."""
+    """One control period (module docstring) on the nominal `model`; `pre` = (kinematics, x,
+    xdot) of `meas` if known."""
     if pre is None:
         kin = kinematics(model, *meas.q)
         pre = (kin, tip_position(kin), tip_velocity(model, kin, *meas.qd))
@@ -205,6 +175,8 @@ def flat_step(
     one = jnp.ones_like(flat.started)
     return cmd, PidForceState(z=z, tau1=tau[0], tau2=tau[1], tau3=tau[2], started=one)
 
+
+PID_FORCE = carrying_nominal_model(flat_init, flat_step)
 
 KIND = ControllerKind(
     name="pid_force",

@@ -65,7 +65,7 @@ from anfc_jax.arm import (
     tip_position,
     tip_velocity,
 )
-from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+from anfc_jax.controllers.base import Command, Measurement, Reference, carrying_nominal_model
 from anfc_jax.controllers.registry import ControllerKind
 
 Array = jax.Array
@@ -119,27 +119,6 @@ def fixed_parameters() -> SlotineLiGains:
     """The default gains with the adaptation off (Gamma = 0): a passivity-based controller on
     the nominal parameters."""
     return SlotineLiGains(Gamma=(0.0,) * regressor.N_PARAMS)
-
-
-def init(model: ArmParams, gains: SlotineLiGains) -> tuple[ArmParams, tuple]:
-    """The state: the nominal model and (a_hat, I) of the fast path."""
-    return model, flat_init(model, gains)
-
-
-def step(
-    state: tuple[ArmParams, tuple],
-    meas: Measurement,
-    ref: Reference,
-    gains: SlotineLiGains,
-    dt: Array,
-) -> tuple[Command, tuple[ArmParams, tuple]]:
-    """One Slotine-Li step on the nominal model carried in the state (see `flat_step`)."""
-    model, flat = state
-    cmd, flat_new = flat_step(flat, meas, ref, gains, dt, model)
-    return cmd, (model, flat_new)
-
-
-SLOTINE_LI = Controller(init=init, step=step)
 
 
 # ------------------------------------------------------------------ the fast path (internal)
@@ -239,6 +218,8 @@ def flat_step(
     s = (-s_x[0], -s_x[1], s_x[2])  # the record's sign convention (ctm: xd_d - xdot, xdot_3)
     return Command(tau=tau, s=s, k_hat=k_nom, f_s_hat=(zero, zero)), (a_new, i_new)
 
+
+SLOTINE_LI = carrying_nominal_model(flat_init, flat_step)
 
 KIND = ControllerKind(
     name="slotine_li",

@@ -465,3 +465,14 @@ def named_scenario(name: str) -> Scenario:
             return makers[family](name)
     allowed = "; ".join(f"{f}: {', '.join(n)}" for f, n in WORLD_CASES.items())
     raise ValueError(f"scenario name {name!r} is unknown: allowed {allowed}")
+
+
+def check_horizon(sc: Scenario, n_steps: int) -> None:
+    """Refuse a scenario whose static step counts do not fit a run of `n_steps` steps: a
+    controller period longer than the run would never update the command."""
+    period = sc.actuators.control_period_steps
+    if period > n_steps:
+        raise ValueError(
+            f"Scenario.actuators.control_period_steps = {period} exceeds the run's {n_steps} "
+            f"steps (duration / dt): allowed 1 to {n_steps}, or a longer run"
+        )

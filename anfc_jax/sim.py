@@ -784,8 +784,10 @@ def _finish(records: dict[str, Array], metrics: dict[str, Array], derived: dict[
     return Trajectory(metrics=metrics, **derived, **records)
 
 
-def _prepare(key: Array | None) -> Array:
-    return jax.random.PRNGKey(0) if key is None else key
+def _prepare(key: Any, sc: Scenario, n_steps: int, n_members: int | None = None) -> Array:
+    from anfc_jax.keys import prepare_run  # the accepted key forms, the horizon checks
+
+    return prepare_run(sc, key, n_steps, n_members)
 
 
 def _is_noisy(sc: Scenario) -> bool:
@@ -823,7 +825,7 @@ def simulate(
     gains, n_steps, transient = _check_inputs(controller, gains, dt, duration, integrator, dtype,
                                               transient)  # fmt: skip
     metrics, records, derived = export_cache.cached_call(
-        _run, (sc, gains, _prepare(key), dt, transient),
+        _run, (sc, gains, _prepare(key, sc, n_steps), dt, transient),
         dict(controller=controller, n_steps=n_steps, integrator=integrator, record=record,
              noisy=_is_noisy(sc), dtype=dtype),
     )  # fmt: skip
@@ -856,7 +858,7 @@ def simulate_batch(
     gains, n_steps, transient = _check_inputs(controller, gains, dt, duration, integrator, dtype,
                                               transient)  # fmt: skip
     n = batch_size(batch)
-    key = _prepare(key)
+    key = _prepare(key, batch, n_steps, n)
     if jnp.ndim(key) == 2 and jnp.shape(key)[0] != n:  # (n members)
         raise ValueError(
             f"key has shape {jnp.shape(key)}: allowed (2,) or ({n}, 2), one per member"

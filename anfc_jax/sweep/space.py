@@ -16,7 +16,7 @@ A space maps *names* to *specs*. Names address `Scenario` fields with dots:
 
 The list is derived from the dataclasses (`allowed_names()`), so new fields are picked up
 (the nested options ``sensors.<field>``, ``actuators.<field>``, ``path.<field>`` and
-``force_profile.<field>`` of issue 14 among them).
+``force_profile.<field>`` of the richer world among them).
 
 The base scenario, which every unvaried field comes from, is `Scenario()` unless the table
 names one: ``base = "figure_eight"`` (any name of `anfc_jax.scenario.named_scenario`: a paper

@@ -31,6 +31,7 @@ from typing import Any
 
 from anfc_jax import bench_worker, xla_flags
 from anfc_jax.cli import host_device_flags
+from anfc_jax.jsonio import dump_json
 
 SECTIONS = ("throughput", "numpy", "grad", "memory", "cache")
 COLUMNS = ("tree", "fusion", "kind", "controller", "dtype", "integrator", "batch", "devices",
@@ -296,6 +297,6 @@ def _run(args: argparse.Namespace) -> int:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         doc = {"machine": machine, "command": " ".join(sys.argv), "rows": rows}
-        args.json.write_text(json.dumps(doc, indent=1, default=float))
+        dump_json(args.json, doc, indent=1, default=float)
         print(f"wrote {args.json}")
     return 0

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from anfc_jax.controllers import registry
+from anfc_jax.jsonio import dump_json
 
 
 def gains_to_dict(gains: Any) -> dict[str, Any]:
@@ -65,7 +66,7 @@ def gains_from_dict(d: dict[str, Any]) -> Any:
 
 def save_gains(gains: Any, path: str | Path) -> None:
     """Write gains as JSON."""
-    Path(path).write_text(json.dumps(gains_to_dict(gains), indent=2) + "\n")
+    dump_json(path, gains_to_dict(gains))
 
 
 def load_gains(path: str | Path) -> Any:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,7 @@ import numpy as np
 
 from anfc_jax.controllers import Gains, registry
 from anfc_jax.gains_io import load_gains
+from anfc_jax.jsonio import dump_json
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.scenario import PAPER_CASES, paper_scenario, stack_scenarios
 from anfc_jax.sim import INTEGRATORS, Trajectory, simulate_batch
@@ -126,7 +126,7 @@ def write_table(rows: list[dict[str, Any]], out: Path) -> None:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    (out / "metrics.json").write_text(json.dumps(rows, indent=2, allow_nan=True) + "\n")
+    dump_json(out / "metrics.json", rows)  # a diverged run's NaN / inf metrics: null
 
 
 def write_figures(trajs: dict[str, Trajectory], cases: tuple[str, ...], out: Path) -> None:

@@ -31,6 +31,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from anfc_jax.jsonio import dump_json
 from anfc_jax.sweep.config import SweepConfig, config_hash, diff_keys
 
 MANIFEST = "manifest.json"
@@ -84,17 +85,8 @@ def _fsync_dir(d: Path) -> None:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    """Write JSON atomically."""
-    with atomic_file(path) as f:
-        f.write((json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n").encode())
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    """Write strict JSON atomically (NaN / inf as null: `anfc_jax.jsonio`)."""
+    dump_json(path, obj, sort_keys=True)
 
 
 def write_table(path: Path, table: dict[str, np.ndarray], fmt: str, tag: str = "") -> None:

@@ -10,7 +10,6 @@ Output directory: ``manifest.json`` (resolved config, its hash, overrides, packa
 from __future__ import annotations
 
 import csv
-import json
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +18,7 @@ import numpy as np
 import anfc_jax
 from anfc_jax.controllers import Gains
 from anfc_jax.gains_io import save_gains
+from anfc_jax.jsonio import dump_json
 from anfc_jax.tune.config import TuneConfig, load_config
 from anfc_jax.tune.evaluate import evaluate_run, plot_history
 from anfc_jax.tune.loop import HISTORY_KEYS, tune
@@ -57,7 +57,7 @@ def run_tuning(
         "overrides": overrides or [],
         "version": anfc_jax.__version__,
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
+    dump_json(out / "manifest.json", manifest, default=str)
     state = tune(cfg, out, resume=resume, quiet=quiet)
     tuned = cfg.space.to_gains(np.asarray(state.u), cfg.start_gains)
     save_gains(tuned, out / "tuned_gains.json")

@@ -172,12 +172,30 @@ def lowpass(y: Array, u: Array, gain: Array) -> Array:
     return y + gain * (u - y)
 
 
-def delay_line(buffer: tuple, value: Any) -> tuple[Any, tuple]:
-    """A ring buffer of whole steps: (the value pushed len(buffer) steps ago, the new buffer).
-    `buffer` holds the past values newest first; an empty buffer is no delay."""
-    if not buffer:
-        return value, buffer
-    return buffer[-1], (value, *buffer[:-1])
+def delay_line_init(value: Any, steps: int) -> tuple:
+    """A delay line of `steps` whole steps filled with `value` (a pytree of arrays): a ring
+    buffer (each leaf stacked `steps` deep) and its int32 read/write slot; () is no delay."""
+    if not steps:
+        return ()
+    buffer = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, (steps, *jnp.shape(v))), value)
+    return buffer, jnp.zeros((), jnp.int32)
+
+
+def delay_line(line: tuple, value: Any) -> tuple[Any, tuple]:
+    """One step of a delay line (`delay_line_init`): (the value pushed len(line) steps ago,
+    the new line). The slot holds the oldest value: it is read, then overwritten with `value`,
+    and the slot moves on, so each step costs one read and one write whatever the delay."""
+    if not line:
+        return value, line
+    buffer, slot = line
+    steps = jax.tree_util.tree_leaves(buffer)[0].shape[0]
+    out = jax.tree_util.tree_map(lambda b: jax.lax.dynamic_index_in_dim(b, slot, 0, False), buffer)
+    buffer = jax.tree_util.tree_map(
+        lambda b, v: jax.lax.dynamic_update_index_in_dim(b, jnp.asarray(v, b.dtype), slot, 0),
+        buffer,
+        value,
+    )
+    return out, (buffer, jnp.where(slot + 1 == steps, 0, slot + 1).astype(jnp.int32))
 
 
 def rate_init(model: SensorModel, q: Vec3) -> tuple:
@@ -217,12 +235,12 @@ def init_state(model: SensorModel, q: Vec3, qd: Vec3, f_e: Array) -> dict[str, A
     if "force_filter" in model.active:
         state["f_lp"] = f_e
     if model.delay_steps:
-        state["q_buf"] = (tuple(q),) * model.delay_steps
+        state["q_buf"] = delay_line_init(tuple(q), model.delay_steps)
         if model.rate_estimator == "true":
-            state["qd_buf"] = (tuple(qd),) * model.delay_steps
+            state["qd_buf"] = delay_line_init(tuple(qd), model.delay_steps)
     n_f = model.delay_steps + model.force_delay_steps
     if n_f:
-        state["f_buf"] = (f_e,) * n_f
+        state["f_buf"] = delay_line_init(f_e, n_f)
     return state
 
 

@@ -18,7 +18,8 @@ Keys (defaults in brackets; every unknown key is refused, naming it)::
     worst_by = "rms_force_error"   # the metric that ranks them (diverged rows rank first)
     report = true                  # write the report at the end of the sweep
     controllers = ["anfc", "ctm"]  # or a table: [controllers.NAME] controller = "anfc",
-                                   #   gains = "file.json" (relative to the config file)
+                                   #   gains = a preset name or a gains file (relative to
+                                   #   the config file, then to the cwd)
     [success]                      # a row succeeds if not diverged and metric < bound for each
     rms_force_error = 1.0          #   N   [defaults: these two]
     rms_position_error = 0.01      #   m
@@ -31,19 +32,18 @@ Keys (defaults in brackets; every unknown key is refused, naming it)::
 point result depends only on its scenario, `tile` and dtype, never on chunk size, device or
 process count (XLA may generate different code for different batch shapes).
 
-`--set KEY=VALUE` overrides (`apply_overrides`) use dotted keys into this table, with VALUE
-parsed as a TOML value (else taken as a string), e.g. ``n=1000``, ``space.noise.high=0.3``,
+`--set KEY=VALUE` overrides (`anfc_jax.experiment.apply_overrides`, as for tuning and
+falsification configs) use dotted keys into this table, with VALUE parsed as a TOML value (else
+taken as a string), e.g. ``n=1000``, ``space.noise.high=0.3``,
 ``controllers.anfc.gains=tuned.json``.
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import hashlib
 import json
 import math
-import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -52,7 +52,18 @@ import jax.numpy as jnp
 
 from anfc_jax._pytree import cast_floats
 from anfc_jax.controllers import registry
-from anfc_jax.gains_io import gains_to_dict, load_gains
+from anfc_jax.experiment import (
+    apply_overrides,
+    check_bool,
+    check_choice,
+    check_float,
+    check_int,
+    check_table,
+    read_source,
+    resolve_controller,
+    resolve_gains,
+)
+from anfc_jax.gains_io import gains_to_dict
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.sweep.design import check_size
 from anfc_jax.sweep.space import ParameterSpace
@@ -152,69 +163,6 @@ def config_hash(canonical: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def parse_override(item: str) -> tuple[list[str], Any]:
-    """``"a.b=VALUE"`` -> (["a", "b"], value); VALUE is parsed as TOML, else kept as a string."""
-    if "=" not in item:
-        raise ValueError(f"--set {item!r}: expected KEY=VALUE")
-    key, text = item.split("=", 1)
-    key = key.strip()
-    if not key or any(not p for p in key.split(".")):
-        raise ValueError(f"--set {item!r}: the key must be dotted names, e.g. space.noise.high")
-    try:
-        value = tomllib.loads(f"v = {text.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = text.strip()
-    return key.split("."), value
-
-
-def apply_overrides(raw: Mapping[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
-    """A copy of `raw` with each ``KEY=VALUE`` applied (dotted keys; tables created as needed).
-
-    A key segment may also match a quoted dotted key of the table, e.g. ``space.surface.
-    stiffness.high`` reaches ``[space] "surface.stiffness" = {...}``.
-    """
-    out = copy.deepcopy(dict(raw))
-    for item in overrides:
-        parts, value = parse_override(item)
-        node: dict[str, Any] = out
-        i = 0
-        while i < len(parts) - 1:
-            for j in range(len(parts) - 1, i, -1):  # longest existing (dotted) key first
-                k = ".".join(parts[i:j])
-                if k in node and isinstance(node[k], dict):
-                    node, i = node[k], j
-                    break
-            else:
-                k = parts[i]
-                if k in node and not isinstance(node[k], dict):
-                    raise ValueError(
-                        f"--set {item!r}: {'.'.join(parts[: i + 1])} is a value, not a table"
-                    )
-                node = node.setdefault(k, {})
-                i += 1
-        last = ".".join(parts[i:])
-        node[last] = value
-    return out
-
-
-def _int(key: str, v: Any, lo: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ValueError(f"config.{key} = {v!r} must be an integer >= {lo}")
-    return v
-
-
-def _float(key: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise ValueError(f"config.{key} = {v!r} must be a finite number")
-    return float(v)
-
-
-def _choice(key: str, v: Any, allowed: tuple[str, ...]) -> str:
-    if v not in allowed:
-        raise ValueError(f"config.{key} = {v!r} is unknown: allowed {', '.join(allowed)}")
-    return v
-
-
 def _controllers(v: Any, root: Path) -> tuple[ControllerSpec, ...]:
     if isinstance(v, list):
         items = {}
@@ -230,54 +178,14 @@ def _controllers(v: Any, root: Path) -> tuple[ControllerSpec, ...]:
         raise ValueError("config.controllers must name at least one controller")
     specs = []
     for label, t in items.items():
-        if not isinstance(t, dict):
-            raise ValueError(f"config.controllers.{label} must be a table")
-        for k in t:
-            if k not in ("controller", "gains"):
-                raise ValueError(
-                    f"config.controllers.{label}.{k} is unknown: allowed controller, gains"
-                )
-        kind = _choice(
-            f"controllers.{label}.controller", t.get("controller", label), registry.names()
-        )
-        path = t.get("gains")
-        gains = None
-        if isinstance(path, str) and path in registry.get(kind).presets:
-            gains, path = registry.get(kind).preset(path), None
-        elif path is not None:
-            if not isinstance(path, str):
-                raise ValueError(
-                    f"config.controllers.{label}.gains must be a preset name or a file path"
-                )
-            p = Path(path) if Path(path).is_absolute() else root / path
-            if not p.is_file():
-                raise ValueError(f"config.controllers.{label}.gains: no such file {str(p)!r}")
-            gains = load_gains(p)
-            got = registry.kind_of(gains)
-            if got != kind:
-                raise ValueError(
-                    f"config.controllers.{label}.gains holds {got} gains, but the controller "
-                    f"is {kind!r}"
-                )
-            path = str(p)
+        where = f"config.controllers.{label}"
+        t = check_table(where, t, {"controller": label, "gains": None})
+        kind = resolve_controller(f"{where}.controller", t["controller"])
+        gains, path = (None, None)
+        if t["gains"] is not None:
+            gains, path = resolve_gains(f"{where}.gains", kind, t["gains"], root)
         specs.append(ControllerSpec(label, kind, path, gains))
     return tuple(specs)
-
-
-def read_source(source: str | Path | Mapping[str, Any], kind: str) -> tuple[dict, Path, str]:
-    """(raw table, directory relative paths start from, name) of a config given as a TOML
-    file or as a dict (then relative to the cwd, named `kind`); a missing or malformed file is
-    a ValueError naming it as a `kind` config."""
-    if isinstance(source, Mapping):
-        return copy.deepcopy(dict(source)), Path.cwd(), kind
-    path = Path(source)
-    if not path.is_file():
-        raise ValueError(f"{kind} config {str(path)!r} does not exist")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{kind} config {str(path)!r} is not valid TOML: {e}") from None
-    return raw, path.resolve().parent, path.stem
 
 
 def load_config(
@@ -295,47 +203,32 @@ def load_config(
     overrides = tuple(overrides)
     raw, root, stem = read_source(source, "sweep")
     raw = apply_overrides(raw, overrides)
-    for k in raw:
-        if k not in DEFAULTS:
-            raise ValueError(f"config.{k} is unknown: allowed {', '.join(DEFAULTS)}")
-    c = {**copy.deepcopy(DEFAULTS), **raw}
+    c = check_table("config", raw, DEFAULTS)
     if c["n"] is None:
         raise ValueError("config.n (the number of scenarios) is required")
-    n = _int("n", c["n"], 1)
-    if n >= 2**32:
-        raise ValueError(f"config.n = {n} must be below 2**32")
-    seed = _int("seed", c["seed"], 0)
-    chunk_size = _int("chunk_size", c["chunk_size"], 1)
-    tile = _int("tile", c["tile"], 1)
-    dt = _float("dt", c["dt"])
-    if not 0 < dt <= 0.1:
-        raise ValueError(f"config.dt = {dt:g} is out of range: allowed (0, 0.1] s")
-    duration = _float("duration", c["duration"])
-    if not dt <= duration <= 1e5:
-        raise ValueError(f"config.duration = {duration:g} is out of range: allowed [dt, 1e5] s")
-    transient = _float("transient", c["transient"])
-    if not 0 <= transient < duration:
-        raise ValueError(
-            f"config.transient = {transient:g} is out of range: allowed [0, duration) = "
-            f"[0, {duration:g}) s"
-        )
-    integrator = _choice("integrator", c["integrator"], INTEGRATORS)
-    dtype = _choice("dtype", c["dtype"], DTYPES)
-    fmt = _choice("format", c["format"], FORMATS)
-    worst_k = _int("worst_k", c["worst_k"], 0)
-    worst_by = _choice("worst_by", c["worst_by"], _FLOAT_METRICS)
-    if not isinstance(c["report"], bool):
-        raise ValueError(f"config.report = {c['report']!r} must be true or false")
+    n = check_int("config.n", c["n"], 1, 2**32 - 1)
+    seed = check_int("config.seed", c["seed"], 0)
+    chunk_size = check_int("config.chunk_size", c["chunk_size"], 1)
+    tile = check_int("config.tile", c["tile"], 1)
+    dt = check_float("config.dt", c["dt"], 0.0, 0.1, lo_open=True)
+    duration = check_float("config.duration", c["duration"], dt, 1e5)
+    transient = check_float("config.transient", c["transient"], 0.0, duration, hi_open=True)
+    integrator = check_choice("config.integrator", c["integrator"], INTEGRATORS)
+    dtype = check_choice("config.dtype", c["dtype"], DTYPES)
+    fmt = check_choice("config.format", c["format"], FORMATS)
+    worst_k = check_int("config.worst_k", c["worst_k"], 0)
+    worst_by = check_choice("config.worst_by", c["worst_by"], _FLOAT_METRICS)
+    check_bool("config.report", c["report"])
     for k in ("name", "description"):
         if c[k] is not None and not isinstance(c[k], str):
-            raise ValueError(f"config.{k} must be a string")
+            raise ValueError(f"config.{k} = {c[k]!r} must be a string")
     name = c["name"] or stem
     if not isinstance(c["success"], Mapping):
         raise ValueError("config.success must be a table of metric = upper bound")
     success = {}
     for k, v in c["success"].items():
-        _choice(f"success.{k}", k, _FLOAT_METRICS)
-        success[k] = _float(f"success.{k}", v)
+        check_choice(f"config.success.{k}", k, _FLOAT_METRICS)
+        success[k] = check_float(f"config.success.{k}", v, 0.0, lo_open=True)
     controllers = _controllers(c["controllers"], root)
     labels = [s.label for s in controllers]
     if len(set(labels)) != len(labels):  # pragma: no cover - dict keys are unique

@@ -97,8 +97,10 @@ def executed(tmp_path_factory) -> dict[str, Any]:
     return results
 
 
-def test_there_are_five_notebooks():
-    assert [p.name[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04", "05"]
+def test_notebooks_readme_lists_exactly_the_notebooks_there_are():
+    """notebooks/README.md's table names every notebook in notebooks/, and no missing one."""
+    listed = re.findall(r"^\| `(\d\d_\w+\.py)` \|", (NB_DIR / "README.md").read_text(), re.M)
+    assert listed == [p.name for p in NOTEBOOKS]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

@@ -120,7 +120,8 @@ def test_in_scan_metrics_agree_with_recorded_trajectory(paper_runs):
 
 
 def test_lyapunov_terms(paper_runs):
-    """V_s = 1/2 s^T M_x s >= 0 (checked against the matrix API), and -s^T K s <= 0."""
+    """V_s = 1/2 s^T M_x s >= 0 (checked against the matrix API), and the recorded -s^T K s is
+    the working preset's K applied to the recorded s (not, say, the paper's K = 30)."""
     r = paper_runs["anfc"]
     i, k = anfc.PAPER_CASES.index("mass"), 7000  # after the mass change at 5 s
     sc = dataclasses.replace(anfc.paper_scenario("mass"))
@@ -130,7 +131,11 @@ def test_lyapunov_terms(paper_runs):
     V = 0.5 * s @ np.asarray(anfc.cartesian_mass_matrix(arm_t, q)) @ s
     np.testing.assert_allclose(float(r.V_s[i, k]), V, rtol=2e-3)
     assert float(jnp.min(r.V_s)) >= 0.0
-    assert float(jnp.max(r.sKs)) <= 0.0
+    s_all = np.asarray(r.s, np.float64)
+    sKs = -np.sum(np.asarray(anfc.Gains.working().K, np.float64) * s_all**2, axis=-1)
+    # float32 products of s ~ 1e-3 m/s: relative rounding, 1e-9 W is zero for this plant
+    np.testing.assert_allclose(np.asarray(r.sKs), sKs, rtol=1e-5, atol=1e-9)
+    assert float(np.abs(sKs[i]).max()) > 1e-6  # it really moves (after the mass change)
     np.testing.assert_allclose(
         np.asarray(r.V_s_dot[i, 1:-1]),
         (np.asarray(r.V_s[i, 2:]) - np.asarray(r.V_s[i, :-2])) / 2e-3,

@@ -48,7 +48,16 @@ def test_rate_intervals_cover_a_known_bernoulli_rate_at_their_level(p, n):
     se = math.sqrt(0.95 * 0.05 / len(ks))
     assert abs(cover_w - 0.95) < 4 * se + 0.01, cover_w  # Wilson: close to nominal
     assert cover_cp >= 0.95 - 3 * se, cover_cp  # Clopper-Pearson: at least nominal
-    assert all(hi - lo >= 0 for lo, hi in wilson)
+    # each interval is the textbook one: scipy's binomtest, an independent implementation
+    from scipy.stats import binomtest
+
+    for k in np.unique(ks)[:: max(1, len(np.unique(ks)) // 8)]:
+        ci = binomtest(int(k), n).proportion_ci(0.95, method="wilson")
+        cp_ci = binomtest(int(k), n).proportion_ci(0.95, method="exact")
+        # both are closed-form or root-found doubles: 1e-9 of a rate is rounding
+        np.testing.assert_allclose(stats.wilson_interval(k, n), (ci.low, ci.high), atol=1e-9)
+        np.testing.assert_allclose(stats.clopper_pearson_interval(k, n), (cp_ci.low, cp_ci.high),
+                                   atol=1e-9)  # fmt: skip
 
 
 def test_rate_interval_edges_and_runs_to_halve():

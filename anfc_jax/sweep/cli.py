@@ -74,11 +74,15 @@ def _print_summary(out: Path, table: object) -> None:
     if stats.is_file():
         st = json.loads(stats.read_text())["controllers"]
         for c, s in st.items():
+            # a null quantile is +inf: at least half the runs diverged (see the "note" beside it)
+            force, pos = (
+                float("inf") if s[m]["q50"] is None else s[m]["q50"]
+                for m in ("rms_force_error", "rms_position_error")
+            )
             print(
                 f"{c:>12}: success {100 * s['success_rate']:6.2f}%  diverged "
                 f"{100 * s['divergence_rate']:6.2f}%  median RMS force error "
-                f"{s['rms_force_error']['q50']:.3g} N, position "
-                f"{1e3 * s['rms_position_error']['q50']:.3g} mm"
+                f"{force:.3g} N, position {1e3 * pos:.3g} mm"
             )
         print(f"report: {out / 'report' / 'report.md'}")
     else:

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from anfc_jax.jsonio import nan_for_null
 from anfc_jax.sweep import stats as st_
 from anfc_jax.sweep.store import atomic_file, read_table, write_json
 
@@ -83,6 +84,8 @@ def controller_stats(
                 f"q{round(q * 100):02d}": float(_quantile(v, q)) if n else float("nan")
                 for q in QUANTILES
             }
+            if n and np.isinf(list(st[m].values())).any():
+                st[m]["note"] = "+inf quantiles (null in JSON): diverged runs count as +inf"
         out[c] = st
     return out
 
@@ -402,7 +405,7 @@ def analyse(root: Path, manifest: dict[str, Any], table: Any, n_boot: int = 200)
     if path.is_file():
         saved = json.loads(path.read_text())
         if saved.get("config_hash") == manifest["config_hash"]:
-            dg = saved["dgsm"]
+            dg = nan_for_null(saved["dgsm"])  # undefined measures are null in the file
     return st_.analyse(table, manifest["config"], dgsm_result=dg, n_boot=n_boot)
 
 

@@ -218,7 +218,8 @@ def quantile_interval(x: np.ndarray, q: float, level: float = 0.95) -> dict[str,
     The interval [x_(l), x_(u)] (1-based order statistics) takes l and u from the
     Binomial(n, q) quantiles, so that it covers the true quantile with probability at least
     `level` for any continuous distribution; an end beyond the sample is -inf / +inf. +inf
-    values (diverged rows) are ordinary large values here.
+    values (diverged rows) are ordinary large values here. A ``note`` says why, when an entry
+    is not finite (null in stats.json).
     """
     from scipy.stats import binom
 
@@ -232,13 +233,32 @@ def quantile_interval(x: np.ndarray, q: float, level: float = 0.95) -> dict[str,
     lo_rank = int(binom.ppf(a, n, q))  # P(B < l) <= a with B ~ Binomial(n, q)
     hi_rank = int(binom.ppf(1 - a, n, q)) + 1
     point = v[min(n - 1, max(0, math.ceil(q * n) - 1))]  # inverted-CDF quantile
-    return {
+    out = {
         "q": q,
         "value": float(point),
         "lo": float(v[lo_rank - 1]) if lo_rank >= 1 else float("-inf"),
         "hi": float(v[hi_rank - 1]) if hi_rank <= n else float("inf"),
         "level": level,
     }
+    note = _quantile_note(out, n, lo_rank < 1, hi_rank > n)
+    if note:
+        out["note"] = note
+    return out
+
+
+def _quantile_note(r: Mapping[str, float], n: int, open_lo: bool, open_hi: bool) -> str:
+    """Why `quantile_interval`'s non-finite entries (null in stats.json) are so; "" if none."""
+    parts = []
+    if open_lo or open_hi:
+        ends = " and ".join(e for e, o in (("lo", open_lo), ("hi", open_hi)) if o)
+        parts.append(
+            f"{ends}: unbounded (-inf / +inf), {n} runs are too few for a {r['level']:g} "
+            f"interval of the {r['q']:g} quantile on that side"
+        )
+    shown = [k for k, o in (("value", False), ("lo", open_lo), ("hi", open_hi)) if not o]
+    if any(math.isinf(r[k]) for k in shown):
+        parts.append("+inf values are diverged runs")
+    return "; ".join(parts)
 
 
 # -------------------------------------------------------------------- Sobol' indices
@@ -389,6 +409,7 @@ def sobol_table(
     With ``design = "saltelli"`` (rows in design order, `factors` the design's names in
     order): first-order and total indices with bootstrap intervals (`sobol_indices`); with any
     other design: first-order indices from the given data (`first_order_given_data`).
+    Each output's ``_variance``; a constant output's indices are NaN, with a ``_note``.
     """
     t = as_columns(table)
     controllers = list(dict.fromkeys(t["controller"])) if controllers is None else controllers
@@ -412,6 +433,8 @@ def sobol_table(
                         x = np.unique(x, return_inverse=True)[1]
                     res[f] = first_order_given_data(x, y, n_boot=min(n_boot, 100), level=level)
                 res["_variance"] = float(np.var(y))
+            if not res["_variance"] > 0:
+                res["_note"] = "constant output (zero variance): its Sobol' indices are undefined"
             out[c][name] = res
     return out
 
@@ -460,7 +483,17 @@ def importance_estimate(
         "equivalent_mc_runs": n * ratio if ratio == ratio else float("nan"),
         "ess": float(w.sum() ** 2 / np.sum(w**2)),
         "mean_weight": float(w.mean()),
+        **({} if var > 0 else {"note": _no_variance_note(n, int(f.sum()))}),
     }
+
+
+def _no_variance_note(n: int, failures: int) -> str:
+    if n < 2:
+        return "fewer than 2 runs: variance, se and the variance ratio are undefined"
+    return (
+        f"weighted indicator has zero variance ({failures} failures in {n} runs): the variance "
+        "ratio and equivalent MC runs are undefined"
+    )
 
 
 def failure_score(table: Any, success: Mapping[str, float]) -> np.ndarray:
@@ -704,6 +737,13 @@ def dgsm(
                 zip(grads["names"], left.max(axis=0, initial=0.0).tolist(), strict=True)
             ),
         }
+        if not v > 0:
+            res["_note"] = (
+                f"{int(ok.sum())} rows kept, output variance {v:g}: the normalised measures "
+                "are undefined" + ("" if len(g) else ", and so is nu")
+            )
+        if np.isinf(left).any():
+            res["_note_left_out"] = "_max_left_out +inf: a left-out row has a non-finite gradient"
         boot = _boot_mean_square(g, level).T  # (d, 2)
         for k, n in enumerate(grads["names"]):
             d = space.dists[n]
@@ -827,4 +867,10 @@ def _rankings(out: Mapping[str, Any]) -> dict[str, Any]:
                 "by_dgsm": [fs[i] for i in np.argsort(-b)],
                 "spearman": rho,
             }
+            if not math.isfinite(rho):
+                res[c][name]["note"] = (
+                    "spearman undefined: fewer than 3 factors"
+                    if len(fs) <= 2
+                    else "spearman undefined: an index is undefined or a ranking has no spread"
+                )
     return res

@@ -248,13 +248,15 @@ def quantile_interval(x: np.ndarray, q: float, level: float = 0.95) -> dict[str,
 
 def _quantile_note(r: Mapping[str, float], n: int, open_lo: bool, open_hi: bool) -> str:
     """Why `quantile_interval`'s non-finite entries (null in stats.json) are so; "" if none."""
-    parts = []
-    if open_lo or open_hi:
-        ends = " and ".join(e for e, o in (("lo", open_lo), ("hi", open_hi)) if o)
-        parts.append(
-            f"{ends}: unbounded (-inf / +inf), {n} runs are too few for a {r['level']:g} "
-            f"interval of the {r['q']:g} quantile on that side"
+    parts = [
+        f"{end}: {inf}, the interval is open ({n} runs are too few to bound the {r['q']:g} "
+        f"quantile {side} at level {r['level']:g})"
+        for end, inf, side, o in (
+            ("lo", "-inf", "below", open_lo),
+            ("hi", "+inf", "above", open_hi),
         )
+        if o
+    ]
     shown = [k for k, o in (("value", False), ("lo", open_lo), ("hi", open_hi)) if not o]
     if any(math.isinf(r[k]) for k in shown):
         parts.append("+inf values are diverged runs")

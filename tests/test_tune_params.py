@@ -127,7 +127,7 @@ def test_config_overrides_and_errors():
     assert d == {"start": "working"}
     base = load_config(SMOKE).raw
     for bad, match in [
-        ({"bogus": 1}, "config key 'bogus' is unknown"),
+        ({"bogus": 1}, "config.bogus is unknown"),
         ({"loss": {"wieght": 1}}, "loss.wieght is unknown"),
         ({"loss": {"cvar_alpha": 1.0}}, "loss.cvar_alpha"),
         ({"grad": {"remat": "all"}}, "grad.remat"),

@@ -7,7 +7,8 @@ the same and fail the same way); ``[space]`` is read as a box (`anfc_jax.falsify
     description = "..."            # free text [""]
     controller = "anfc"            # or "ctm"
     gains = "working"              # a preset (anfc: working, paper; ctm: default) or a gains
-                                   #   file (JSON/TOML, relative to the config file)
+                                   #   file (JSON/TOML, relative to the config file, then to
+                                   #   the cwd)
     duration = 3.0                 # horizon, s [3.0]
     dt = 1e-3                      # s [1e-3]
     integrator = "semi_implicit_euler"   # or "rk4"
@@ -43,27 +44,39 @@ the same and fail the same way); ``[space]`` is read as a box (`anfc_jax.falsify
     alpha_max = 2.0                # the largest scale tried
     iterations = 6                 # bisection steps
 
-`--set KEY=VALUE` overrides work as for sweeps (``falsify.budget=100``).
+`--set KEY=VALUE` overrides work as for sweeps (`anfc_jax.experiment.apply_overrides`):
+``falsify.budget=100``, ``space.surface.stiffness.high=5000``.
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import hashlib
 import json
-import math
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from anfc_jax.controllers import registry
+import jax
+import numpy as np
+
+from anfc_jax.experiment import (
+    apply_overrides,
+    check_choice,
+    check_float,
+    check_int,
+    check_table,
+    default_preset,
+    read_source,
+    resolve_controller,
+    resolve_gains,
+)
 from anfc_jax.falsify.box import Box, box_from_space
 from anfc_jax.falsify.objective import OBJECTIVES, Spec
 from anfc_jax.gains_io import gains_to_dict
 from anfc_jax.scenario import Scenario
 from anfc_jax.sim import REMATS
-from anfc_jax.sweep.config import SweepConfig, apply_overrides, read_source
+from anfc_jax.sweep.config import SweepConfig
 from anfc_jax.sweep.config import load_config as load_sweep_config
 
 METHODS = ("random", "sobol", "cmaes", "gradient", "hybrid")
@@ -159,37 +172,15 @@ class FalsifyConfig:
         """Steps per rollout: floor(duration / dt)."""
         return self.sweep.n_steps
 
+    @property
+    def jax_dtype(self) -> Any:
+        """The float type of the rollouts (`dtype` as a JAX type)."""
+        return self.sweep.jax_dtype
 
-def _int(key: str, v: Any, lo: int, hi: int = 2**31) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-        raise ValueError(f"config.{key} = {v!r} must be an integer in [{lo}, {hi}]")
-    return v
-
-
-def _float(key: str, v: Any, lo: float, hi: float, *, lo_open: bool = False) -> float:
-    ok = not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
-    ok = ok and (v > lo if lo_open else v >= lo) and v <= hi
-    if not ok:
-        raise ValueError(
-            f"config.{key} = {v!r} is out of range: allowed a number in "
-            f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
-        )
-    return float(v)
-
-
-def _choice(key: str, v: Any, allowed: tuple[str, ...]) -> str:
-    if v not in allowed:
-        raise ValueError(f"config.{key} = {v!r} is unknown: allowed {', '.join(allowed)}")
-    return v
-
-
-def _table(key: str, v: Any, defaults: dict[str, Any]) -> dict[str, Any]:
-    if not isinstance(v, Mapping):
-        raise ValueError(f"config.{key} must be a table")
-    for k in v:
-        if k not in defaults:
-            raise ValueError(f"config.{key}.{k} is unknown: allowed {', '.join(defaults)}")
-    return {**copy.deepcopy(defaults), **v}
+    @property
+    def noise_key(self) -> np.ndarray:
+        """The (2,) uint32 sensor-noise key every evaluation shares: PRNGKey(noise_seed)."""
+        return np.asarray(jax.random.PRNGKey(self.search.noise_seed), np.uint32)
 
 
 def _search(f: dict[str, Any]) -> SearchSettings:
@@ -199,27 +190,31 @@ def _search(f: dict[str, Any]) -> SearchSettings:
     if not isinstance(methods, list) or not methods:
         raise ValueError("config.falsify.methods must be a method name or a non-empty list")
     for m in methods:
-        _choice("falsify.methods", m, METHODS)
+        check_choice("config.falsify.methods", m, METHODS)
     if len(set(methods)) != len(methods):
         raise ValueError("config.falsify.methods: a method is listed twice")
     s = SearchSettings(
         methods=tuple(methods),
-        budget=_int("falsify.budget", f["budget"], 1, 10**8),
-        trials=_int("falsify.trials", f["trials"], 1, 10**6),
-        seed=_int("falsify.seed", f["seed"], 0),
-        noise_seed=_int("falsify.noise_seed", f["noise_seed"], 0),
-        objective=_choice("falsify.objective", f["objective"], OBJECTIVES),
-        cap=_float("falsify.cap", f["cap"], 1.0, 1e12, lo_open=True),
-        grad_cost=_float("falsify.grad_cost", f["grad_cost"], 0.0, 1e6, lo_open=True),
-        grad_mode=_choice("falsify.grad_mode", f["grad_mode"], GRAD_MODES),
-        remat=_choice("falsify.remat", f["remat"], REMATS),
-        batch_trials=_int("falsify.batch_trials", f["batch_trials"], 1, 10**6),
-        screen=_int("falsify.screen", f["screen"], 1, 10**8),
-        starts=_int("falsify.starts", f["starts"], 1, 10**6),
-        learning_rate=_float("falsify.learning_rate", f["learning_rate"], 0.0, 1.0, lo_open=True),
-        popsize=_int("falsify.popsize", f["popsize"], 2, 10**6),
-        sigma=_float("falsify.sigma", f["sigma"], 0.0, 1.0, lo_open=True),
-        hybrid_sigma=_float("falsify.hybrid_sigma", f["hybrid_sigma"], 0.0, 1.0, lo_open=True),
+        budget=check_int("config.falsify.budget", f["budget"], 1, 10**8),
+        trials=check_int("config.falsify.trials", f["trials"], 1, 10**6),
+        seed=check_int("config.falsify.seed", f["seed"], 0, 2**31),
+        noise_seed=check_int("config.falsify.noise_seed", f["noise_seed"], 0, 2**31),
+        objective=check_choice("config.falsify.objective", f["objective"], OBJECTIVES),
+        cap=check_float("config.falsify.cap", f["cap"], 1.0, 1e12, lo_open=True),
+        grad_cost=check_float("config.falsify.grad_cost", f["grad_cost"], 0.0, 1e6, lo_open=True),
+        grad_mode=check_choice("config.falsify.grad_mode", f["grad_mode"], GRAD_MODES),
+        remat=check_choice("config.falsify.remat", f["remat"], REMATS),
+        batch_trials=check_int("config.falsify.batch_trials", f["batch_trials"], 1, 10**6),
+        screen=check_int("config.falsify.screen", f["screen"], 1, 10**8),
+        starts=check_int("config.falsify.starts", f["starts"], 1, 10**6),
+        learning_rate=check_float(
+            "config.falsify.learning_rate", f["learning_rate"], 0.0, 1.0, lo_open=True
+        ),
+        popsize=check_int("config.falsify.popsize", f["popsize"], 2, 10**6),
+        sigma=check_float("config.falsify.sigma", f["sigma"], 0.0, 1.0, lo_open=True),
+        hybrid_sigma=check_float(
+            "config.falsify.hybrid_sigma", f["hybrid_sigma"], 0.0, 1.0, lo_open=True
+        ),
     )
     if s.starts > s.screen:
         raise ValueError(
@@ -227,22 +222,6 @@ def _search(f: dict[str, Any]) -> SearchSettings:
             "(the chains start from the best screen points)"
         )
     return s
-
-
-def _gains(controller: str, label: Any, root: Path) -> tuple[Any, str | None]:
-    """(gains, file path or None) of a preset name or a gains file."""
-    if not isinstance(label, str):
-        raise ValueError("config.gains must be a preset name or a gains file path")
-    presets = registry.get(controller).presets
-    if label in presets:
-        return presets[label](), None
-    p = Path(label) if Path(label).is_absolute() else root / label
-    if not p.is_file():
-        raise ValueError(
-            f"config.gains = {label!r} is neither a preset of {controller!r} "
-            f"({', '.join(presets)}) nor a file ({str(p)!r} does not exist)"
-        )
-    return None, str(p.resolve())
 
 
 def load_config(
@@ -260,12 +239,10 @@ def load_config(
     overrides = tuple(overrides)
     raw, root, stem = read_source(source, "falsify")
     raw = apply_overrides(raw, overrides)
-    for k in raw:
-        if k not in _TOP:
-            raise ValueError(f"config.{k} is unknown: allowed {', '.join(_TOP)}")
-    controller = _choice("controller", raw.get("controller", "anfc"), registry.names())
-    default_preset = registry.get(controller).default_preset
-    gains, gains_file = _gains(controller, raw.get("gains", default_preset), root)
+    check_table("config", raw, dict.fromkeys(_TOP))
+    controller = resolve_controller("config.controller", raw.get("controller", "anfc"))
+    gains_label = raw.get("gains", default_preset(controller))
+    gains, gains_file = resolve_gains("config.gains", controller, gains_label, root)
     sweep_raw: dict[str, Any] = {k: raw[k] for k in _COMMON if k in raw}
     sweep_raw.setdefault("name", stem)
     sweep_raw.setdefault("duration", 3.0)
@@ -278,20 +255,18 @@ def load_config(
     if "success" in raw:
         sweep_raw["success"] = raw["success"]
     sweep = load_sweep_config(sweep_raw)
-    if gains is None:
-        gains = sweep.controllers[0].gains
 
-    f = _table("falsify", raw.get("falsify", {}), FALSIFY_DEFAULTS)
+    f = check_table("config.falsify", raw.get("falsify", {}), FALSIFY_DEFAULTS)
     search = _search(f)
     if not isinstance(f["nominal"], Mapping):
         raise ValueError("config.falsify.nominal must be a table of field = value")
     box, base = box_from_space(sweep.space, f["nominal"])
-    m = _table("margin", raw.get("margin", {}), MARGIN_DEFAULTS)
+    m = check_table("config.margin", raw.get("margin", {}), MARGIN_DEFAULTS)
     margin = MarginSettings(
-        method=_choice("margin.method", m["method"], METHODS),
-        budget=_int("margin.budget", m["budget"], 1, 10**8),
-        alpha_max=_float("margin.alpha_max", m["alpha_max"], 0.0, 1e3, lo_open=True),
-        iterations=_int("margin.iterations", m["iterations"], 1, 60),
+        method=check_choice("config.margin.method", m["method"], METHODS),
+        budget=check_int("config.margin.budget", m["budget"], 1, 10**8),
+        alpha_max=check_float("config.margin.alpha_max", m["alpha_max"], 0.0, 1e3, lo_open=True),
+        iterations=check_int("config.margin.iterations", m["iterations"], 1, 60),
     )
     spec = Spec(
         bounds=tuple(sweep.success.items()),
@@ -302,7 +277,7 @@ def load_config(
     canonical = {
         "name": sweep.name,
         "controller": controller,
-        "gains_label": raw.get("gains", default_preset),
+        "gains_label": gains_label,
         "gains": gains_to_dict(gains),
         "sweep": {k: sweep.canonical[k] for k in (*_COMMON, "success", "space")},
         "box": box.to_dict(),
@@ -313,7 +288,7 @@ def load_config(
         name=sweep.name,
         controller=controller,
         gains=gains,
-        gains_label=str(raw.get("gains", default_preset)),
+        gains_label=gains_label,
         sweep=sweep,
         box=box,
         base=base,

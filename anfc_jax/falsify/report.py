@@ -10,10 +10,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax._pytree import cast_floats
-from anfc_jax.falsify.box import BLACK_BOX_FIELDS, Box, assign
+from anfc_jax.experiment import set_fields
+from anfc_jax.falsify.box import BLACK_BOX_FIELDS, Box
 from anfc_jax.falsify.config import FalsifyConfig
-from anfc_jax.falsify.objective import GRADIENT_METRICS
+from anfc_jax.falsify.objective import GRADIENT_METRICS, spec_margin
 from anfc_jax.metrics import METRIC_NAMES
+from anfc_jax.scenario import Scenario
+from anfc_jax.sim import simulate_batch
 from anfc_jax.sweep.store import atomic_file
 
 
@@ -27,15 +30,11 @@ def resimulate(cfg: FalsifyConfig, box: Box, U: np.ndarray) -> Any:
     Returns:
       The batched `anfc_jax.sim.Trajectory`.
     """
-    from anfc_jax.falsify.run import dtype_of, noise_key
-    from anfc_jax.scenario import Scenario
-    from anfc_jax.sim import simulate_batch
-
-    dtype = dtype_of(cfg)
+    dtype = cfg.jax_dtype
     base = cast_floats(cfg.base, dtype)
-    rows = [assign(base, box.values_jax(jnp.asarray(u, dtype))) for u in np.atleast_2d(U)]
+    rows = [set_fields(base, box.values_jax(jnp.asarray(u, dtype))) for u in np.atleast_2d(U)]
     stacked: Scenario = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *rows)
-    keys = jnp.tile(jnp.asarray(noise_key(cfg))[None], (len(rows), 1))
+    keys = jnp.tile(jnp.asarray(cfg.noise_key)[None], (len(rows), 1))
     return simulate_batch(
         stacked,
         controller=cfg.controller,
@@ -73,7 +72,6 @@ def write_witnesses(cfg: FalsifyConfig, table: dict[str, np.ndarray], summary: d
 
     Adds ``resim_objective`` (rho of the re-simulation) to each method's summary.
     """
-    from anfc_jax.falsify.objective import spec_margin
     from anfc_jax.plots import member, scenario_figure
 
     out.mkdir(parents=True, exist_ok=True)

@@ -27,27 +27,19 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+import anfc_jax
+from anfc_jax.experiment import progress
 from anfc_jax.falsify.box import Box
 from anfc_jax.falsify.config import FalsifyConfig, load_config
 from anfc_jax.falsify.evaluate import Evaluator
 from anfc_jax.falsify.methods import TrialLog, run_trials
 from anfc_jax.falsify.objective import normalised
-from anfc_jax.falsify.store import FalsifyStore
+from anfc_jax.falsify.report import write_report, write_witnesses
+from anfc_jax.falsify.store import MANIFEST, FalsifyStore
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.sweep.store import concat_tables, wait_done, write_table
-
-
-def dtype_of(cfg: FalsifyConfig) -> Any:
-    """The JAX float type of the config's dtype."""
-    return jnp.float64 if cfg.sweep.dtype == "float64" else jnp.float32
-
-
-def noise_key(cfg: FalsifyConfig) -> np.ndarray:
-    """The (2,) uint32 sensor-noise key every evaluation shares: PRNGKey(noise_seed)."""
-    return np.asarray(jax.random.PRNGKey(cfg.search.noise_seed), np.uint32)
 
 
 def make_evaluator(cfg: FalsifyConfig, box: Box | None = None) -> Evaluator:
@@ -63,13 +55,13 @@ def make_evaluator(cfg: FalsifyConfig, box: Box | None = None) -> Evaluator:
         cfg.spec,
         cfg.controller,
         cfg.gains,
-        noise_key(cfg),
+        cfg.noise_key,
         dt=cfg.sweep.dt,
         transient=cfg.sweep.transient,
         n_steps=cfg.n_steps,
         integrator=cfg.sweep.integrator,
         noisy=cfg.sweep.space.may_be_noisy,
-        dtype=dtype_of(cfg),
+        dtype=cfg.jax_dtype,
         tile=cfg.sweep.tile,
         remat=cfg.search.remat,
         grad_mode=cfg.search.grad_mode,
@@ -78,7 +70,7 @@ def make_evaluator(cfg: FalsifyConfig, box: Box | None = None) -> Evaluator:
 
 def log_rows(cfg: FalsifyConfig, box: Box, method: str, logs: list[TrialLog]) -> dict[str, Any]:
     """The stored rows of a group: one per evaluation (see `find_worst`)."""
-    key = noise_key(cfg)
+    key = cfg.noise_key
     tables = []
     for log in logs:
         if not log.u:
@@ -162,17 +154,19 @@ def find_worst(
       processes, process 0 returns the summary and the others ``{"process": p, "processes":
       P, "groups": [[method, group], ...]}`` (the groups that are theirs).
     """
-    from anfc_jax import __version__
-    from anfc_jax.sweep.run import _progress
-
     t_start = time.perf_counter()
     cfg = config if isinstance(config, FalsifyConfig) else load_config(config, overrides)
-    ev = make_evaluator(cfg)
     store = FalsifyStore(out_dir)
+    if resume and not (store.root / MANIFEST).is_file():
+        raise ValueError(
+            f"--resume: {store.root} holds no search to resume (no {MANIFEST}): drop --resume "
+            "to start one"
+        )
+    ev = make_evaluator(cfg)
     process, n_processes = jax.process_index(), jax.process_count()
     if process == 0:
         resumed = store.create(
-            cfg, resume, {"package_version": __version__, "jax_version": jax.__version__}
+            cfg, resume, {"package_version": anfc_jax.__version__, "jax_version": jax.__version__}
         )
     else:
         store.wait_manifest(cfg, manifest_timeout_s)
@@ -183,7 +177,7 @@ def find_worst(
     budget = cfg.search.budget
     total = sum(len(t) for _, _, t in mine) * budget
     finished = sum(len(t) for m, g, t in mine if (m, g) in done) * budget
-    bar = _progress(total, finished, quiet, cfg.name)
+    bar = progress(total, finished, quiet, cfg.name, unit="sim")
     wall: dict[str, float] = {m: 0.0 for m in cfg.search.methods}
     for method, g, trials in mine:
         if (method, g) in done:
@@ -218,12 +212,8 @@ def find_worst(
         wall_s=time.perf_counter() - t_start,
     )
     if witnesses:
-        from anfc_jax.falsify.report import write_witnesses
-
         write_witnesses(cfg, table, summary, store.root / "worst")
     store.write_json("summary.json", summary)
-    from anfc_jax.falsify.report import write_report
-
     write_report(cfg, table, summary, store.root)
     return summary
 

@@ -33,6 +33,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from anfc_jax._pytree import cast_floats
+from anfc_jax.experiment import progress
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.sim import rollout
 from anfc_jax.sweep.config import SweepConfig, load_config
@@ -146,25 +147,6 @@ def chunk_rows(
     return rows
 
 
-def _progress(total: int, initial: int, quiet: bool, desc: str) -> Any:
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover - depends on the environment
-        if not quiet:
-            print("(install tqdm, the 'sweep' extra, for a progress bar)", file=sys.stderr)
-        return None
-    disable = quiet or not sys.stderr.isatty()
-    return tqdm(
-        total=total,
-        initial=initial,
-        unit="scen",
-        desc=desc,
-        disable=disable,
-        smoothing=0.1,
-        dynamic_ncols=True,
-    )
-
-
 def _as_frame(table: dict[str, np.ndarray]) -> Any:
     try:
         import pandas as pd
@@ -245,7 +227,7 @@ def run_sweep(
     compile_s = time.perf_counter() - t0
 
     n_ctrl = len(cfg.controllers)
-    bar = _progress(mine_rows * n_ctrl, (mine_rows - todo_rows) * n_ctrl, quiet, cfg.name)
+    bar = progress(mine_rows * n_ctrl, (mine_rows - todo_rows) * n_ctrl, quiet, cfg.name, "scen")
 
     def prepare(c: int) -> tuple[np.ndarray, int, dict[str, np.ndarray], Any, Any]:
         idx, b = _chunk_indices(cfg, c, plan.batch)

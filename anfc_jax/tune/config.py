@@ -1,12 +1,14 @@
 """Tuning configs (`sweeps/tune_*.toml`): read, override with ``--set``, validate, hash.
 
-Top-level keys: ``controller`` ("anfc" or "ctm"), ``start`` ("paper", "working", "default" or a
-gains file), ``dt`` (s), ``integrator``, ``dtype``. Tables: ``[params]`` (see
+Top-level keys: ``controller`` (a registered controller), ``start`` (a preset, e.g. "paper",
+"working", "default", or a gains file: relative to the config file, then to the cwd), ``dt`` (s), ``integrator``, ``dtype``. Tables: ``[params]`` (see
 `anfc_jax.tune.params`), ``[space]`` (plant variations, `anfc_jax.sweep.space.ParameterSpace`),
 ``[batch]``, ``[loss]`` (`LossSpec`), ``[grad]`` (`GradSpec`), ``[optimizer]``, ``[loop]``,
 ``[[stages]]`` (the horizon curriculum), ``[evaluate]`` and, with ``loss.objective =
 "worst_case"``, ``[minmax]`` (`anfc_jax.tune.minmax.MinmaxSpec`). Every key is checked before
 anything runs; an unknown key or a value out of range raises ValueError naming it.
+``--set KEY=VALUE`` overrides work as for sweeps (`anfc_jax.experiment.apply_overrides`):
+``stages.0.steps=5``, ``space.surface.stiffness.high=5000``.
 """
 
 from __future__ import annotations
@@ -15,13 +17,21 @@ import copy
 import dataclasses
 import hashlib
 import json
-import math
-import tomllib
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from anfc_jax.controllers import registry
-from anfc_jax.gains_io import load_gains
+from anfc_jax.experiment import (
+    apply_overrides,
+    check_bool,
+    check_choice,
+    check_float,
+    check_int,
+    check_table,
+    read_source,
+    resolve_controller,
+    resolve_gains,
+)
 from anfc_jax.sim import DTYPES, INTEGRATORS
 from anfc_jax.sweep.space import ParameterSpace
 from anfc_jax.tune.loss import GradSpec, LossSpec
@@ -109,88 +119,30 @@ class TuneConfig:
 def _num(
     where: str, v: Any, lo: float, hi: float, *, integer: bool = False, lo_open: bool = False
 ) -> Any:
-    kind = int if integer else (int, float)
-    ok = isinstance(v, kind) and not isinstance(v, bool) and math.isfinite(v)
-    ok = ok and (v > lo if lo_open else v >= lo) and v <= hi
-    if not ok:
-        what = "an integer" if integer else "a number"
-        raise ValueError(
-            f"{where} = {v!r} is out of range: allowed {what} in "
-            f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
-        )
+    if integer:
+        return check_int(where, v, int(lo), int(hi))
+    check_float(where, v, lo, hi, lo_open=lo_open)
     return v
 
 
-def _merge(where: str, defaults: dict[str, Any], given: Any) -> dict[str, Any]:
-    if not isinstance(given, dict):
-        raise ValueError(f"{where} must be a table")
-    unknown = set(given) - set(defaults)
-    if unknown:
-        raise ValueError(f"{where}.{sorted(unknown)[0]} is unknown: allowed {', '.join(defaults)}")
-    return {**defaults, **given}
+def build_config(d: Mapping[str, Any], base_dir: Path = Path(".")) -> TuneConfig:
+    """Validate a config dict (defaults filled in); raises ValueError naming the bad key.
 
-
-def apply_overrides(d: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """`--set KEY=VALUE` overrides: dotted keys (``stages.0.steps``), TOML values."""
-    d = copy.deepcopy(d)
-    for item in overrides:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE")
-        try:
-            value = tomllib.loads(f"v = {text}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = text  # a bare string
-        parts = key.split(".")
-        node: Any = d
-        for p in parts[:-1]:
-            node = node[int(p)] if isinstance(node, list) else node.setdefault(p, {})
-        if isinstance(node, list):
-            node[int(parts[-1])] = value
-        else:
-            node[parts[-1]] = value
-    return d
-
-
-def _start_gains(controller: str, start: str, base_dir: Path) -> Any:
-    presets = registry.get(controller).presets
-    if start in presets:
-        return presets[start]()
-    path = Path(start) if Path(start).exists() else base_dir / start
-    if not path.exists():
-        raise ValueError(f"start = {start!r} is neither a preset ({', '.join(presets)}) nor a file")
-    gains = load_gains(path)
-    if registry.kind_of(gains) != controller:
-        raise ValueError(
-            f"start = {start!r} holds {registry.kind_of(gains)} gains, not {controller} gains"
-        )
-    return gains
-
-
-def build_config(d: dict[str, Any], base_dir: Path = Path(".")) -> TuneConfig:
-    """Validate a config dict (defaults filled in); raises ValueError naming the bad key."""
-    unknown = set(d) - set(DEFAULTS)
-    if unknown:
-        raise ValueError(
-            f"config key {sorted(unknown)[0]!r} is unknown: allowed {', '.join(DEFAULTS)}"
-        )
+    `base_dir` is where a relative ``start`` gains file is looked for first (then the cwd).
+    """
+    check_table("config", d, DEFAULTS)
     raw: dict[str, Any] = {}
     for k, v in DEFAULTS.items():
         raw[k] = (
-            _merge(k, v, d.get(k, {}))
+            check_table(k, d.get(k, {}), v)
             if isinstance(v, dict) and k not in ("params", "space")
             else copy.deepcopy(d.get(k, v))
         )
-    if raw["controller"] not in registry.names():
-        raise ValueError(
-            f"controller = {raw['controller']!r}: allowed {', '.join(registry.names())}"
-        )
-    if raw["integrator"] not in INTEGRATORS:
-        raise ValueError(f"integrator = {raw['integrator']!r}: allowed {', '.join(INTEGRATORS)}")
-    if raw["dtype"] not in DTYPES:
-        raise ValueError(f"dtype = {raw['dtype']!r}: allowed {', '.join(DTYPES)}")
+    resolve_controller("controller", raw["controller"])
+    check_choice("integrator", raw["integrator"], INTEGRATORS)
+    check_choice("dtype", raw["dtype"], DTYPES)
     dt = _num("dt", raw["dt"], 0.0, 0.1, lo_open=True)
-    start = _start_gains(raw["controller"], str(raw["start"]), base_dir)
+    start, _ = resolve_gains("start", raw["controller"], raw["start"], base_dir)
     space = ParamSpace.build(raw["params"], start)
     plants = ParameterSpace.from_dict(raw["space"])
 
@@ -198,16 +150,13 @@ def build_config(d: dict[str, Any], base_dir: Path = Path(".")) -> TuneConfig:
     for k in ("train", "validation", "heldout"):
         _num(f"batch.{k}", b[k], 1, 1e7, integer=True)
         _num(f"batch.{k}_seed", b[f"{k}_seed"], 0, 2**31, integer=True)
-    if not isinstance(b["scale_change_time"], bool):
-        raise ValueError("batch.scale_change_time must be true or false")
+    check_bool("batch.scale_change_time", b["scale_change_time"])
     loss = LossSpec(**raw["loss"])
     grad = GradSpec(**raw["grad"])
 
     o = raw["optimizer"]
-    if o["name"] not in OPTIMIZERS:
-        raise ValueError(f"optimizer.name = {o['name']!r}: allowed {', '.join(OPTIMIZERS)}")
-    if o["schedule"] not in SCHEDULES:
-        raise ValueError(f"optimizer.schedule = {o['schedule']!r}: allowed {', '.join(SCHEDULES)}")
+    check_choice("optimizer.name", o["name"], OPTIMIZERS)
+    check_choice("optimizer.schedule", o["schedule"], SCHEDULES)
     _num("optimizer.learning_rate", o["learning_rate"], 0.0, 1e3, lo_open=True)
     _num("optimizer.warmup_steps", o["warmup_steps"], 0, 1e7, integer=True)
     _num("optimizer.clip_norm", o["clip_norm"], 0.0, 1e30, lo_open=True)
@@ -222,7 +171,7 @@ def build_config(d: dict[str, Any], base_dir: Path = Path(".")) -> TuneConfig:
     stages = []
     for i, s in enumerate(raw["stages"]):
         where = f"stages[{i}]"
-        s = _merge(where, _STAGE_KEYS, s)
+        s = check_table(where, s, _STAGE_KEYS)
         dur = _num(f"{where}.duration", s["duration"], dt, 1e5)
         _num(f"{where}.steps", s["steps"], 1, 1e7, integer=True)
         _num(f"{where}.transient", s["transient"], 0.0, dur * (1 - 1e-9))
@@ -239,8 +188,7 @@ def build_config(d: dict[str, Any], base_dir: Path = Path(".")) -> TuneConfig:
         _num(f"evaluate.durations[{j}]", v, dt, 1e5)
     _num("evaluate.transient", e["transient"], 0.0, min(durs) * (1 - 1e-9))
     _num("evaluate.seed", e["seed"], 0, 2**31, integer=True)
-    if not isinstance(e["paper_cases"], bool):
-        raise ValueError("evaluate.paper_cases must be true or false")
+    check_bool("evaluate.paper_cases", e["paper_cases"])
     minmax = None
     if loss.kind == "worst_case" or "minmax" in d:  # checked if given; used by worst_case only
         minmax = minmax_spec(raw["minmax"], plants)
@@ -249,11 +197,10 @@ def build_config(d: dict[str, Any], base_dir: Path = Path(".")) -> TuneConfig:
     return TuneConfig(raw, start, space, plants, loss, grad, tuple(stages), minmax)
 
 
-def load_config(path: str | Path, overrides: list[str] | None = None) -> TuneConfig:
-    """Read a tuning TOML, apply ``--set`` overrides and validate it."""
-    path = Path(path)
-    try:
-        d = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML: {e}") from None
-    return build_config(apply_overrides(d, overrides or []), path.parent)
+def load_config(
+    source: str | Path | Mapping[str, Any], overrides: Iterable[str] | None = None
+) -> TuneConfig:
+    """Read a tuning TOML (or a dict: gains paths relative to the cwd), apply ``--set``
+    overrides (`anfc_jax.experiment.apply_overrides`) and validate it."""
+    d, root, _ = read_source(source, "tune")
+    return build_config(apply_overrides(d, overrides or ()), root)

@@ -21,7 +21,7 @@ from anfc_jax.gains_io import save_gains
 from anfc_jax.jsonio import dump_json
 from anfc_jax.tune.config import TuneConfig, load_config
 from anfc_jax.tune.evaluate import evaluate_run, plot_history
-from anfc_jax.tune.loop import HISTORY_KEYS, tune
+from anfc_jax.tune.loop import CHECKPOINT, HISTORY_KEYS, tune
 
 
 def write_history(path: Path, history: list[dict[str, Any]], labels: list[str]) -> None:
@@ -50,6 +50,11 @@ def run_tuning(
     """
     cfg = config if isinstance(config, TuneConfig) else load_config(config, overrides)
     out = Path(out)
+    if resume and not (out / CHECKPOINT).is_file():
+        raise ValueError(
+            f"--resume: {out} holds no tuning run to resume (no {CHECKPOINT}): drop --resume "
+            "to start one"
+        )
     out.mkdir(parents=True, exist_ok=True)
     manifest = {
         "config": cfg.raw,

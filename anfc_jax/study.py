@@ -27,7 +27,7 @@ from anfc_jax.scenario import PAPER_CASES, paper_scenario, stack_scenarios
 from anfc_jax.sim import INTEGRATORS, Trajectory, simulate_batch
 
 # (label, controller kind, gains); gains None means the default for that kind
-# the paper's three, then the rivals of issue 12 (each its default preset): every comparison
+# the paper's three, then the four rivals (each its default preset): every comparison
 # figure shows them all
 DEFAULT_CONTROLLERS = ("anfc", "anfc_paper", "ctm", "ctm_i", "pid_force", "impedance", "slotine_li")
 
@@ -54,6 +54,17 @@ def controller_labels() -> tuple[str, ...]:
     return tuple(_controllers(None))
 
 
+def resolve_controllers(controllers: tuple[str, ...], gains: Any = None
+                        ) -> dict[str, tuple[str, Any]]:  # fmt: skip
+    """{label: (kind, gains)} of the labels asked for; ValueError listing the allowed labels
+    for an unknown one."""
+    table = _controllers(gains)
+    for c in controllers:
+        if c not in table:
+            raise ValueError(f"controller {c!r} is unknown: allowed {', '.join(table)}")
+    return {c: (k, g() if callable(g) else g) for c, (k, g) in table.items() if c in controllers}
+
+
 def run_paper_study(
     out_dir: str | Path | None,
     *,
@@ -72,11 +83,7 @@ def run_paper_study(
     """Run the study; returns (metrics rows, {controller label: batched Trajectory})."""
     for c in cases:
         paper_scenario(c)  # validates the name
-    table = _controllers(gains)
-    for c in controllers:
-        if c not in table:
-            raise ValueError(f"controller {c!r} is unknown: allowed {', '.join(table)}")
-    table = {c: (k, g() if callable(g) else g) for c, (k, g) in table.items() if c in controllers}
+    table = resolve_controllers(controllers, gains)
     out = None if out_dir is None else Path(out_dir)
     if out is not None:  # before the simulations: a directory that cannot be made fails fast
         try:
@@ -163,6 +170,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 def _run(args: argparse.Namespace) -> int:
     gains = load_gains(args.gains) if args.gains else None
     args.controllers = [c for item in args.controllers for c in item.split(",") if c]
+    resolve_controllers(tuple(args.controllers), gains)  # a bad label fails before any output
     print(
         f"anfc paper: {len(args.cases)} cases x {len(args.controllers)} controllers -> {args.out}"
     )

@@ -19,6 +19,7 @@ SUBCOMMAND_MODULES = (
     "anfc_jax.sweep.cli",
     "anfc_jax.falsify.cli",
     "anfc_jax.bench",
+    "anfc_jax.compare.cli",
 )
 
 

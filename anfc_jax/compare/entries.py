@@ -1,0 +1,122 @@
+"""What `anfc compare` compares: entries "CONTROLLER" or "CONTROLLER:PRESET", resolved once.
+
+An entry's CONTROLLER is a registered name ("anfc", "slotine_li", ...) and, through
+`resolve_controller`, whatever the controller resolver accepts; PRESET is one of its presets
+(default: its first) or a gains file. The entry's label is the spec as written, e.g.
+"anfc:robust", and names it in every table, figure and stored result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from anfc_jax.controllers import registry
+from anfc_jax.controllers.registry import ControllerKind
+from anfc_jax.gains_io import gains_to_dict, load_gains
+
+
+def resolve_controller(name: str) -> ControllerKind:
+    """The controller a name stands for; ValueError (or ImportError) for an unknown one."""
+    return registry.get(name)
+
+
+def known_controllers() -> str:
+    """The spellings an entry accepts, for error messages and --help."""
+    return f"{', '.join(registry.names())} (or NAME:PRESET, NAME:GAINS_FILE)"
+
+
+@dataclasses.dataclass(frozen=True)
+class Entry:
+    """One compared controller with its gains.
+
+    Attributes:
+      label: the spec as written ("anfc", "anfc:robust", "mypkg.mod:ctrl:tuned").
+      controller: the controller reference the configs and the simulator are given.
+      kind: the resolved controller.
+      gains_ref: a preset name of `kind`, or the absolute path of a gains file.
+    """
+
+    label: str
+    controller: str
+    kind: ControllerKind
+    gains_ref: str
+
+    @property
+    def knows(self) -> str:
+        """What the controller assumes about the plant (see `ControllerKind.knows`)."""
+        return self.kind.knows
+
+    def gains(self) -> Any:
+        """The gains object of this entry."""
+        if self.gains_ref in self.kind.presets:
+            return self.kind.preset(self.gains_ref)
+        return load_gains(self.gains_ref)
+
+    def describe(self) -> dict[str, Any]:
+        """A JSON-ready description: controller, preset or file, what it knows, the gains."""
+        return {
+            "controller": self.controller,
+            "preset": self.gains_ref,
+            "knows": self.knows,
+            "gains": gains_to_dict(self.gains()),
+        }
+
+
+def _with_gains(label: str, controller: str, kind: ControllerKind, ref: str) -> Entry:
+    if ref in kind.presets:
+        return Entry(label, controller, kind, ref)
+    path = Path(ref)
+    if not path.is_file():
+        raise ValueError(
+            f"controller {label!r}: {ref!r} is neither a preset of {controller!r} "
+            f"({', '.join(kind.presets)}) nor a gains file"
+        )
+    entry = Entry(label, controller, kind, str(path.resolve()))
+    got = registry.kind_of(entry.gains())
+    if got != kind.name:
+        raise ValueError(f"controller {label!r}: {ref} holds {got} gains, not {kind.name}")
+    return entry
+
+
+def parse_entry(spec: str) -> Entry:
+    """The entry of "CONTROLLER" or "CONTROLLER:PRESET" (PRESET may be a gains file)."""
+    spec = spec.strip()
+    try:
+        kind = resolve_controller(spec)
+    except (ValueError, ImportError):
+        pass
+    else:
+        return Entry(spec, spec, kind, kind.default_preset)
+    head, sep, ref = spec.rpartition(":")
+    if sep and head:
+        try:
+            kind = resolve_controller(head)
+        except (ValueError, ImportError):
+            pass
+        else:
+            return _with_gains(spec, head, kind, ref)
+    raise ValueError(f"controller {spec!r} is unknown: allowed {known_controllers()}")
+
+
+def parse_entries(specs: str | list[str]) -> list[Entry]:
+    """Entries of a comma-separated list (or a list of such lists); labels must be unique."""
+    items = [specs] if isinstance(specs, str) else list(specs)
+    names = [s.strip() for item in items for s in item.split(",") if s.strip()]
+    if not names:
+        raise ValueError(f"--controllers names no controller: allowed {known_controllers()}")
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"--controllers lists {', '.join(dup)} twice")
+    return [parse_entry(n) for n in names]
+
+
+def default_specs() -> list[str]:
+    """Every registered controller with its default preset, then its robust and tuned ones."""
+    out = []
+    for name in registry.names():
+        kind = resolve_controller(name)
+        out.append(name)
+        out += [f"{name}:{p}" for p in ("robust", "tuned") if p in kind.presets]
+    return out

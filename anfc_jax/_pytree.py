@@ -143,3 +143,45 @@ def broadcast_channels(obj: object, owner: str, per_channel: dict[str, int]) -> 
                 f"{owner}.{name} has shape {jnp.shape(value)}: allowed a number or {n} values, "
                 "one per channel"
             )
+
+
+_NOT_NUMBERS = (str, bytes, bool, dict, set, type(None))
+
+
+def check_number_fields(owner: str, obj: object, models: tuple[str, ...] = ()) -> None:
+    """Raise `ValueError` naming ``owner.name`` for a data field that is not a number or an
+    array of numbers (a string, None, a bool, a nested model, a list of strings...); the
+    fields named in `models` hold nested models (see `check_instance`) and are skipped.
+
+    Called from ``__post_init__`` before `as_array_fields`; tracers and placeholders pass.
+    """
+    for f in dataclasses.fields(obj):
+        if f.metadata.get("static", False) or not f.init or f.name in models:
+            continue
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v) or isinstance(v, _NOT_NUMBERS):
+            bad = type(v).__name__
+        elif isinstance(v, list | tuple | np.ndarray | np.generic | jax.Array) and not isinstance(
+            v, jax.core.Tracer
+        ):
+            try:
+                kind = np.asarray(v).dtype.kind
+            except (TypeError, ValueError):
+                kind = "O"
+            if kind in "iuf":
+                continue
+            bad = f"{type(v).__name__} of {'bools' if kind == 'b' else 'non-numbers'}"
+        else:
+            continue
+        raise ValueError(
+            f"{owner}.{f.name} has type {bad}: allowed a number or an array of numbers"
+        )
+
+
+def check_instance(owner: str, name: str, value: Any, cls: type) -> None:
+    """Raise `ValueError` naming ``owner.name`` unless `value` is a `cls` (a nested model)."""
+    if not isinstance(value, cls):
+        raise ValueError(
+            f"{owner}.{name} has type {type(value).__name__}: allowed {cls.__name__}(...), "
+            f"e.g. {cls.__name__}()"
+        )

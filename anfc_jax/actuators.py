@@ -32,7 +32,13 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass, static_field
+from anfc_jax._pytree import (
+    as_array_fields,
+    check_number_fields,
+    check_range,
+    pytree_dataclass,
+    static_field,
+)
 from anfc_jax.sensors import check_options, check_range_inf, check_steps, is_on, set_active
 
 Array = jax.Array
@@ -64,6 +70,7 @@ class ActuatorModel:
 
     def __post_init__(self) -> None:
         own = "ActuatorModel"
+        check_number_fields(own, self)
         for name in ("torque_limit", "torque_rate_limit"):
             v = getattr(self, name)
             if isinstance(v, int | float) and not isinstance(v, bool):

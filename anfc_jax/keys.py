@@ -44,7 +44,7 @@ def prepare_key(key: Any, n_members: int | None = None) -> Array:
     if key is None:
         return jax.random.PRNGKey(0)
     if not hasattr(key, "dtype") or not hasattr(key, "shape"):
-        raise ValueError(f"key is a {type(key).__name__}: allowed {_accepted(n_members)}")
+        raise ValueError(f"key has type {type(key).__name__}: allowed {_accepted(n_members)}")
     shape = tuple(key.shape)
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         typed_ok = shape == () or (n_members is not None and shape == (n_members,))

@@ -1,4 +1,4 @@
-"""Desired paths and desired-force profiles beyond the paper's circle (issue 14, part C).
+"""Desired paths and desired-force profiles beyond the paper's circle.
 
 A path is a closed curve c(phi) in the x1-x2 plane (m), 2 pi periodic in a phase phi (rad) that
 runs on the circle's smoothstep ramp-in (`reference.ramped_phase`: at rest at t = 0, continuous
@@ -44,7 +44,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax._pytree import as_array_fields, check_range, concrete, pytree_dataclass, static_field
+from anfc_jax._pytree import (
+    as_array_fields,
+    check_number_fields,
+    check_range,
+    concrete,
+    pytree_dataclass,
+    static_field,
+)
 from anfc_jax.controllers.base import Reference
 from anfc_jax.reference import circle_reference, ramped_phase
 
@@ -55,6 +62,7 @@ PATH_KINDS = ("circle", "figure_eight", "rounded_rectangle", "strokes", "fourier
 FORCE_KINDS = ("constant", "steps", "ramp")
 MAX_HARMONICS = 64  # Fourier paths; the reach check's phase grid resolves them
 REACH_SAMPLES = 1024  # phases per lap at which the reach check evaluates a non-circle path
+MIN_PATH_EXTENT = 1e-3  # m: the smallest path (its lap's bounding-box diagonal) accepted
 
 
 @pytree_dataclass
@@ -97,11 +105,13 @@ class PathSpec:
         m = self.reach_margin
         if isinstance(m, bool) or not isinstance(m, int | float) or not (0.0 <= m < 0.5):
             raise ValueError(f"PathSpec.reach_margin = {m!r} is out of range: allowed [0, 0.5)")
+        check_number_fields("PathSpec", self)
         as_array_fields(self)
         for name in ("center_x", "center_y"):
             check_range("PathSpec", name, getattr(self, name), -10.0, 10.0)
         check_range("PathSpec", "a", self.a, 0.0, 10.0, lo_open=True)
-        check_range("PathSpec", "b", self.b, 0.0, 10.0)
+        # a rounded rectangle of zero height has no shape (its polar radius is 0 / 0)
+        check_range("PathSpec", "b", self.b, 0.0, 10.0, lo_open=self.kind == "rounded_rectangle")
         check_range("PathSpec", "angle", self.angle, -100.0, 100.0)
         check_range("PathSpec", "exponent", self.exponent, 2.0, 20.0)
         check_range("PathSpec", "blend", self.blend, 0.0, 0.5, lo_open=True)
@@ -118,6 +128,7 @@ class PathSpec:
                 f"PathSpec.fourier_sin has shape {shapes[1]}: allowed the shape of fourier_cos "
                 f"{shapes[0]}"
             )
+        _check_extent(self)
 
 
 @pytree_dataclass
@@ -142,6 +153,7 @@ class ForceProfile:
             raise ValueError(
                 f"ForceProfile.kind = {self.kind!r} is unknown: allowed {', '.join(FORCE_KINDS)}"
             )
+        check_number_fields("ForceProfile", self)
         as_array_fields(self)
         check_range("ForceProfile", "times", self.times, 0.0, 1e6, lo_open=True)
         check_range("ForceProfile", "levels", self.levels, 0.0, 1e4, lo_open=True)
@@ -329,24 +341,52 @@ def start_point(sc: Any) -> Vec2:
 # ------------------------------------------------------------------------ reach, fits
 
 
-def path_radius_range(path: PathSpec, radius: Any = None) -> tuple[np.ndarray, np.ndarray] | None:
-    """(min, max) horizontal distance of the path from the waist axis (m), per scenario of a
-    stack, from `REACH_SAMPLES` phases per lap (NumPy, before tracing); None if not concrete.
-    Every point a path visits is on its lap: the phase ramp only changes the speed."""
+def path_points(path: PathSpec, radius: Any = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The points (x1, x2) (m) of one lap at `REACH_SAMPLES` phases, per scenario of a stack
+    (the samples last; NumPy, before tracing); None if a field is not concrete. Every point a
+    path visits is on its lap: the phase ramp only changes the speed. `radius`: the circle's."""
+    phi = np.linspace(0.0, 2 * np.pi, REACH_SAMPLES, endpoint=False)
     if path.kind == "circle":
         r = concrete(radius)
-        return None if r is None else (r, r)
+        return None if r is None else (r[..., None] * np.cos(phi), r[..., None] * np.sin(phi))
     p, terms = _params(path, lead=False)
     p = {k: concrete(v) for k, v in p.items()}
     terms = [tuple(concrete(c) for c in term) for term in terms]
     if any(v is None for v in p.values()) or any(c is None for term in terms for c in term):
         return None
-    phi = np.linspace(0.0, 2 * np.pi, REACH_SAMPLES, endpoint=False)
     p = {k: v[..., None] for k, v in p.items()}
     terms = [tuple(c[..., None] for c in term) for term in terms]
-    (x1, x2), _, _ = shape_point(path.kind, p, terms, phi, np)
-    rho = np.hypot(x1, x2)
+    return shape_point(path.kind, p, terms, phi, np)[0]
+
+
+def path_radius_range(path: PathSpec, radius: Any = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """(min, max) horizontal distance of the path from the waist axis (m), per scenario of a
+    stack (`path_points`); None if not concrete."""
+    if path.kind == "circle":
+        r = concrete(radius)
+        return None if r is None else (r, r)
+    pts = path_points(path)
+    if pts is None:
+        return None
+    rho = np.hypot(*pts)
     return rho.min(axis=-1), rho.max(axis=-1)
+
+
+def _check_extent(path: PathSpec) -> None:
+    """A path shorter than `MIN_PATH_EXTENT` across (a point, in effect) is refused, as a
+    stroke of zero length is: the field that sizes it is named."""
+    if path.kind == "circle":
+        return  # its size is Scenario.radius, checked against the arm's reach
+    pts = path_points(path)
+    if pts is None:
+        return
+    extent = np.hypot(np.ptp(pts[0], axis=-1), np.ptp(pts[1], axis=-1))
+    if np.any(~(extent >= MIN_PATH_EXTENT)):
+        fields = "fourier_cos, fourier_sin" if path.kind == "fourier" else "a, b"
+        raise ValueError(
+            f"PathSpec ({path.kind}: {fields}) spans {np.min(extent):g} m across: allowed at "
+            f"least {MIN_PATH_EXTENT:g} m (MIN_PATH_EXTENT)"
+        )
 
 
 def fourier_from_waypoints(points: Any, n_harmonics: int, **spec: Any) -> PathSpec:

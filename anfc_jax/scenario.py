@@ -21,12 +21,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax._pytree import as_array_fields, check_range, concrete, pytree_dataclass
+from anfc_jax._pytree import (
+    as_array_fields,
+    check_instance,
+    check_number_fields,
+    check_range,
+    concrete,
+    pytree_dataclass,
+)
 from anfc_jax.actuators import ActuatorModel
 from anfc_jax.arm import ArmParams
-from anfc_jax.paths import ForceProfile, PathSpec, fourier_from_waypoints, path_radius_range
+from anfc_jax.paths import (
+    ForceProfile,
+    PathSpec,
+    fourier_from_waypoints,
+    path_points,
+    path_radius_range,
+)
 from anfc_jax.sensors import SensorModel
-from anfc_jax.surface import SurfaceParams, nominal_surface
+from anfc_jax.surface import SurfaceParams, nominal_surface, surface_fields, surface_over_points
 
 Array = jax.Array
 
@@ -83,7 +96,11 @@ class Scenario:
     actuators: ActuatorModel = dataclasses.field(default_factory=ActuatorModel)
 
     def __post_init__(self) -> None:
+        for name, cls in _MODEL_FIELDS.items():
+            check_instance("Scenario", name, getattr(self, name), cls)
+        check_number_fields("Scenario", self, tuple(_MODEL_FIELDS))
         as_array_fields(self)
+        check_range("Scenario", "radius", self.radius, 0.0, 10.0, lo_open=True)
         check_range("Scenario", "change_time", self.change_time, 0.0, 1e6)
         for name in (
             "stiffness_factor",
@@ -98,6 +115,7 @@ class Scenario:
         check_range("Scenario", "angular_speed", self.angular_speed, 0.0, 10.0)
         check_range("Scenario", "ramp_time", self.ramp_time, 0.0, 1e3)
         _check_reach(self)
+        _check_surface_reach(self)
         _check_surface_model(self)
 
     def plant_at(self, t: Array) -> tuple[ArmParams, SurfaceParams]:
@@ -140,6 +158,51 @@ class Scenario:
         start = start_point(self)
         return nominal_surface(self.surface, start, self.tilt_error, self.radius_error,
                                self.offset_error)  # fmt: skip
+
+
+_MODEL_FIELDS = {
+    "arm": ArmParams,
+    "surface": SurfaceParams,
+    "path": PathSpec,
+    "force_profile": ForceProfile,
+    "sensors": SensorModel,
+    "actuators": ActuatorModel,
+}
+
+
+def _reach_limits(sc: Scenario) -> tuple[np.ndarray, np.ndarray] | None:
+    """The distances (m) from the shoulder that the arm reaches away from its singularities:
+    ((1 + m) |l2 - l3|, (1 - m) (l2 + l3)), m = path.reach_margin; None if not concrete."""
+    l2, l3 = concrete(sc.arm.l2), concrete(sc.arm.l3)
+    if l2 is None or l3 is None:
+        return None
+    m = sc.path.reach_margin
+    return np.abs(l2 - l3) * (1 + m), (l2 + l3) * (1 - m)
+
+
+def _check_surface_reach(sc: Scenario) -> None:
+    """The path lifted onto the surface (the arm presses there) must lie within the arm's reach
+    from the shoulder (at x = 0): a surface far above or below the path is refused, naming the
+    surface fields that place it."""
+    kind = sc.surface.kind
+    limits = _reach_limits(sc)
+    if kind == "flat" or limits is None:
+        return  # the flat surface is at the shoulder's height: `_check_reach` covers it
+    pts = path_points(sc.path, sc.radius)
+    if pts is None or np.ndim(limits[0]) or np.ndim(pts[0]) > 1:
+        return  # traced or batched: the batch's members were checked one by one
+    h = surface_over_points(sc.surface, *pts, owner="Scenario.surface")
+    if h is None:
+        return
+    dist = np.sqrt(pts[0] ** 2 + pts[1] ** 2 + h**2)
+    lo, hi = float(limits[0]), float(limits[1])
+    if np.any(~((dist > lo) & (dist < hi))):
+        raise ValueError(
+            f"Scenario.surface ({kind}: {surface_fields(kind)}) is out of reach of the path: "
+            f"its heights over the path span {np.min(h):g} to {np.max(h):g} m, so the tip would "
+            f"be {np.min(dist):g} to {np.max(dist):g} m from the shoulder: allowed ({lo:g}, "
+            f"{hi:g}) m (PathSpec.reach_margin = {sc.path.reach_margin:g})"
+        )
 
 
 def _check_surface_model(sc: Scenario) -> None:
@@ -245,9 +308,9 @@ def batch_size(sc: Scenario) -> int | None:
     return None if jnp.ndim(sc.radius) == 0 else int(jnp.shape(sc.radius)[0])
 
 
-# ------------------------------------------------------ issue 14: paths, force profiles
+# ---------------------------------------------------------------- paths, force profiles
 # Named scenarios with another path, a desired-force profile or a pass near a singularity
-# (`path_scenario`): the nominal plant otherwise. Kept in one block (issue 14, part C).
+# (`path_scenario`): the nominal plant otherwise. Kept in one block.
 
 PATH_CASES = (
     "figure_eight",
@@ -267,7 +330,7 @@ _WAYPOINTS = np.concatenate(
 
 
 def path_scenario(name: str) -> Scenario:
-    """The nominal paper case on another path or force profile (issue 14, part C).
+    """The nominal paper case on another path or force profile.
 
     "figure_eight": a lemniscate of Gerono about (0.75, 0) m, lobes along x2 (0.6 m by 0.3 m),
     1 rad/s (0.42 m/s at the crossing); "rounded_rectangle": a superellipse (n = 4) of half
@@ -309,7 +372,7 @@ def path_scenario(name: str) -> Scenario:
     return Scenario(**cases[name])
 
 
-# -------------------------------------------------- end issue 14: paths, force profiles
+# ------------------------------------------------------------ end paths, force profiles
 
 
 def _common_options(scenarios: list[Scenario]) -> list[Scenario]:
@@ -334,7 +397,7 @@ def _common_options(scenarios: list[Scenario]) -> list[Scenario]:
     return out
 
 
-# ------------------------------------------------------------- issue 14: sensors, actuators
+# ----------------------------------------------------------------------- sensors, actuators
 # Named scenarios beyond the paper's world: the nominal case with one realistic sensor,
 # actuator or timing feature each (`realistic_scenario`). Kept in one block.
 
@@ -352,7 +415,7 @@ SENSING_CASES = (
 
 
 def sensing_scenario(name: str) -> Scenario:
-    """The nominal paper case with one sensor, actuator or timing feature (issue 14, part A).
+    """The nominal paper case with one sensor, actuator or timing feature.
 
     "encoders": 4096-count encoders, rates by finite difference and a 5 ms low-pass;
     "encoders_alpha_beta": the same encoders, rates by the alpha-beta filter;
@@ -383,10 +446,10 @@ def sensing_scenario(name: str) -> Scenario:
     return Scenario(**cases[name])
 
 
-# --------------------------------------------------------- end issue 14: sensors, actuators
+# ------------------------------------------------------------------- end sensors, actuators
 
 
-# ---------------------------------------------------------------- issue 14: surfaces
+# -------------------------------------------------------------------------- surfaces
 # Named scenarios on curved and tilted surfaces, and with a wrong surface model: the nominal
 # paper case (10 N on the R = 1 m circle) on another surface (`surface_scenario`). Kept in one
 # block. Each shape is placed so that the path's start (1, 0) lies on it: the arm starts there.
@@ -406,7 +469,7 @@ SURFACE_CASES = (
 
 
 def surface_scenario(name: str) -> Scenario:
-    """The nominal paper case on one of the `SURFACE_CASES` surfaces (issue 14, part B).
+    """The nominal paper case on one of the `SURFACE_CASES` surfaces.
 
     "tilted_5deg": a plane through the origin, its normal 5 deg from vertical, leaning towards
     +x1 (the path climbs and falls by 8.7 cm); "tilt_error_0p1deg", "tilt_error_2deg": the flat
@@ -442,11 +505,12 @@ def surface_scenario(name: str) -> Scenario:
     return Scenario(**cases[name])
 
 
-# ------------------------------------------------------------ end issue 14: surfaces
+# ---------------------------------------------------------------------- end surfaces
 
 
 # --------------------------------------------------------------- all named scenarios
-# The paper's six cases and issue 14's named scenarios, by family, behind one lookup.
+# The paper's six cases and the named scenarios beyond the paper's world, by family, behind
+# one lookup.
 
 WORLD_CASES = {
     "paper": PAPER_CASES,
@@ -457,7 +521,7 @@ WORLD_CASES = {
 
 
 def named_scenario(name: str) -> Scenario:
-    """Any named scenario: a paper case or one of issue 14's (`WORLD_CASES`)."""
+    """Any named scenario: a paper case or one beyond the paper's world (`WORLD_CASES`)."""
     makers = {"paper": paper_scenario, "paths": path_scenario, "sensing": sensing_scenario,
               "surfaces": surface_scenario}  # fmt: skip
     for family, names in WORLD_CASES.items():

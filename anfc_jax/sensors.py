@@ -37,7 +37,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax._pytree import as_array_fields, check_range, concrete, pytree_dataclass, static_field
+from anfc_jax._pytree import (
+    as_array_fields,
+    check_number_fields,
+    check_range,
+    concrete,
+    pytree_dataclass,
+    static_field,
+)
 
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]
@@ -118,14 +125,22 @@ class SensorModel:
     active: tuple[str, ...] = dataclasses.field(default=(), init=False, metadata={"static": True})
 
     def __post_init__(self) -> None:
-        as_array_fields(self)
         own = "SensorModel"
+        check_number_fields(own, self)
+        as_array_fields(self)
         if self.rate_estimator not in RATE_ESTIMATORS:
             raise ValueError(
                 f"{own}.rate_estimator = {self.rate_estimator!r} is unknown: allowed "
                 f"{', '.join(RATE_ESTIMATORS)}"
             )
         check_range_inf(own, "encoder_counts", self.encoder_counts, 16.0, lo_open=False)
+        counts = concrete(self.encoder_counts)
+        fractional = None if counts is None else np.isfinite(counts) & (counts != np.round(counts))
+        if fractional is not None and np.any(fractional):
+            raise ValueError(
+                f"{own}.encoder_counts = {np.ravel(counts[fractional])[0]:g} is out of range: "
+                "allowed a whole number of counts per revolution >= 16, or inf"
+            )
         check_range(own, "rate_time_constant", self.rate_time_constant, 0.0, 1.0)
         check_range(own, "alpha", self.alpha, 0.0, 1.0, lo_open=True)
         check_range(own, "beta", self.beta, 0.0, 2.0, lo_open=True, hi_open=True)

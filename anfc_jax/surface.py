@@ -19,13 +19,21 @@ plane (normalised) and t2 = n x t1, so that (t1, t2, n) is x1, x2, x3 on the fla
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+import types
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax._pytree import as_array_fields, check_range, concrete, pytree_dataclass, static_field
+from anfc_jax._pytree import (
+    as_array_fields,
+    check_number_fields,
+    check_range,
+    concrete,
+    pytree_dataclass,
+    static_field,
+)
 
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]
@@ -80,7 +88,11 @@ class SurfaceParams:
     wavenumber: Array = 0.0
 
     def __post_init__(self) -> None:
+        check_number_fields("SurfaceParams", self)
         as_array_fields(self)
+        if concrete(self.centre) is not None and np.shape(self.centre)[-1:] != (3,):
+            raise ValueError(f"SurfaceParams.centre has shape {np.shape(self.centre)}: allowed "
+                             "(3,), a point (m)")  # fmt: skip
         check_range("SurfaceParams", "stiffness", self.stiffness, 0.0, 1e9, lo_open=True)
         check_range("SurfaceParams", "velocity_width", self.velocity_width, 0.0, 10.0, lo_open=True)
         for name in ("damping", "g0", "g1", "g2", "b1", "b2"):
@@ -191,39 +203,87 @@ def _dot(a: Vec3, b: Vec3) -> Array:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def plane_normal(tilt: Array, azimuth: Array) -> Vec3:
-    """Unit normal (sin tilt cos azimuth, sin tilt sin azimuth, cos tilt) of a tilted plane."""
-    st = jnp.sin(tilt)
-    return st * jnp.cos(azimuth), st * jnp.sin(azimuth), jnp.cos(tilt)
+def plane_normal(tilt: Array, azimuth: Array, xp: Any = jnp) -> Vec3:
+    """Unit normal (sin tilt cos azimuth, sin tilt sin azimuth, cos tilt) of a tilted plane
+    (`xp`: jax.numpy in the closed loop, NumPy for the checks before tracing)."""
+    st = xp.sin(tilt)
+    return st * xp.cos(azimuth), st * xp.sin(azimuth), xp.cos(tilt)
 
 
 def _side(surface: SurfaceParams) -> float:
     return -1.0 if surface.concave else 1.0
 
 
-def surface_height(surface: SurfaceParams, x1: Array, x2: Array) -> Array:
+def surface_height(surface: SurfaceParams, x1: Array, x2: Array, xp: Any = jnp) -> Array:
     """The surface's height h(x1, x2) (m) above the point (x1, x2): the vertical projection.
 
     Sphere and cylinder: their upper half (convex) or lower half (concave); beyond the shape's
-    horizontal extent the square root is clamped at zero.
+    horizontal extent the square root is clamped at zero. `xp`: jax.numpy in the closed loop,
+    NumPy (on concrete, unbatched fields) for the checks before tracing.
     """
     kind = surface.kind
     if kind == "flat":
-        return jnp.zeros_like(x1 + x2)
+        return xp.zeros_like(x1 + x2)
     if kind == "plane":
-        n = plane_normal(surface.tilt, surface.azimuth)
+        n = plane_normal(surface.tilt, surface.azimuth, xp)
         return surface.offset - (n[0] * x1 + n[1] * x2) / n[2]
     if kind == "wavy":
-        u = jnp.cos(surface.azimuth) * x1 + jnp.sin(surface.azimuth) * x2
-        return surface.offset + surface.amplitude * jnp.sin(surface.wavenumber * u)
+        u = xp.cos(surface.azimuth) * x1 + xp.sin(surface.azimuth) * x2
+        return surface.offset + surface.amplitude * xp.sin(surface.wavenumber * u)
     c, r = surface.centre, surface.shape_radius
+    return c[2] + _side(surface) * xp.sqrt(xp.maximum(r * r - _footprint_sq(surface, x1, x2, xp),
+                                                      0.0))  # fmt: skip
+
+
+def _footprint_sq(surface: SurfaceParams, x1: Array, x2: Array, xp: Any) -> Array:
+    """Squared horizontal distance (m^2) of (x1, x2) from a sphere's centre or a cylinder's
+    axis: the shape is above (below) the point while it is under shape_radius^2."""
+    c = surface.centre
     d1, d2 = x1 - c[0], x2 - c[1]
-    if kind == "sphere":
-        rho_sq = d1 * d1 + d2 * d2
-    else:  # cylinder: the horizontal distance from its axis
-        u = -jnp.sin(surface.azimuth) * d1 + jnp.cos(surface.azimuth) * d2
-        rho_sq = u * u
-    return c[2] + _side(surface) * jnp.sqrt(jnp.maximum(r * r - rho_sq, 0.0))
+    if surface.kind == "sphere":
+        return d1 * d1 + d2 * d2
+    u = -xp.sin(surface.azimuth) * d1 + xp.cos(surface.azimuth) * d2
+    return u * u
+
+
+_SHAPE_FIELDS = {
+    "plane": "tilt, azimuth, offset",
+    "wavy": "offset, amplitude",
+    "sphere": "centre, shape_radius",
+    "cylinder": "centre, shape_radius, azimuth",
+}
+
+
+def surface_over_points(surface: SurfaceParams, x1: np.ndarray, x2: np.ndarray,
+                        owner: str = "SurfaceParams") -> np.ndarray | None:  # fmt: skip
+    """The surface's heights (m) over the points (x1, x2) (NumPy, before tracing), or None when
+    a field is traced or batched. A sphere or cylinder whose footprint does not hold every
+    point is refused (a ValueError naming `owner`, the field the surface came from, and its
+    fields): the tip would leave the shape."""
+    names = ("tilt", "azimuth", "offset", "amplitude", "wavenumber", "shape_radius", "centre")
+    vals = {n: concrete(getattr(surface, n)) for n in names}
+    if (
+        any(v is None for v in vals.values())
+        or np.shape(vals["centre"]) != (3,)
+        or any(np.ndim(v) for n, v in vals.items() if n != "centre")
+    ):
+        return None
+    flat = types.SimpleNamespace(kind=surface.kind, concave=surface.concave, **vals)
+    if surface.kind in ("sphere", "cylinder"):
+        rho_sq = _footprint_sq(flat, x1, x2, np)
+        if np.any(rho_sq >= vals["shape_radius"] ** 2):
+            raise ValueError(
+                f"{owner} ({surface.kind}: {_SHAPE_FIELDS[surface.kind]}) does not lie "
+                f"under the whole path: the path reaches {np.sqrt(np.max(rho_sq)):g} m from its "
+                f"{'centre' if surface.kind == 'sphere' else 'axis'}, allowed < shape_radius = "
+                f"{float(vals['shape_radius']):g} m"
+            )
+    return surface_height(flat, x1, x2, np)
+
+
+def surface_fields(kind: str) -> str:
+    """The fields that place a surface of this kind (for messages)."""
+    return _SHAPE_FIELDS.get(kind, "kind")
 
 
 def depth_and_normal(surface: SurfaceParams, x: Vec3) -> tuple[Array, Vec3]:

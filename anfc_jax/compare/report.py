@@ -8,12 +8,12 @@ worst spec margin rho found (< 0: a violation; positive: none found in the budge
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from anfc_jax.jsonio import dump_json
 from anfc_jax.plots import file_subplots
 from anfc_jax.scenario import PAPER_CASES
 from anfc_jax.sweep.store import atomic_file
@@ -133,7 +133,7 @@ def _write_text(path: Path, text: str) -> None:
 
 def write_outputs(doc: dict[str, Any], out: Path) -> list[Path]:
     """Write results.json (strict JSON), table.md and the figures of each part that ran."""
-    _write_text(out / "results.json", json.dumps(doc, indent=1, allow_nan=False) + "\n")
+    dump_json(out / "results.json", doc, indent=1)
     _write_text(out / "table.md", table_md(doc) + "\n")
     figs = out / "figures"
     figs.mkdir(exist_ok=True)

@@ -3,7 +3,8 @@
 JAX's persistent compilation cache is keyed on the lowered program, so a new process still
 traces and lowers the whole unrolled closed-loop step (about 1.3 s for the paper run) before it
 can load the compiled executable. This cache keeps the lowered program itself, serialised with
-`jax.export`, keyed on everything that determines it: the static arguments, the argument tree,
+`jax.export`, keyed on everything that determines it: the static arguments (a controller by the
+content hash of its code, `ControllerKind.fingerprint`), the argument tree,
 every leaf's shape, dtype and device count, the backend, 64-bit mode, XLA:CPU multi-output
 fusion on or off (`anfc_jax.xla_flags`), and the contents of this package's source files and
 the JAX version (any code change starts a new entry). A hit deserialises the
@@ -80,18 +81,39 @@ def cached_call(fn: Callable[..., Any], args: tuple, statics: dict[str, Any]) ->
     arrays = [jnp.asarray(x) for x in leaves]
     if any(jax.dtypes.issubdtype(a.dtype, jax.dtypes.extended) for a in arrays):
         return fn(*args, **statics)  # typed PRNG keys: not handled here
+    tokens = {k: _static_token(v) for k, v in statics.items()}
+    if any(t is None for t in tokens.values()):
+        return fn(*args, **statics)  # a static without stable content (see `_static_token`)
     signature = repr((
-        getattr(fn, "__qualname__", repr(fn)), sorted(statics.items()), str(treedef),
+        getattr(fn, "__qualname__", repr(fn)), sorted(tokens.items()), str(treedef),
         [(a.shape, str(a.dtype), bool(a.weak_type), len(a.devices())) for a in arrays],
         jax.default_backend(), bool(jax.config.jax_enable_x64), xla_flags.fusion_enabled(),
         _source_digest(),
     ))  # fmt: skip
     key = hashlib.sha256(signature.encode()).hexdigest()[:40]
-    call = _LOADED.get(key)
+    # in this process the statics themselves key the program too: two objects with equal
+    # content hashes (say, two copies of one controller) still never share a loaded program
+    loaded_key = (key, tuple(sorted((k, _identity(v)) for k, v in statics.items())))
+    call = _LOADED.get(loaded_key)
     if call is None:
         call = jax.jit(_exported(fn, treedef, arrays, statics, _DIR / f"{key}.jaxexport").call)
-        _LOADED[key] = call
+        _LOADED[loaded_key] = call
     return call(*arrays)
+
+
+def _static_token(value: Any) -> str | None:
+    """A static argument's part of the persistent key: its `fingerprint()` if it has one (a
+    `ControllerKind`: a content hash of its code, None when that has no stable content: never
+    cached), else its repr."""
+    fingerprint = getattr(value, "fingerprint", None)
+    if callable(fingerprint):
+        digest = fingerprint()
+        return None if digest is None else f"{type(value).__qualname__}:{digest}"
+    return repr(value)
+
+
+def _identity(value: Any) -> Any:
+    return id(value) if callable(getattr(value, "fingerprint", None)) else repr(value)
 
 
 def _exported(fn: Callable[..., Any], treedef: Any, arrays: list, statics: dict[str, Any],

@@ -1,9 +1,9 @@
 """Reading and writing gains as JSON or TOML (what `anfc tune` writes, `anfc paper --gains` reads).
 
-File layout: a table with `controller = NAME` (a registered kind: "anfc", "ctm", ...) and one key
-per field of its gains class (a nested table for a nested gains dataclass, such as the ANFC's
-`memberships` and `estimator`); missing keys keep the kind's default-preset value, unknown keys
-are refused.
+File layout: a table with `controller = NAME` (a name `controllers.resolve` accepts: "anfc",
+"ctm", ...) and one key per field of its gains class (a nested table for a nested gains
+dataclass, such as the ANFC's `memberships` and `estimator`); missing keys keep the kind's
+default-preset value, unknown keys are refused.
 """
 
 from __future__ import annotations
@@ -35,33 +35,17 @@ def gains_to_dict(gains: Any) -> dict[str, Any]:
 
 
 def gains_from_dict(d: dict[str, Any]) -> Any:
-    """Inverse of `gains_to_dict`; raises ValueError naming an unknown key."""
+    """Inverse of `gains_to_dict`; raises ValueError naming an unknown key. The `controller`
+    key goes through `controllers.resolve` (a name, an import string or an entry point)."""
     d = dict(d)
     controller = d.pop("controller", "anfc")
-    if not isinstance(controller, str) or controller not in registry.names():
-        raise ValueError(
-            f"gains.controller = {controller!r} is unknown: allowed {', '.join(registry.names())}"
-        )
-    base = registry.get(controller).default_gains()
-    names = {f.name for f in dataclasses.fields(base)}
-    kwargs: dict[str, Any] = {}
-    for k, v in d.items():
-        if k not in names:
-            raise ValueError(
-                f"gains.{k} is not a field of {type(base).__name__}: allowed {sorted(names)}"
-            )
-        if dataclasses.is_dataclass(getattr(base, k)):
-            sub = getattr(base, k)
-            sub_names = {f.name for f in dataclasses.fields(sub)}
-            for kk in v:
-                if kk not in sub_names:
-                    raise ValueError(f"gains.{k}.{kk} is unknown: allowed {sorted(sub_names)}")
-            kwargs[k] = dataclasses.replace(
-                sub, **{kk: np.asarray(vv, float) for kk, vv in v.items()}
-            )
-        else:
-            kwargs[k] = np.asarray(v, float)
-    return dataclasses.replace(base, **kwargs)
+    if not isinstance(controller, str):
+        raise ValueError(f"gains.controller = {controller!r}: allowed a controller name")
+    try:
+        kind = registry.resolve(controller)
+    except ValueError as e:
+        raise ValueError(f"gains.controller = {controller!r} is unknown: {e}") from e
+    return kind.gains_from_fields(d)
 
 
 def save_gains(gains: Any, path: str | Path) -> None:

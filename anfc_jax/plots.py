@@ -94,6 +94,9 @@ def plot_friction(ax: Any, traj: Trajectory) -> None:
 def plot_weights(ax: Any, traj: Trajectory, channel: int = 0) -> None:
     """Adaptive weights w_i of one subcontroller over time, the Fig. 26 counterpart."""
     d = _np(traj)
+    if d["w"] is None:  # a controller without adaptive weights records none
+        ax.set(title="no adaptive weights", xticks=[], yticks=[])
+        return
     ax.plot(d["t"], d["w"][:, channel, :], lw=0.8)
     ax.set(xlabel="t (s)", ylabel="weight (N)", title=f"weights w{channel + 1} (9 rules)")
 
@@ -111,7 +114,8 @@ def plot_lyapunov(ax: Any, traj: Trajectory) -> None:
     """dV_s/dt with V_s = 1/2 s^T M_x s, and -s^T K s (W), the Fig. 27 counterpart."""
     d = _np(traj)
     ax.plot(d["t"], d["V_s_dot"], lw=0.6, label="dV_s/dt")
-    ax.plot(d["t"], d["sKs"], lw=0.6, label="-s^T K s")
+    if d["sKs"] is not None:  # recorded by the controller (the ANFC's sliding gain K)
+        ax.plot(d["t"], d["sKs"], lw=0.6, label="-s^T K s")
     ax.set(xlabel="t (s)", ylabel="W", title="Lyapunov terms")
     ax.set_yscale("symlog", linthresh=1e-3)
     ax.legend(fontsize=7)

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tolerances import assert_metrics_close
 
 import anfc_jax as anfc
 from anfc_jax import sim
@@ -85,7 +86,8 @@ def test_static_press_gives_k_depth_along_the_true_normal(kind):
     surface, p, n = _shape(kind)
     d = 1.0e-3
     q, qd = _tip_state(p - d * n, np.zeros(3))
-    kin, x, v, f_e, con = sim.contact(ARM, surface, q, qd)
+    c = sim.contact(ARM, surface, q, qd)
+    x, f_e, con = c.x, c.f_e, c.local
     assert isinstance(con, SurfaceContact)
     np.testing.assert_allclose(np.asarray(x), p - d * n, atol=2e-6)
     np.testing.assert_allclose(float(con.depth), d, rtol=3e-3)
@@ -98,7 +100,7 @@ def test_static_press_gives_k_depth_along_the_true_normal(kind):
     np.testing.assert_allclose(force, float(f_e) * n, atol=10 * tol)
     # off the surface: no force
     q_out, _ = _tip_state(p + 2e-3 * n, np.zeros(3))
-    assert float(sim.contact(ARM, surface, q_out, qd)[3]) == 0.0
+    assert float(sim.contact(ARM, surface, q_out, qd).f_e) == 0.0
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -110,7 +112,8 @@ def test_friction_lies_in_the_tangent_plane_against_the_sliding_velocity(kind):
     w = np.cross(n, [0.3, -1.0, 0.2])
     v = 0.2 * w / np.linalg.norm(w)  # tangential
     q, qd = _tip_state(p - d * n, v)
-    _, _, v_tip, f_e, con = sim.contact(ARM, surface, q, qd)
+    c = sim.contact(ARM, surface, q, qd)
+    v_tip, f_e, con = c.v, c.f_e, c.local
     np.testing.assert_allclose(np.asarray(v_tip), v, atol=1e-5)
     friction = np.asarray(sim.contact_tip_force(f_e, con)) - float(f_e) * np.asarray(con.normal)
     assert abs(friction @ n) < 1e-4 * np.linalg.norm(friction)  # in the tangent plane
@@ -129,7 +132,8 @@ def test_the_initial_state_is_pressed_onto_the_true_surface_along_its_normal():
         sc = surface_scenario(name)
         st = sim.initial_state(sc)
         kin = kinematics(sc.arm, *st.q)
-        _, x, _, f_e, con = sim.contact(sc.arm, sc.surface, st.q, st.qd)
+        c = sim.contact(sc.arm, sc.surface, st.q, st.qd)
+        x, f_e = c.x, c.f_e
         np.testing.assert_allclose(float(f_e), float(sc.force), rtol=5e-3, err_msg=name)
         np.testing.assert_allclose([float(x[0]), float(x[1])], [1.0, 0.0], atol=2e-4)
         assert float(jnp.abs(jnp.stack(tip_velocity(sc.arm, kin, *st.qd))).max()) == 0.0
@@ -162,9 +166,10 @@ def test_a_plane_with_zero_tilt_equals_the_flat_default(plane_runs):
     np.testing.assert_allclose(np.asarray(r.x[0]), np.asarray(flat.x), atol=2e-6)
     np.testing.assert_allclose(np.asarray(r.f_e[0]), np.asarray(flat.f_e), atol=2e-3)
     np.testing.assert_allclose(np.asarray(r.x_des[0]), np.asarray(flat.x_des), atol=1e-7)
-    for name, atol in (("rms_position_error", 1e-7), ("rms_force_error", 1e-5)):  # m, N
-        np.testing.assert_allclose(_m(runs, "anfc", 0, name), float(flat.metrics[name]),
-                                   rtol=1e-3, atol=atol)  # fmt: skip
+    for name in ("rms_position_error", "rms_force_error"):
+        # batched against single, plane against flat code: float32 rounding above the floors
+        assert_metrics_close(_m(runs, "anfc", 0, name), float(flat.metrics[name]), name,
+                             rtol=1e-3)  # fmt: skip
 
 
 def test_both_controllers_track_a_tilted_plane_with_the_exact_model(plane_runs):
@@ -236,12 +241,13 @@ def test_bad_surface_fields_raise_value_error_naming_the_field(make, field):
     assert "allowed" in str(err.value)
 
 
-def test_a_controller_without_a_surface_frame_is_refused_before_tracing(monkeypatch):
-    from anfc_jax.controllers import ANFC, CONTROLLERS
+def test_a_controller_without_a_surface_frame_is_refused_before_tracing():
+    from anfc_jax.controllers import ANFC, ControllerKind
 
-    monkeypatch.setitem(CONTROLLERS, "user_anfc", ANFC)
+    user = ControllerKind(name="user_anfc", gains_cls=anfc.Gains, presets={"d": anfc.Gains},
+                          controller=ANFC)  # fmt: skip
     with pytest.raises(ValueError, match="does not support a non-flat surface") as err:
-        anfc.simulate(surface_scenario("wavy"), "user_anfc", gains=anfc.Gains(), duration=0.01)
+        anfc.simulate(surface_scenario("wavy"), user, gains=anfc.Gains(), duration=0.01)
     assert "allowed" in str(err.value) and "anfc" in str(err.value)
 
 

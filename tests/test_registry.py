@@ -18,8 +18,8 @@ def test_every_registered_kind_is_consistent():
         g = kind.default_gains()
         assert type(g) is kind.gains_cls
         assert registry.kind_of(g) == name
-        for fn in ("prepare", "flat_init", "flat_step", "flat_weights"):
-            assert callable(getattr(kind.fast, fn)), (name, fn)
+        assert isinstance(kind.fast, registry.FastPath), name
+        assert registry.resolve(name) is kind and hash(kind) == hash(registry.resolve(name))
         assert kind.knows in registry.KNOWLEDGE
 
 

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tolerances import assert_metrics_close
 
 import anfc_jax as anfc
 from anfc_jax import fuzzy
@@ -40,11 +41,13 @@ def test_batch_equals_loop_of_single_runs(varied):
     rb = anfc.simulate_batch(anfc.stack_scenarios(varied), key=key, **SHORT)
     for i, sc in enumerate(varied):
         r = anfc.simulate(sc, key=key, **SHORT)
+        # a batched and a single program: float32 rounding apart, 1 um and 0.1 mN floors
         np.testing.assert_allclose(rb.x[i], r.x, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(rb.f_e[i], r.f_e, rtol=1e-4, atol=1e-4)
-        np.testing.assert_allclose(rb.w[i], r.w, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(rb.w[i], r.w, rtol=1e-4, atol=1e-4)  # weights are O(1)
         for name in ("rms_position_error", "rms_force_error"):
-            np.testing.assert_allclose(rb.metrics[name][i], r.metrics[name], rtol=2e-3)
+            # 0.6 s: the transient's rounding has not settled, hence 2e-3 above the floors
+            assert_metrics_close(rb.metrics[name][i], r.metrics[name], name, rtol=2e-3)
     # and the members really differ
     assert float(jnp.abs(rb.f_e[2] - rb.f_e[0]).max()) > 1.0
 
@@ -129,7 +132,8 @@ def test_lyapunov_terms(paper_runs):
     q = anfc.inverse_kinematics(arm_t, jnp.asarray(r.x[i, k]))
     s = np.asarray(r.s[i, k]) * np.array([1.0, 1.0, -1.0])  # hybrid -> Cartesian
     V = 0.5 * s @ np.asarray(anfc.cartesian_mass_matrix(arm_t, q)) @ s
-    np.testing.assert_allclose(float(r.V_s[i, k]), V, rtol=2e-3)
+    # M_x from float32 q recovered by inverse kinematics: 2e-3 relative, 1 uJ the floor
+    np.testing.assert_allclose(float(r.V_s[i, k]), V, rtol=2e-3, atol=1e-6)
     assert float(jnp.min(r.V_s)) >= 0.0
     s_all = np.asarray(r.s, np.float64)
     sKs = -np.sum(np.asarray(anfc.Gains.working().K, np.float64) * s_all**2, axis=-1)
@@ -239,13 +243,14 @@ def test_bad_input_raises_value_error_naming_the_field(make, field):
     assert "allowed" in str(err.value) or "must be" in str(err.value)
 
 
-def test_a_registered_controller_runs_through_the_generic_path(monkeypatch):
+def test_a_registered_controller_runs_through_the_generic_path():
     """A user's `Controller(init, step)` (here the ANFC's plain, array-valued step) runs in the
     same loop through `vmap`; it agrees with the built-in scalar fast path."""
-    from anfc_jax.controllers import ANFC, CONTROLLERS
+    from anfc_jax.controllers import ANFC, ControllerKind
     from anfc_jax.sim import rollout
 
-    monkeypatch.setitem(CONTROLLERS, "anfc_plain", ANFC)
+    plain = ControllerKind(name="anfc_plain", gains_cls=anfc.Gains, presets={"d": anfc.Gains},
+                           controller=ANFC, record=lambda state, cmd, gains: {"w": state.w})
     batch = anfc.stack_scenarios([anfc.paper_scenario(c) for c in ("nominal", "mass")])
     batch = dataclasses.replace(batch, change_time=jnp.asarray([0.1, 0.1]))
 
@@ -257,14 +262,14 @@ def test_a_registered_controller_runs_through_the_generic_path(monkeypatch):
         )(batch)  # fmt: skip
         return m, rec
 
-    m_plain, rec_plain = run("anfc_plain")
+    m_plain, rec_plain = run(plain)
     m_fast, rec_fast = run("anfc")
     assert rec_plain["tau"].shape == rec_fast["tau"].shape == (2, 250, 3)
     assert not bool(jnp.any(m_plain["diverged"]))
     np.testing.assert_allclose(rec_plain["tau"], rec_fast["tau"], rtol=2e-3, atol=1e-3)
     np.testing.assert_allclose(rec_plain["w"], rec_fast["w"], rtol=2e-3, atol=1e-4)
     for k in ("rms_position_error", "rms_force_error"):
-        np.testing.assert_allclose(m_plain[k], m_fast[k], rtol=1e-3)
+        assert_metrics_close(m_plain[k], m_fast[k], k, rtol=1e-3)  # two programs' rounding
 
 
 def test_sensor_noise_is_standard_normal_and_independent():

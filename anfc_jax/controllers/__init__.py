@@ -1,5 +1,9 @@
-"""Controllers: each a `Controller(init, step)` pair of pure functions, registered by kind."""
+"""Controllers: each a `ControllerKind` value (gains, presets, `Controller(init, step)`, an
+optional fast path), registered by name; `resolve` turns a name, an import string or an entry
+point into the kind (see `anfc_jax.controllers.registry`). A gains class is a
+`pytree_dataclass` (a frozen dataclass whose fields are array leaves)."""
 
+from anfc_jax._pytree import pytree_dataclass
 from anfc_jax.controllers import anfc as _anfc
 from anfc_jax.controllers import ctm as _ctm
 from anfc_jax.controllers import ctm_i as _ctm_i
@@ -8,23 +12,20 @@ from anfc_jax.controllers import pid_force as _pid_force
 from anfc_jax.controllers import registry
 from anfc_jax.controllers import slotine_li as _slotine_li
 from anfc_jax.controllers.anfc import ANFC, AnfcState, Gains, Memberships, StiffnessEstimator
-from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, SurfaceFrame
 from anfc_jax.controllers.ctm import CTM, CtmGains
 from anfc_jax.controllers.ctm_i import CTM_I, CtmIGains
 from anfc_jax.controllers.impedance import IMPEDANCE, ImpedanceGains
 from anfc_jax.controllers.pid_force import PID_FORCE, PidForceGains
-from anfc_jax.controllers.registry import ControllerKind
+from anfc_jax.controllers.registry import ControllerKind, FastPath, Recorder, register, resolve
 from anfc_jax.controllers.slotine_li import SLOTINE_LI, SlotineLiGains
 
 for _module in (_anfc, _ctm, _pid_force, _ctm_i, _impedance, _slotine_li):
     registry.register(_module.KIND)
 registry.load_packaged_presets()  # anfc_jax/presets/KIND.PRESET.json (e.g. the tuned gains)
 
-CONTROLLERS = {name: registry.get(name).controller for name in registry.names()}
-
 __all__ = [
     "ANFC",
-    "CONTROLLERS",
     "CTM",
     "CTM_I",
     "AnfcState",
@@ -33,6 +34,7 @@ __all__ = [
     "ControllerKind",
     "CtmGains",
     "CtmIGains",
+    "FastPath",
     "Gains",
     "IMPEDANCE",
     "ImpedanceGains",
@@ -40,8 +42,13 @@ __all__ = [
     "Memberships",
     "PID_FORCE",
     "PidForceGains",
+    "Recorder",
     "Reference",
     "SLOTINE_LI",
     "SlotineLiGains",
     "StiffnessEstimator",
+    "SurfaceFrame",
+    "pytree_dataclass",
+    "register",
+    "resolve",
 ]

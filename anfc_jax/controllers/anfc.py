@@ -5,7 +5,7 @@ third channel pushes *into* the surface. The hybrid error (eq. 13) is
 e = [xd1 - x1, xd2 - x2, (f_d - f_e) / k_hat]; its rate is taken from the tip velocity,
 de3/dt = xdot3 (exact for constant f_d and stiffness), rather than from a differentiated force.
 
-On a non-flat surface (issue 14) the simulator gives the controller its nominal surface frame
+On a non-flat surface the simulator gives the controller its nominal surface frame
 (`controllers.base.SurfaceFrame` in `Reference.frame`): the hybrid coordinates are then the
 tangents t1, t2 and the inward normal -n there, e = ((x_d - x).t1, (x_d - x).t2, (f_d - f_e) /
 k_hat) with x_d the path point on the nominal surface, de3/dt = xdot.n, eq. (10) with the
@@ -187,7 +187,7 @@ class Gains:
 
     @classmethod
     def robust(cls) -> Gains:
-        """The min-max tuned preset (issue 11): `working()` tuned against the worst case of the
+        """The min-max tuned preset: `working()` tuned against the worst case of the
         robustness_100k box by `anfc tune sweeps/tune_minmax.toml` (30 Adam steps, 3 s horizon,
         32 random plants plus a pool of 8 adversarial ones from a worst-case search every 3
         steps, the mean loss over both; the best validated step, float32). Checked by
@@ -343,7 +343,7 @@ def flat_step(
         pre = (kin, tip_position(kin), tip_velocity(geometry, kin, *meas.qd))
     kin, (x1, x2, x3), (v1, v2, v3) = pre
     f_e, est = meas.f_e, gains.estimator
-    # the surface frame (issue 14): None is the flat surface, x3 up, penetration -x3; else the
+    # the surface frame: None is the flat surface, x3 up, penetration -x3; else the
     # hybrid coordinates are (t1, t2, -n) of the nominal frame at the measured tip
     fr = getattr(ref, "frame", None)
     pen = -x3 if fr is None else fr.depth
@@ -427,6 +427,15 @@ def flat_step(
     return Command(tau=tau, s=s, k_hat=k_hat, f_s_hat=f_s_hat), new
 
 
+def record(flat: FlatState, cmd: Command, gains: Gains) -> dict[str, Array]:
+    """What the ANFC records beyond the generic series: its adaptive weights w (3, 9) and
+    theta (2, 7) before the step, and the Lyapunov term sKs = -s^T K s (W) of the step."""
+    w, theta = flat_weights(flat, np.shape(gains.w0)[-1], np.shape(gains.theta0)[-1])
+    k = gains.K
+    sks = -(k[0] * cmd.s[0] * cmd.s[0] + k[1] * cmd.s[1] * cmd.s[1] + k[2] * cmd.s[2] * cmd.s[2])
+    return {"w": w, "theta": theta, "sKs": sks}
+
+
 KIND = ControllerKind(
     name="anfc",
     gains_cls=Gains,
@@ -436,4 +445,5 @@ KIND = ControllerKind(
     knows="none",
     supports_surface_frame=True,
     summary="the paper's adaptive neuro-fuzzy controller (model-free, adaptive)",
+    record=record,
 )

@@ -57,6 +57,16 @@ class Reference(NamedTuple):
     frame: SurfaceFrame | None = None
 
 
+class TipKinematics(NamedTuple):
+    """What the loop passes a fast path as `pre`: the kinematics of the measured joint angles,
+    the tip position x (m) and velocity xdot (m/s) computed from them (the plant's own when the
+    measurement is exact)."""
+
+    kin: Any
+    x: Vec3
+    xdot: Vec3
+
+
 class Command(NamedTuple):
     """The controller's output: joint torques (N m) and diagnostics for the record.
 

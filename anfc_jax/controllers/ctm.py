@@ -8,7 +8,7 @@ Position channels: a_i = xdd_di + Kd_i (xd_di - xdot_i) + Kp_i (x_di - x_i).
 Force channel, in the same hybrid error as the ANFC with the nominal stiffness k_nominal:
 e3 = -(f_d - f_e) / k_nominal (the x3 offset that would give f_d), a_3 = Kp_3 e3 - Kd_3 xdot_3.
 Then qdd_ref = J^{-1}(a - Jdot qd) and tau = M qdd_ref + C qd + G + D - J^T [0, 0, f_e].
-J^{-1} is the damped least-squares inverse `arm.jacobian_inverse_apply` (issue 14): the exact
+J^{-1} is the damped least-squares inverse `arm.jacobian_inverse_apply`: the exact
 inverse away from the singularities, damped near them by `dls_threshold` and `dls_damping`.
 """
 
@@ -101,10 +101,6 @@ def flat_init(model: ArmParams, gains: CtmGains) -> tuple:
     return ()
 
 
-def flat_weights(flat: tuple, n_w: int, n_t: int) -> tuple[None, None]:
-    """Computed torque has no adaptive weights."""
-    return None, None
-
 
 def flat_step(
     flat: tuple,
@@ -118,7 +114,7 @@ def flat_step(
 ) -> tuple[Command, tuple]:
     """`step` on the nominal `model`; `pre` = (kinematics, x, xdot) of `meas` if known.
 
-    With a surface frame (`Reference.frame`, issue 14) the channels are those of the frame:
+    With a surface frame (`Reference.frame`) the channels are those of the frame:
     `_torque_in_frame`."""
     if getattr(ref, "frame", None) is not None:
         if pre is None:
@@ -196,7 +192,7 @@ def command(
 
 
 def _torque_in_frame(meas, ref, gains, model, kin, x, v):  # noqa: ANN001, ANN202
-    """Computed torque in the nominal surface frame (t1, t2, n) at the measured tip (issue 14):
+    """Computed torque in the nominal surface frame (t1, t2, n) at the measured tip:
     the tangential channels track the desired point on the nominal surface
     (`SurfaceFrame.x_d`), a_i = xdd_d.t_i + Kd_i (xd_d - xdot).t_i + Kp_i (x_d - x).t_i
     (i = 1, 2); the normal one a_n = xdd_d.n + Kp_3 e3 - Kd_3 xdot.n with the same e3, the

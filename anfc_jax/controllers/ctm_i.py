@@ -1,4 +1,4 @@
-"""Computed torque with integral action (issue 12's fair version of the paper's baseline).
+"""Computed torque with integral action (the fair version of the paper's baseline).
 
 The literal baseline `controllers.ctm` (computed torque, the model-based partitioning of
 Craig, *Introduction to Robotics*; in Cartesian form Khatib 1987) plus a clamped (anti-windup)
@@ -117,10 +117,6 @@ def flat_init(model: ArmParams, gains: CtmIGains) -> CtmIState:
     zero = jnp.zeros_like(jnp.asarray(model.l2))
     return CtmIState(z1=zero, z2=zero, z3=zero)
 
-
-def flat_weights(flat: CtmIState, n_w: int, n_t: int) -> tuple[None, None]:
-    """No adaptive weights."""
-    return None, None
 
 
 def flat_step(

@@ -1,4 +1,4 @@
-"""Cartesian impedance control with force tracking (issue 12's second rival): the nominal model.
+"""Cartesian impedance control with force tracking (a rival): the nominal model.
 
 Impedance (Hogan 1985, "Impedance control: an approach to manipulation"): the controller makes
 the tip behave as a spring-damper about a moving reference x_r, here with the arm's own
@@ -111,10 +111,6 @@ def flat_init(model: ArmParams, gains: ImpedanceGains) -> tuple:
     """(z,) = (0,): the reference starts at the nominal feed-forward."""
     return (jnp.zeros_like(model.l2),)
 
-
-def flat_weights(flat: tuple, n_w: int, n_t: int) -> tuple[None, None]:
-    """No adaptive weights."""
-    return None, None
 
 
 def flat_step(

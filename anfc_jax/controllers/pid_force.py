@@ -1,4 +1,4 @@
-"""Hybrid PD position + PI force control with gravity compensation (issue 12's first rival).
+"""Hybrid PD position + PI force control with gravity compensation (a rival).
 
 The scheme of the common industrial-arm examples: the hybrid position/force split of Raibert &
 Craig (1981) with an explicit force loop of the integral kind (Siciliano & Villani, *Robot Force
@@ -133,10 +133,6 @@ def flat_init(model: ArmParams, gains: PidForceGains) -> PidForceState:
     zero = jnp.zeros_like(jnp.asarray(model.l2))
     return PidForceState(z=zero, tau1=zero, tau2=zero, tau3=zero, started=zero)
 
-
-def flat_weights(flat: PidForceState, n_w: int, n_t: int) -> tuple[None, None]:
-    """No adaptive weights."""
-    return None, None
 
 
 def flat_step(

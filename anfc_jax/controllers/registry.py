@@ -1,57 +1,132 @@
-"""The registry of built-in controller kinds: one `ControllerKind` per name.
+"""Controllers as values: `ControllerKind`, the one registry of names, and `resolve`.
 
-A kind bundles what the rest of the library needs to know about a controller: its gains class,
-its named presets (the first is the default), the module of its scalar fast path (`prepare`,
-`flat_init`, `flat_step`, `flat_weights`; see `controllers.anfc`), and what model it assumes.
-The simulator, the gains files, `anfc tune`, sweeps, the worst-case search and `anfc paper`
-all look controllers up here, so a new controller is one module plus one line in
-`controllers/__init__.py`.
+A `ControllerKind` is everything the closed loop and the tools need to know about a controller:
+its gains class, its named presets (the first is the default), the plain `Controller(init,
+step)` pair, optionally a scalar fast path (`FastPath`: `prepare`, `flat_init`, `flat_step`; see
+`controllers.anfc`), what it records beyond the generic series (`record`), what model it
+assumes, and whether it works in a non-flat surface's frame. The object itself is what travels
+through `simulate`, `simulate_batch`, `rollout`, sweeps, tuning and the worst-case search: jit
+and the compile caches key on it (by identity in one process, by `ControllerKind.fingerprint`
+across processes), never on its name.
+
+Defining one from outside the package::
+
+    from anfc_jax.controllers import Command, Controller, ControllerKind, register
+
+    MY = register(ControllerKind(name="my_pd", gains_cls=MyGains,
+                                 presets={"default": MyGains},
+                                 controller=Controller(init=my_init, step=my_step)))
+
+Without a fast path the loop calls `step` directly (a stacked batch through `vmap`, slower).
+Names resolve to the object once, where a command line or a config is read (`resolve`):
+
+- a registered name ("anfc", "ctm", ... or one `register`ed by the user);
+- an import string "package.module:attribute" (the attribute a `ControllerKind`);
+- the name of an entry point in the group ``anfc_jax.controllers`` of an installed package
+  (``[project.entry-points."anfc_jax.controllers"] my_pd = "my_pkg.control:MY"``).
+
+An import string or an entry point runs that package's code. `resolve(..., allow_plugins=False)`
+or the environment variable ``ANFC_BUILTIN_CONTROLLERS_ONLY=1`` refuses both, so that a config
+from elsewhere can name only the registered (built-in) controllers.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import importlib
+import importlib.metadata
+import inspect
+import json
+import os
 from collections.abc import Callable
 from pathlib import Path
-from types import ModuleType
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
-from anfc_jax.controllers.base import Controller
+import numpy as np
+
+from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
 
 KNOWLEDGE = ("none", "nominal model", "model structure")
+ENTRY_POINT_GROUP = "anfc_jax.controllers"
+BUILTIN_ONLY_ENV = "ANFC_BUILTIN_CONTROLLERS_ONLY"
 
 
-@dataclasses.dataclass(frozen=True)
+@runtime_checkable
+class FastPath(Protocol):
+    """The optional scalar fast path of a controller (a module or any object with these).
+
+    The loop carries `flat_init`'s state; for a stacked batch every scalar leaf is a (B,) array
+    and the step must be elementwise over it (no `vmap`). `flat_step` must return the same
+    `Command` as the plain `Controller.step`.
+    """
+
+    def prepare(self, gains: Any, dt: Any) -> Any:
+        """Gain-derived constants, computed once per rollout outside the time loop."""
+
+    def flat_init(self, model: Any, gains: Any) -> Any:
+        """The initial state (the nominal model `model` is a constant the loop passes in)."""
+
+    def flat_step(self, state: Any, meas: Measurement, ref: Reference, gains: Any, dt: Any,
+                  model: Any, pre: tuple | None = None, c: Any = None
+                  ) -> tuple[Command, Any]:  # fmt: skip
+        """One control period; `pre` = (kinematics, x, xdot) of `meas` if known, `c` =
+        `prepare(gains, dt)`."""
+
+
+# record(state, command, gains) -> {series name: value at this step}: what a controller
+# records beyond the generic series (the ANFC: its adaptive weights "w", "theta" and the
+# Lyapunov term "sKs"); `state` is the state the loop carries (the fast path's if any).
+Recorder = Callable[[Any, Command, Any], dict[str, Any]]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class ControllerKind:
-    """One built-in controller.
+    """One controller, as a value (hashable and equal by identity).
 
     Attributes:
-      name: the registry name ("anfc", "ctm", ...).
-      gains_cls: its gains dataclass.
+      name: its name ("anfc", "ctm", ...): how a command line or a config refers to it.
+      gains_cls: its gains class (a `pytree_dataclass`: its array fields are the gains).
       presets: named constructors of gains; the first is the default.
-      fast: the module of its fast path (`prepare`, `flat_init`, `flat_step`, `flat_weights`).
       controller: the plain `Controller(init, step)` pair.
+      fast: the scalar fast path (`FastPath`), or None: the loop then runs `controller`.
       knows: what it assumes about the plant: "none", "nominal model" or "model structure".
       summary: one line for --help and the docs.
-      supports_surface_frame: whether its fast step works in the nominal surface frame it is
-        given (`controllers.base.SurfaceFrame` in `Reference.frame`); the simulator refuses a
+      supports_surface_frame: whether its step works in the nominal surface frame it is given
+        (`controllers.base.SurfaceFrame` in `Reference.frame`); the simulator refuses a
         non-flat surface for a controller without it.
+      record: the `Recorder` of its own series (None: nothing beyond the generic ones);
+        "w", "theta" and "sKs" fill `Trajectory.w`, `.theta`, `.sKs`, other names
+        `Trajectory.extras`.
     """
 
     name: str
     gains_cls: type
     presets: dict[str, Callable[[], Any]]
-    fast: ModuleType
     controller: Controller
-    knows: str
-    summary: str
+    fast: FastPath | None = None
+    knows: str = "none"
+    summary: str = ""
     supports_surface_frame: bool = False
+    record: Recorder | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name or ":" in self.name:
+            raise ValueError(f"controller name {self.name!r}: allowed a non-empty str without ':'")
         if not self.presets:
             raise ValueError(f"controller kind {self.name!r} needs at least one preset")
         if self.knows not in KNOWLEDGE:
             raise ValueError(f"controller kind {self.name!r}: knows must be one of {KNOWLEDGE}")
+        if not (callable(getattr(self.controller, "init", None))
+                and callable(getattr(self.controller, "step", None))):  # fmt: skip
+            raise ValueError(f"controller kind {self.name!r}: controller needs init and step")
+        if self.fast is not None and not isinstance(self.fast, FastPath):
+            raise ValueError(
+                f"controller kind {self.name!r}: fast must have prepare, flat_init and flat_step"
+            )
+
+    def __repr__(self) -> str:
+        return f"ControllerKind({self.name!r})"
 
     @property
     def default_preset(self) -> str:
@@ -70,6 +145,79 @@ class ControllerKind:
             )
         return self.presets[name]()
 
+    def check_gains(self, gains: Any) -> Any:
+        """The gains (the default preset for None), checked to be of this kind's class."""
+        if gains is None:
+            return self.default_gains()
+        if not isinstance(gains, self.gains_cls):
+            raise ValueError(
+                f"gains for controller {self.name!r} must be {self.gains_cls.__name__}, "
+                f"got {type(gains).__name__}"
+            )
+        return gains
+
+    def gains_from_fields(self, fields: dict[str, Any]) -> Any:
+        """The default preset with `fields` replaced (a nested dict for a nested gains
+        dataclass); ValueError naming an unknown key."""
+        base = self.default_gains()
+        names = {f.name for f in dataclasses.fields(base)}
+        kwargs: dict[str, Any] = {}
+        for k, v in fields.items():
+            if k not in names:
+                raise ValueError(
+                    f"gains.{k} is not a field of {type(base).__name__}: allowed {sorted(names)}"
+                )
+            if dataclasses.is_dataclass(getattr(base, k)):
+                sub = getattr(base, k)
+                sub_names = {f.name for f in dataclasses.fields(sub)}
+                for kk in v:
+                    if kk not in sub_names:
+                        raise ValueError(f"gains.{k}.{kk} is unknown: allowed {sorted(sub_names)}")
+                kwargs[k] = dataclasses.replace(
+                    sub, **{kk: np.asarray(vv, float) for kk, vv in v.items()}
+                )
+            else:
+                kwargs[k] = np.asarray(v, float)
+        return dataclasses.replace(base, **kwargs)
+
+    def fingerprint(self) -> str | None:
+        """A content hash of the code that defines this controller, stable across processes
+        (the export cache's key), or None when some part has no stable content (a callable
+        without source, a closure over an object whose repr is its address): such a kind is
+        never cached across processes. Within a process jit keys on the object itself."""
+        h = hashlib.sha256(self.name.encode())
+        parts: list[Any] = [self.gains_cls, self.controller.init, self.controller.step,
+                            self.record, *self.presets.values()]  # fmt: skip
+        if self.fast is not None:
+            parts += [self.fast.prepare, self.fast.flat_init, self.fast.flat_step]
+        for part in parts:
+            token = _code_token(part)
+            if token is None:
+                return None
+            h.update(token.encode())
+        h.update(repr((self.knows, self.supports_surface_frame, tuple(self.presets))).encode())
+        return h.hexdigest()
+
+
+def _code_token(obj: Any) -> str | None:
+    """The source of the module that defines obj, its qualified name and the reprs of its
+    closure cells and defaults; None if any of these is not stable content."""
+    if obj is None:
+        return "None"
+    fn = getattr(obj, "__func__", obj)
+    try:
+        source = Path(inspect.getsourcefile(fn) or "").read_bytes()
+    except (OSError, TypeError):
+        return None
+    extra = [getattr(fn, "__qualname__", "")]
+    for cell in getattr(fn, "__closure__", None) or ():
+        extra.append(repr(cell.cell_contents))
+    extra.append(repr(getattr(fn, "__defaults__", None)))
+    text = "\n".join(extra)
+    if " at 0x" in text:
+        return None
+    return hashlib.sha256(source).hexdigest() + text
+
 
 _KINDS: dict[str, ControllerKind] = {}
 # Gains files shipped with the package, loadable as presets: `presets/KIND.PRESET.json` (e.g.
@@ -78,8 +226,10 @@ PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
 
 
 def register(kind: ControllerKind) -> ControllerKind:
-    """Add a kind (its name must be new)."""
-    if kind.name in _KINDS:
+    """Add a kind under its name; ValueError if the name is taken (by any other object)."""
+    if not isinstance(kind, ControllerKind):
+        raise ValueError(f"register takes a ControllerKind, got {type(kind).__name__}")
+    if _KINDS.get(kind.name, kind) is not kind:
         raise ValueError(f"controller kind {kind.name!r} is registered already")
     _KINDS[kind.name] = kind
     return kind
@@ -91,10 +241,92 @@ def names() -> tuple[str, ...]:
 
 
 def get(name: str) -> ControllerKind:
-    """The kind of that name; ValueError listing the names for an unknown one."""
+    """The registered kind of that name; ValueError listing the names for an unknown one."""
     if name not in _KINDS:
         raise ValueError(f"controller {name!r} is unknown: allowed {', '.join(_KINDS)}")
     return _KINDS[name]
+
+
+def plugins_allowed(allow_plugins: bool | None = None) -> bool:
+    """Whether import strings and entry points may be resolved: `allow_plugins` if given, else
+    not when the environment sets ANFC_BUILTIN_CONTROLLERS_ONLY=1 (or true, yes)."""
+    if allow_plugins is not None:
+        return bool(allow_plugins)
+    return os.environ.get(BUILTIN_ONLY_ENV, "").strip().lower() not in ("1", "true", "yes")
+
+
+def plugin_names(allow_plugins: bool | None = None) -> tuple[str, ...]:
+    """The names of the installed entry points of group ``anfc_jax.controllers`` (none when
+    plug-ins are refused)."""
+    if not plugins_allowed(allow_plugins):
+        return ()
+    return tuple(ep.name for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP))
+
+
+def available(allow_plugins: bool | None = None) -> tuple[str, ...]:
+    """Every name `resolve` accepts without an import string: registered, then installed."""
+    return names() + tuple(n for n in plugin_names(allow_plugins) if n not in _KINDS)
+
+
+def resolve(controller: str | ControllerKind, allow_plugins: bool | None = None
+            ) -> ControllerKind:  # fmt: skip
+    """The `ControllerKind` a name, an import string or a kind stands for (module docstring).
+
+    Args:
+      controller: a `ControllerKind` (returned as it is), a registered name, a
+        "package.module:attribute" import string, or the name of an installed entry point of
+        group ``anfc_jax.controllers``.
+      allow_plugins: False refuses import strings and entry points (built-in and registered
+        controllers only); None (default) allows them unless ANFC_BUILTIN_CONTROLLERS_ONLY=1.
+
+    A kind found by an import string or an entry point is registered under its name (a name
+    taken by another kind is a ValueError), so gains files and labels find it by name later.
+    """
+    if isinstance(controller, ControllerKind):
+        return controller
+    if not isinstance(controller, str):
+        raise ValueError(
+            f"controller = {controller!r}: allowed a ControllerKind, a name or 'module:attribute'"
+        )
+    if controller in _KINDS:
+        return _KINDS[controller]
+    allowed = plugins_allowed(allow_plugins)
+    if ":" in controller:
+        if not allowed:
+            raise ValueError(
+                f"controller = {controller!r}: import strings are refused (built-in controllers "
+                f"only: {BUILTIN_ONLY_ENV} or allow_plugins=False): allowed {', '.join(_KINDS)}"
+            )
+        return _adopt(_import_string(controller), controller)
+    if allowed:
+        for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+            if ep.name == controller:
+                return _adopt(ep.load(), f"entry point {ep.value!r}")
+    raise ValueError(
+        f"controller {controller!r} is unknown: allowed {', '.join(available(allowed))}"
+        + (", or 'package.module:attribute'" if allowed else "")
+    )
+
+
+def _import_string(text: str) -> Any:
+    module_name, _, attr = text.partition(":")
+    if not module_name or not attr:
+        raise ValueError(f"controller = {text!r}: allowed 'package.module:attribute'")
+    try:
+        obj: Any = importlib.import_module(module_name)
+    except ImportError as e:
+        raise ValueError(f"controller = {text!r}: cannot import {module_name!r}: {e}") from e
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ValueError(f"controller = {text!r}: {module_name!r} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    return obj
+
+
+def _adopt(obj: Any, source: str) -> ControllerKind:
+    if not isinstance(obj, ControllerKind):
+        raise ValueError(f"controller {source}: {type(obj).__name__} is not a ControllerKind")
+    return register(obj)
 
 
 def kind_of(gains: Any) -> str:
@@ -105,24 +337,19 @@ def kind_of(gains: Any) -> str:
     raise ValueError(f"{type(gains).__name__} is not the gains class of any controller")
 
 
-def check_gains(name: str, gains: Any) -> Any:
-    """The gains (the default preset for None), checked to be of that kind's class."""
-    kind = get(name)
-    if gains is None:
-        return kind.default_gains()
-    if not isinstance(gains, kind.gains_cls):
-        raise ValueError(
-            f"gains for controller {name!r} must be {kind.gains_cls.__name__}, "
-            f"got {type(gains).__name__}"
-        )
-    return gains
+def check_gains(controller: str | ControllerKind, gains: Any) -> Any:
+    """`ControllerKind.check_gains` of the kind `controller` resolves to."""
+    return resolve(controller).check_gains(gains)
 
 
-def _packaged(path: Path) -> Callable[[], Any]:
+def _packaged(path: Path, kind: ControllerKind) -> Callable[[], Any]:
     def load() -> Any:
-        from anfc_jax.gains_io import load_gains  # late: gains_io imports the controllers
-
-        return load_gains(path)
+        try:
+            fields = json.loads(path.read_text())
+            fields.pop("controller", None)
+            return kind.gains_from_fields(fields)
+        except (OSError, ValueError, TypeError) as e:
+            raise ValueError(f"gains file {path}: {e}") from e
 
     load.__doc__ = f"The gains in {path.name} (shipped with the package)."
     return load
@@ -138,6 +365,6 @@ def load_packaged_presets(directory: Path = PRESET_DIR) -> tuple[str, ...]:
         kind = _KINDS.get(kind_name)
         if kind is None or preset in kind.presets:
             continue
-        kind.presets[preset] = _packaged(path)
+        kind.presets[preset] = _packaged(path, kind)
         added.append(f"{kind_name}:{preset}")
     return tuple(added)

@@ -1,4 +1,4 @@
-"""Slotine-Li adaptive control with a PI force channel (issue 12): knows the model structure.
+"""Slotine-Li adaptive control with a PI force channel (a rival): knows the model structure.
 
 Slotine & Li, "On the adaptive control of robot manipulators", IJRR 6(3), 1987; Applied
 Nonlinear Control, 1991, sec. 9.2. The arm's dynamics are linear in 12 parameters,
@@ -133,10 +133,6 @@ def flat_init(model: ArmParams, gains: SlotineLiGains) -> tuple:
     """(a_hat, I): a_hat the nominal parameters (a tuple of 12 scalars), I = 0 (m s)."""
     return tuple(regressor.parameters(model)), jnp.zeros_like(model.l2)
 
-
-def flat_weights(flat: tuple, n_w: int, n_t: int) -> tuple[None, None]:
-    """The parameter estimates are not ANFC weights: nothing to record."""
-    return None, None
 
 
 def jacobian_dot_apply(model: ArmParams, kin: Kinematics, qd: Vec3, w: Vec3) -> Vec3:

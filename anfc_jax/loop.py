@@ -1,0 +1,310 @@
+"""The closed loop as one `lax.scan`: sense, control, integrate, check, measure, record.
+
+`rollout` is the pure loop (jit, vmap and grad it); `simulate` and `simulate_batch`
+(`anfc_jax.sim`) are its checked, cached entry points. Beside the in-scan metrics
+(`anfc_jax.metrics`) it carries, on request, the differentiable loss terms tuning uses
+(`LOSS_TERMS`) and the recorded series (`Trajectory`). `remat` and `segment_steps` choose what
+reverse mode stores (`scan_steps`).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec
+
+from anfc_jax.arm import ArmParams
+from anfc_jax.batching import tiled
+from anfc_jax.chain import ChainState, Reading, make_chain, sense
+from anfc_jax.controllers.base import Command, Reference
+from anfc_jax.controllers.registry import ControllerKind, resolve
+from anfc_jax.frame import Framed, check_surface_frame, desired_point, driver, position_error_sq
+from anfc_jax.metrics import MetricsAccumulator, finalize_metrics, init_metrics, update_metrics
+from anfc_jax.paths import reference
+from anfc_jax.plant import (
+    Contact,
+    PlantState,
+    cartesian_energy,
+    contact,
+    initial_state,
+    integrate,
+    runaway_check,
+)
+from anfc_jax.scenario import Scenario, batch_size
+from anfc_jax.surface import SurfaceParams
+
+Array = jax.Array
+Vec3 = tuple[Array, Array, Array]
+
+REMATS = ("none", "step", "segment")
+# The differentiable loss terms of `rollout(..., loss_terms=True)`: mean squared position error
+# (m^2), force error (N^2), joint torque (N^2 m^2) and contact gap (N^2) over the window.
+LOSS_TERMS = (
+    "mean_square_position_error",
+    "mean_square_force_error",
+    "mean_square_torque",
+    "mean_square_contact_gap",
+)
+
+
+class Carry(NamedTuple):
+    """The scan's carry: the plant, the controller's state, the metrics, the loss-term sums
+    (empty without `loss_terms`) and the sensor/actuator chain (None with ideal ones)."""
+
+    plant: PlantState
+    cstate: Any
+    acc: MetricsAccumulator
+    loss: tuple
+    chain: ChainState | None
+
+
+def loss_step(loss: tuple, counted: Array, pos_sq: Array, force_err: Array, tau: Vec3,
+              height: Array, stiffness: Array) -> tuple:  # fmt: skip
+    """Add one step to the `LOSS_TERMS` sums; `where`, not a product, so that a diverged step's
+    non-finite values never reach them. The gap k_e max(0, height) is a smooth stand-in for
+    contact loss (the normal force is exactly 0 off the surface)."""
+    tau_sq = tau[0] ** 2 + tau[1] ** 2 + tau[2] ** 2
+    gap = stiffness * jnp.maximum(height, 0.0)
+    terms = (pos_sq, force_err * force_err, tau_sq, gap * gap)
+    return tuple(e + jnp.where(counted, v, 0.0) for e, v in zip(loss, terms, strict=True))
+
+
+def record_step(kind: ControllerKind, cstate: Any, gains: Any, cmd: Command, con: Contact,
+                reading: Reading, ref: Reference, arm_t: ArmParams, surf_t: SurfaceParams,
+                alive: Array, bshape: tuple) -> dict[str, Array]:  # fmt: skip
+    """One step of the recorded series (see `Trajectory`), and what the controller's
+    `ControllerKind.record` adds; NaN from a divergence on."""
+
+    def live(a):
+        return jnp.where(alive.reshape(bshape + (1,) * (jnp.ndim(a) - len(bshape))), a, jnp.nan)
+
+    def stack(xs):
+        return jnp.stack(xs, axis=-1)
+
+    s_cart = (cmd.s[0], cmd.s[1], -cmd.s[2])
+    if con.local is not None:  # s along the true tangents and normal
+        lc = con.local
+        s_cart = tuple(cmd.s[0] * lc.t1[i] + cmd.s[1] * lc.t2[i] - cmd.s[2] * lc.normal[i]
+                       for i in range(3))  # fmt: skip
+    out = {
+        "x": live(stack(con.x)),
+        "x_des": stack(desired_point(surf_t, ref)),
+        "f_des": jnp.broadcast_to(ref.f_d, jnp.shape(con.f_e)),
+        "f_e": live(con.f_e),
+        "tau": live(stack(cmd.tau)),
+        "x_meas": live(stack(reading.x)),
+        "f_meas": live(reading.f_e),
+        "f_s": live(stack(con.f_s)),
+        "f_s_hat": live(stack(cmd.f_s_hat)),
+        "k_hat": live(cmd.k_hat),
+        "stiffness": surf_t.stiffness,
+        "s": live(stack(cmd.s)),
+        "V_s": live(cartesian_energy(arm_t, con.kin, s_cart)),
+    }
+    if kind.record is not None:
+        own = kind.record(cstate, cmd, gains)
+        clash = sorted(set(own) & set(out))
+        if clash:
+            raise ValueError(f"controller {kind.name!r} records {clash}: generic series names")
+        out.update({k: live(jnp.asarray(v)) for k, v in own.items()})
+    return out
+
+
+def scan_steps(step: Any, carry0: Carry, n_steps: int, remat: str, segment_steps: int,
+               truncate: bool) -> tuple[Carry, Any]:  # fmt: skip
+    """`lax.scan` of `step` over n_steps, flat or in (checkpointed, truncated) segments."""
+    if remat == "step":
+        step = jax.checkpoint(step)
+    if not ((remat == "segment" or truncate) and n_steps > segment_steps):
+        return jax.lax.scan(step, carry0, jnp.arange(n_steps))
+
+    def segment(carry, start, length):
+        if truncate:  # truncated backpropagation: the plant, controller and chain state cut
+            cut = jax.lax.stop_gradient
+            carry = carry._replace(plant=cut(carry.plant), cstate=cut(carry.cstate),
+                                   chain=cut(carry.chain))  # fmt: skip
+        return jax.lax.scan(step, carry, start + jnp.arange(length))
+
+    # an outer scan over (checkpointed) segments of an inner scan, then the remainder
+    seg = int(segment_steps)
+    n_seg, tail = divmod(n_steps, seg)
+    outer = functools.partial(segment, length=seg)
+    if remat == "segment":
+        outer = jax.checkpoint(outer)
+    carry, records = jax.lax.scan(outer, carry0, jnp.arange(n_seg) * seg)
+    if records is not None:  # (n_seg, seg, ...) -> (n_seg * seg, ...)
+        records = jax.tree_util.tree_map(lambda r: r.reshape((-1,) + r.shape[2:]), records)
+    if tail:
+        carry, rest = segment(carry, n_seg * seg, tail)
+        if records is not None:
+            records = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), records, rest)
+    return carry, records
+
+
+def rollout(
+    sc: Scenario,
+    gains: Any,
+    key: Array,
+    dt: Array,
+    transient: Array,
+    *,
+    controller: ControllerKind | str,
+    n_steps: int,
+    integrator: str,
+    record: bool,
+    noisy: bool,
+    remat: str = "none",
+    segment_steps: int = 100,
+    loss_terms: bool = False,
+    truncate: bool = False,
+    tile: int | None = None,
+) -> tuple[dict[str, Array], dict[str, Array] | None]:
+    """The closed loop over n_steps (pure; jit/vmap/grad it). Returns (metrics, records).
+
+    Each step: `chain.sense` (or the scenario's sensor/actuator chain, `chain.make_chain`), the
+    controller's step (its fast path if it has one, `frame.driver`), `plant.integrate`,
+    `plant.runaway_check` (the state is frozen from a divergence on), the in-scan metrics and,
+    optionally, the loss terms and the recorded series. `controller` is a `ControllerKind`
+    (a name is resolved first, `controllers.resolve`).
+
+    `remat` sets what reverse mode stores: "none" (every step's residuals: memory linear in
+    n_steps), "step" (`jax.checkpoint` on each step: only the carry per step, still linear) or
+    "segment" (`jax.checkpoint` on segments of `segment_steps` steps: the carry at segment
+    boundaries plus one segment's residuals, O(n_steps / S + S)). The values are the same.
+
+    For gradient-based tuning (`anfc_jax.tune.closed_loop_metrics`): `loss_terms=True` adds the
+    differentiable loss terms `LOSS_TERMS` to the metrics (means over the metrics window; the
+    error metrics themselves then carry no gradient: their sqrt has an infinite derivative at
+    zero error); `truncate=True` cuts the plant and controller state from the gradient at the
+    start of every segment of `segment_steps` steps (truncated backpropagation through time).
+
+    A stacked scenario (leading batch axis B on every field) runs natively batched for a
+    controller with a fast path: every per-scenario scalar is then a (B,) array, every
+    per-scenario vector (3, B) (the batch moved last), so the same elementwise code runs without
+    `vmap` (which would re-trace the whole step through its batching rules); a controller
+    without one runs through `vmap`. `key` is then shared (shape (2,)) or one per scenario
+    ((B, 2)). Outputs have the batch axis first either way. `tile` (a stacked batch of more
+    members only) runs the batch as a sequence of tiles of that many members (`lax.map`), each
+    through the whole horizon, so that one tile's per-step intermediates stay in a CPU core's
+    cache (`batching.default_tile`); the results are the same.
+    """
+    kind = resolve(controller)
+    statics = dict(controller=kind, n_steps=n_steps, integrator=integrator, record=record,
+                   noisy=noisy, remat=remat, segment_steps=segment_steps,
+                   loss_terms=loss_terms, truncate=truncate)  # fmt: skip
+    if tile is not None and batch_size(sc) is not None and batch_size(sc) > tile:
+        return tiled(functools.partial(rollout, **statics), int(tile), sc, gains, key, dt,
+                     transient)  # fmt: skip
+    if remat not in REMATS:
+        raise ValueError(f"remat {remat!r} is unknown: allowed {', '.join(REMATS)}")
+    if int(segment_steps) < 1:
+        raise ValueError(f"segment_steps = {segment_steps} is out of range: allowed >= 1")
+    check_surface_frame(kind, sc.surface)
+    bshape = () if batch_size(sc) is None else (batch_size(sc),)
+    if bshape and kind.fast is None:  # a plain controller: one member at a time, vmapped
+        key_axis = 0 if jnp.ndim(key) == 2 else None
+        fn = functools.partial(rollout, **statics)
+        return jax.vmap(fn, in_axes=(0, None, key_axis, None, None))(sc, gains, key, dt, transient)
+    impl = driver(kind)
+    if bshape:
+        sc = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1) if a.ndim > 1 else a, sc)
+    dtype = jnp.asarray(sc.radius).dtype
+    if sc.surface.kind != "flat":  # the controller works in its nominal surface frame
+        impl = Framed(impl, sc.nominal_surface())
+
+    def batched(tree: Any) -> Any:  # per-scenario scalars -> (B,); unbatched: as they are
+        if not bshape:
+            return tree
+        return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, bshape), tree)
+
+    loss0 = batched((jnp.zeros((), dtype),) * len(LOSS_TERMS)) if loss_terms else ()
+    chain_step, chain0 = None, None
+    if not (sc.sensors.ideal and sc.actuators.ideal):  # real sensors and actuators
+        chain_step, chain0 = make_chain(sc, impl, gains, dt, key, noisy, record, bshape, dtype)
+    carry0 = Carry(batched(initial_state(sc)), batched(impl.flat_init(sc.arm, gains)),
+                   batched(init_metrics(dtype)), loss0, chain0)  # fmt: skip
+    prepared = impl.prepare(gains, dt)  # gain-derived constants, once, outside the loop
+
+    def keep_if(keep, new, old):
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), new, old)
+
+    def step(carry: Carry, i: Array) -> tuple[Carry, dict[str, Array] | None]:
+        plant, cstate, acc = carry.plant, carry.cstate, carry.acc
+        t = i.astype(dtype) * dt
+        arm_t, surf_t = sc.plant_at(t)
+        con = contact(arm_t, surf_t, plant.q, plant.qd)
+        sensed = sense(sc, plant, con, key, i, noisy) if chain_step is None else None
+        ref = reference(sc, t)  # the circle's `circle_reference` by default (anfc_jax.paths)
+        if sensed is not None:
+            meas, pre = sensed
+            cmd, cstate_new = impl.flat_step(cstate, meas, ref, gains, dt, sc.arm, pre, prepared)
+            tau, reading, chain_new = cmd.tau, Reading(pre.x, meas.f_e), None
+        else:  # the torque the plant receives, `tau`, may differ from the command
+            cmd, cstate_new, tau, reading, chain_new = chain_step(carry.chain, cstate, plant,
+                                                                  con, ref, i)  # fmt: skip
+        plant_new = integrate(integrator, arm_t, surf_t, plant, tau, dt, con)
+
+        ok, tau_max = runaway_check(cmd.tau, plant_new.qd, con.height())
+        if chain_step is not None:  # the runaway check on the command, the peak on the applied
+            tau_max = functools.reduce(jnp.maximum, [jnp.abs(a) for a in tau])
+            cmd = cmd._replace(tau=tau)
+        if kind.fast is None:  # a plain controller's state may go non-finite on its own
+            leaves = jax.tree_util.tree_leaves((plant_new, cstate_new))
+            ok = ok & functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a)) for a in leaves])
+        keep = ok & acc.alive  # freeze the state from the divergence on
+        plant_next = keep_if(keep, plant_new, plant)
+        cstate_next = keep_if(keep, cstate_new, cstate)
+        chain_next = None if chain_step is None else keep_if(keep, chain_new, carry.chain)
+
+        pos_sq = position_error_sq(surf_t, con, ref)
+        force_err = con.f_e - ref.f_d
+        if loss_terms:  # the loss terms carry the gradient, the metrics none
+            pos_sq_m, force_err_m = jax.lax.stop_gradient((pos_sq, force_err))
+        else:
+            pos_sq_m, force_err_m = pos_sq, force_err
+        acc_new = update_metrics(acc, t, transient, jnp.sqrt(pos_sq_m), force_err_m,
+                                 con.f_e > 0, tau_max, ok)  # fmt: skip
+        loss = carry.loss
+        if loss_terms:
+            counted = acc_new.alive & (t >= transient)  # the metrics' window
+            loss = loss_step(loss, counted, pos_sq, force_err, cmd.tau, con.height(),
+                             surf_t.stiffness)  # fmt: skip
+        out = None
+        if record:
+            out = record_step(kind, cstate, gains, cmd, con, reading, ref, arm_t, surf_t,
+                              acc_new.alive, bshape)  # fmt: skip
+        return Carry(plant_next, cstate_next, acc_new, loss, chain_next), out
+
+    carry, records = scan_steps(step, carry0, n_steps, remat, segment_steps, truncate)
+    if bshape and records is not None:  # (T, B, ...) -> (B, T, ...)
+        records = jax.tree_util.tree_map(lambda r: jnp.moveaxis(r, 0, 1), records)
+    metrics = finalize_metrics(carry.acc)
+    n_window = jnp.maximum(carry.acc.n_window, 1.0)
+    for name, total in zip(LOSS_TERMS if loss_terms else (), carry.loss, strict=True):
+        metrics[name] = total / n_window
+    return metrics, records
+
+
+def rollout_sharded(
+    sc: Scenario, gains: Any, key: Array, dt: Array, transient: Array, **statics: Any
+) -> tuple[dict[str, Array], dict[str, Array] | None]:
+    """`rollout` of a stacked batch spread over every local device: each device runs its
+    contiguous slice of the members (`shard_map`; no communication). The batch size must be a
+    multiple of the device count (`batching.shard_batch` pads it). One device: `rollout`."""
+    devices = jax.local_devices()
+    if len(devices) < 2:
+        return rollout(sc, gains, key, dt, transient, **statics)
+    mesh = Mesh(np.array(devices), ("batch",))
+    rows, rep = PartitionSpec("batch"), PartitionSpec()
+
+    def local(sc, gains, key, dt, transient):
+        return rollout(sc, gains, key, dt, transient, **statics)
+
+    key_spec = rows if jnp.ndim(key) == 2 else rep
+    fn = jax.shard_map(local, mesh=mesh, in_specs=(rows, rep, key_spec, rep, rep),
+                       out_specs=rows, check_vma=False)  # fmt: skip
+    return fn(sc, gains, key, dt, transient)

@@ -45,7 +45,8 @@ class Entry:
 
     @property
     def knows(self) -> str:
-        """What the controller assumes about the plant (see `ControllerKind.knows`)."""
+        """What the controller assumes about the plant: "none", "nominal model" or "model
+        structure" (see `anfc_jax.controllers.ControllerKind`)."""
         return self.kind.knows
 
     def gains(self) -> Any:

@@ -69,7 +69,7 @@ def _gains(controller: str, dtype: str) -> Any:
     import anfc_jax as anfc
     from anfc_jax._pytree import cast_floats
 
-    g = anfc.controllers.registry.get(controller).default_gains()
+    g = anfc.controllers.resolve(controller).default_gains()  # a name or "module:attribute"
     return cast_floats(g, jnp.dtype(dtype))
 
 

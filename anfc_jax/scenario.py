@@ -115,8 +115,8 @@ class Scenario:
         check_range("Scenario", "angular_speed", self.angular_speed, 0.0, 10.0)
         check_range("Scenario", "ramp_time", self.ramp_time, 0.0, 1e3)
         _check_reach(self)
+        _check_surface_model(self)  # the fields' own ranges before the geometry they make
         _check_surface_reach(self)
-        _check_surface_model(self)
 
     def plant_at(self, t: Array) -> tuple[ArmParams, SurfaceParams]:
         """The true arm and surface at time t (s): factors applied from change_time on."""

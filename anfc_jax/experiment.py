@@ -39,22 +39,26 @@ from anfc_jax.gains_io import load_gains
 # ------------------------------------------------------------------------------ validators
 
 
+def _num(x: float) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
+
+
 def _interval(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
     if hi is None:
-        return f"> {lo:g}" if lo_open else f">= {lo:g}"
+        return f"> {_num(lo)}" if lo_open else f">= {_num(lo)}"
     if lo is None:
-        return f"< {hi:g}" if hi_open else f"<= {hi:g}"
-    return f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+        return f"< {_num(hi)}" if hi_open else f"<= {_num(hi)}"
+    return f"in {'(' if lo_open else '['}{_num(lo)}, {_num(hi)}{')' if hi_open else ']'}"
 
 
 def check_int(key: str, v: Any, lo: int, hi: int | None = None) -> int:
     """`v` if it is an integer in [lo, hi] (hi None: no upper bound), else a ValueError
     naming `key` and the range."""
-    ok = isinstance(v, int) and not isinstance(v, bool)
-    if not (ok and v >= lo and (hi is None or v <= hi)):
-        raise ValueError(
-            f"{key} = {v!r} is out of range: allowed an integer {_interval(lo, hi, False, False)}"
-        )
+    allowed = f"allowed an integer {_interval(lo, hi, False, False)}"
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise ValueError(f"{key} = {v!r} is not an integer: {allowed}")
+    if v < lo or (hi is not None and v > hi):
+        raise ValueError(f"{key} = {v!r} is out of range: {allowed}")
     return v
 
 
@@ -69,13 +73,17 @@ def check_float(
 ) -> float:
     """`v` as a float if it is a finite number in the interval, else a ValueError naming
     `key` and the interval (None: unbounded on that side; ``*_open``: that end excluded)."""
-    ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    bounded = lo is not None or hi is not None
+    allowed = "allowed a " + (
+        f"number {_interval(lo, hi, lo_open, hi_open)}" if bounded else "finite number"
+    )
+    if not isinstance(v, int | float) or isinstance(v, bool):
+        raise ValueError(f"{key} = {v!r} is not a number: {allowed}")
+    ok = math.isfinite(v)
     ok = ok and (lo is None or (v > lo if lo_open else v >= lo))
     ok = ok and (hi is None or (v < hi if hi_open else v <= hi))
     if not ok:
-        what = "a finite number" if lo is None and hi is None else "a number "
-        rng = "" if lo is None and hi is None else _interval(lo, hi, lo_open, hi_open)
-        raise ValueError(f"{key} = {v!r} is out of range: allowed {what}{rng}")
+        raise ValueError(f"{key} = {v!r} is out of range: {allowed}")
     return float(v)
 
 
@@ -189,19 +197,25 @@ def apply_overrides(raw: Mapping[str, Any], overrides: Iterable[str]) -> dict[st
 
 
 def resolve_controller(key: str, name: Any) -> str:
-    """The controller a config names (today: a registered name), else a ValueError listing
-    them."""
-    return check_choice(key, name, registry.names())
+    """The controller a config names, checked by `anfc_jax.controllers.resolve` (a registered
+    name, "package.module:attribute" or an installed entry point's name; the built-in-only
+    switch refuses the last two), else a ValueError naming `key`. The name is kept as written,
+    so that other processes resolve it again."""
+    try:
+        registry.resolve(name)
+    except ValueError as e:
+        raise ValueError(f"{key} = {name!r}: {e}") from e
+    return name
 
 
 def presets_of(controller: str) -> tuple[str, ...]:
     """The preset names of a controller."""
-    return tuple(registry.get(controller).presets)
+    return tuple(registry.resolve(controller).presets)
 
 
 def default_preset(controller: str) -> str:
     """The name of a controller's default preset."""
-    return registry.get(controller).default_preset
+    return registry.resolve(controller).default_preset
 
 
 def resolve_gains(key: str, controller: str, value: Any, root: Path) -> tuple[Any, str | None]:
@@ -224,7 +238,7 @@ def resolve_gains(key: str, controller: str, value: Any, root: Path) -> tuple[An
             f"{key} = {value!r} must be a preset name ({', '.join(presets)}) or a gains file"
         )
     if value in presets:
-        return registry.get(controller).preset(value), None
+        return registry.resolve(controller).preset(value), None
     tried = [Path(value)] if Path(value).is_absolute() else [root / value, Path.cwd() / value]
     path = next((p for p in tried if p.is_file()), None)
     if path is None:

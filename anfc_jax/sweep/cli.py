@@ -51,9 +51,15 @@ def _run_sweep(args: argparse.Namespace) -> int:
     init_distributed(args)
     from anfc_jax.sweep.config import load_config
     from anfc_jax.sweep.run import run_sweep
+    from anfc_jax.sweep.store import MANIFEST
 
     try:
         cfg = load_config(args.config, args.overrides)
+        if args.resume and not (args.out / MANIFEST).is_file():
+            raise ValueError(
+                f"--resume: {args.out} holds no sweep to resume (no {MANIFEST}): drop --resume "
+                "to start one"
+            )
         if cfg.dtype == "float64":
             jax.config.update("jax_enable_x64", True)
         table = run_sweep(

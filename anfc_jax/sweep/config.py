@@ -107,7 +107,7 @@ class ControllerSpec:
         """The gains (the kind's default preset if none were given), cast to `dtype`."""
         g = self.gains
         if g is None:
-            g = registry.get(self.kind).default_gains()
+            g = registry.resolve(self.kind).default_gains()
         return cast_floats(g, dtype)
 
 
@@ -207,7 +207,7 @@ def load_config(
     if c["n"] is None:
         raise ValueError("config.n (the number of scenarios) is required")
     n = check_int("config.n", c["n"], 1, 2**32 - 1)
-    seed = check_int("config.seed", c["seed"], 0)
+    seed = check_int("config.seed", c["seed"], 0, 2**32 - 1)
     chunk_size = check_int("config.chunk_size", c["chunk_size"], 1)
     tile = check_int("config.tile", c["tile"], 1)
     dt = check_float("config.dt", c["dt"], 0.0, 0.1, lo_open=True)

@@ -88,7 +88,7 @@ def paper_figure(doc: dict[str, Any], path: Path) -> Path:
     diverged runs are left out)."""
     cases = _cases(doc)
     fig, ax = file_subplots(1, 1, figsize=(8, 5.5))
-    markers = "osD^v<>ph*"
+    markers = "osD^v<>"  # 7 markers against 10 colours: distinct up to 70 entries
     for i, (label, pc) in enumerate(doc["paper_cases"].items()):
         pts = [(1e3 * pc[c]["rms_position_error"], pc[c]["rms_force_error"]) for c in cases
                if not pc[c]["diverged"] and pc[c]["rms_position_error"] is not None

@@ -53,6 +53,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     import jax
 
+    # the tool is imported when its subcommand runs: `anfc --help` and the other
+    # subcommands do not load it
     from anfc_jax.falsify.config import load_config
 
     init_distributed(args)

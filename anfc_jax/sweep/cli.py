@@ -49,6 +49,8 @@ def _run_sweep(args: argparse.Namespace) -> int:
     import jax
 
     init_distributed(args)
+    # the tool is imported when its subcommand runs: `anfc --help` and the other
+    # subcommands do not load it
     from anfc_jax.sweep.config import load_config
     from anfc_jax.sweep.run import run_sweep
     from anfc_jax.sweep.store import MANIFEST

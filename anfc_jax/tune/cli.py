@@ -35,6 +35,8 @@ def run(args: argparse.Namespace) -> int:
 
     import jax
 
+    # the tool is imported when its subcommand runs: `anfc --help` and the other
+    # subcommands do not load it
     from anfc_jax.tune.config import load_config
     from anfc_jax.tune.run import run_tuning
 

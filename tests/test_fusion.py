@@ -15,6 +15,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from tolerances import assert_metrics_close
 
 import anfc_jax as anfc
 from anfc_jax import xla_flags
@@ -113,9 +114,10 @@ def test_simulate_batch_shards_over_every_device_with_the_same_results():
     batch = anfc.stack_scenarios([anfc.paper_scenario(c) for c in cases])
     keys = jax.random.split(jax.random.PRNGKey(3), len(cases))
     one = anfc.simulate_batch(batch, duration=0.2, key=keys)
+    # 2 members a device against 3 on one: other vector code, so float32 rounding differs
     for k, v in one.metrics.items():
-        np.testing.assert_allclose(two["metrics"][k], np.asarray(v), rtol=1e-6, err_msg=k)
-    np.testing.assert_allclose(two["x"], np.asarray(one.x), rtol=1e-6, atol=1e-9)
+        assert_metrics_close(two["metrics"][k], v, k)
+    np.testing.assert_allclose(two["x"], np.asarray(one.x), rtol=0, atol=1e-6)  # 1 um is zero
     assert np.asarray(one.x).shape == (3, 200, 3)
 
 

@@ -3,8 +3,9 @@
 The six paper cases with their change moved to t = 0.5 s, 1.2 s of semi-implicit Euler (ANFC and
 computed torque) and RK4 (ANFC); the noise case gets the very samples JAX draws
 (`anfc_jax.noise.sensor_noise(key, i)` at step i). Stated tolerance: every metric agrees to
-a relative 1e-8 (absolute 1e-12 in its own unit); in practice the two agree to about 1e-11. The
-JAX side runs in a subprocess because 64-bit JAX is a process-wide switch.
+a relative 1e-8, above a millionth of its floor in `tests/tolerances.py` (1 pm, 1 nN, 1 nN m);
+in practice the two agree to about 1e-11. The JAX side runs in a subprocess because 64-bit JAX
+is a process-wide switch.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tolerances import metric_tolerance
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -22,7 +24,11 @@ import numpy_reference as npr  # noqa: E402
 
 DT, STEPS, TRANSIENT, CHANGE = 1e-3, 1200, 0.3, 0.5
 RUNS = (("anfc", "semi_implicit_euler"), ("ctm", "semi_implicit_euler"), ("anfc", "rk4"))
-RTOL, ATOL = 1e-8, 1e-12
+# float64 rounding carried through 1200 steps is ~1e-11 relative: 1e-8 is 1000x that; a
+# millionth of the float32 floors is still 1000x float64's contact-force quantum (2e-12 N)
+RTOL, FLOOR_SCALE = 1e-8, 1e-6
+
+pytestmark = pytest.mark.regression
 
 SCRIPT = r"""
 import dataclasses, sys
@@ -95,7 +101,7 @@ def test_numpy_reference_agrees_with_jax_in_float64(jax_results, controller, int
             np.asarray(ref[name], np.float64),
             np.asarray(got, np.float64),
             rtol=RTOL,
-            atol=ATOL,
+            atol=metric_tolerance(name)["atol"] * FLOOR_SCALE,
             err_msg=f"{controller} {integrator} {name}",
         )
     assert not np.any(ref["diverged"])

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 import anfc_jax as anfc
+
+pytestmark = pytest.mark.regression  # the paper's numbers, stated as thresholds
 
 CHANGE_CASES = ("stiffness", "mass", "joint_friction", "surface_friction")
 

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tolerances import assert_metrics_close
 
 import anfc_jax as anfc
 from anfc_jax import actuators as act
@@ -221,8 +222,7 @@ def test_explicit_defaults_are_bit_identical_and_forced_options_agree():
     for k, v in runs[0].metrics.items():
         np.testing.assert_array_equal(np.asarray(runs[1].metrics[k]), np.asarray(v), err_msg=k)
         # every option on at its "off" value: the same run to float rounding (y + 1 (u - y))
-        np.testing.assert_allclose(np.asarray(runs[2].metrics[k]), np.asarray(v), rtol=1e-3,
-                                   atol=1e-6, err_msg=k)  # fmt: skip
+        assert_metrics_close(runs[2].metrics[k], v, k, rtol=1e-3)
 
 
 @pytest.mark.parametrize(

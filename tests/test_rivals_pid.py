@@ -16,6 +16,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from tolerances import assert_metrics_close
 
 import anfc_jax as anfc
 from anfc_jax.controllers import CtmIGains, PidForceGains, ctm_i, pid_force, registry
@@ -146,7 +147,7 @@ def test_ctm_i_without_integral_is_the_literal_ctm(ctm_runs):
     a, b = ctm_runs["no_integral"], ctm_runs["literal"]
     np.testing.assert_allclose(a.tau, b.tau, rtol=0, atol=1e-2)
     for name in ("rms_position_error", "rms_force_error"):
-        np.testing.assert_allclose(a.metrics[name], b.metrics[name], rtol=1e-3)
+        assert_metrics_close(a.metrics[name], b.metrics[name], name, rtol=1e-3)  # 2 programs
 
 
 def test_ctm_i_removes_the_literal_baselines_bias(ctm_runs):

@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 import pytest
+from tolerances import METRIC_UNITS, assert_metrics_close
 
 from anfc_jax.sweep.run import run_sweep
 from anfc_jax.sweep.store import read_table
@@ -221,7 +222,9 @@ def test_sweep_with_fusion_off_gives_the_same_rows_to_rounding(setup):
     got = read_table(out / "results.parquet")
     assert sorted(ref) == sorted(got)
     for k in ref:
-        if ref[k].dtype.kind == "f":
+        if k in METRIC_UNITS:  # each metric's floor in its unit, plus the rounding above
+            assert_metrics_close(got[k], ref[k], k, rtol=5e-3)
+        elif ref[k].dtype.kind == "f":  # the other float columns are O(1) derived values
             np.testing.assert_allclose(got[k], ref[k], rtol=5e-3, atol=1e-5, err_msg=k)
         else:
             assert (ref[k] == got[k]).all(), k

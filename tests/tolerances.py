@@ -34,9 +34,9 @@ METRIC_UNITS = {
     "diverged": None,  # a flag: equal or not
 }
 
-# float32 closed-loop rounding across machines and XLA flags moves a large metric by at most
-# 7e-5 relative (measured: fusion off, 2 host devices, this and an AMD EPYC machine); 2e-4
-# keeps a 3x margin and still fails a 0.1% change in the physics
+# float32 closed-loop rounding across machines and XLA flags moves a metric beyond its floor by
+# at most 1e-5 relative (measured against tests/data: fusion off, 2 host devices, 2-member
+# tiles, an AMD EPYC machine); 2e-4 keeps a 20x margin and still fails a 0.1% physics change
 RTOL = 2e-4
 
 

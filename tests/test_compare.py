@@ -106,3 +106,18 @@ def test_entry_specs():
 def test_set_needs_a_part_prefix(tmp_path, capsys):
     rc = cli.main(["compare", "--out", str(tmp_path / "o"), "--set", "n=3"])
     assert rc == 2 and "mc. (the sweep config) or worst." in capsys.readouterr().err
+
+
+def test_plugin_import_string_with_and_without_preset(tmp_path, monkeypatch):
+    (tmp_path / "cmp_plugin_mod.py").write_text(
+        "import dataclasses\n"
+        "from anfc_jax.controllers import registry\n"
+        "_pd = registry.get('pid_force')\n"
+        "KIND = dataclasses.replace(_pd, name='cmp_plugin_pd', presets=dict(_pd.presets))\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    plain, tuned = parse_entries("cmp_plugin_mod:KIND,cmp_plugin_mod:KIND:tuned")
+    assert (plain.controller, plain.kind.name, plain.gains_ref) == (
+        "cmp_plugin_mod:KIND", "cmp_plugin_pd", "default")  # fmt: skip
+    assert (tuned.label, tuned.controller, tuned.gains_ref) == (
+        "cmp_plugin_mod:KIND:tuned", "cmp_plugin_mod:KIND", "tuned")  # fmt: skip

@@ -1,7 +1,8 @@
 """What `anfc compare` compares: entries "CONTROLLER" or "CONTROLLER:PRESET", resolved once.
 
-An entry's CONTROLLER is a registered name ("anfc", "slotine_li", ...) and, through
-`resolve_controller`, whatever the controller resolver accepts; PRESET is one of its presets
+An entry's CONTROLLER is a registered name ("anfc", "slotine_li", ...), a
+"package.module:attribute" import string or an installed entry point's name (whatever
+`anfc_jax.controllers.resolve` accepts); PRESET is one of its presets
 (default: its first) or a gains file. The entry's label is the spec as written, e.g.
 "anfc:robust", and names it in every table, figure and stored result.
 """
@@ -18,13 +19,17 @@ from anfc_jax.gains_io import gains_to_dict, load_gains
 
 
 def resolve_controller(name: str) -> ControllerKind:
-    """The controller a name stands for; ValueError (or ImportError) for an unknown one."""
-    return registry.get(name)
+    """The controller a name, an import string or an entry point stands for; ValueError (or
+    ImportError) for an unknown one (see `anfc_jax.controllers.resolve`)."""
+    return registry.resolve(name)
 
 
 def known_controllers() -> str:
     """The spellings an entry accepts, for error messages and --help."""
-    return f"{', '.join(registry.names())} (or NAME:PRESET, NAME:GAINS_FILE)"
+    return (
+        f"{', '.join(registry.names())}, package.module:attribute or an installed entry point "
+        "(each also as NAME:PRESET or NAME:GAINS_FILE)"
+    )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -30,7 +30,9 @@ from anfc_jax.arm import (
 from anfc_jax.controllers import (
     ANFC,
     CTM,
+    Command,
     Controller,
+    ControllerKind,
     CtmGains,
     CtmIGains,
     Gains,
@@ -39,6 +41,8 @@ from anfc_jax.controllers import (
     PidForceGains,
     SlotineLiGains,
     StiffnessEstimator,
+    register,
+    resolve,
 )
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.paths import ForceProfile, PathSpec
@@ -64,7 +68,9 @@ __all__ = [
     "WORLD_CASES",
     "ActuatorModel",
     "ArmParams",
+    "Command",
     "Controller",
+    "ControllerKind",
     "CtmGains",
     "CtmIGains",
     "ForceProfile",
@@ -94,6 +100,8 @@ __all__ = [
     "normal_force",
     "paper_scenario",
     "potential_energy",
+    "register",
+    "resolve",
     "rollout",
     "simulate",
     "simulate_batch",

@@ -20,17 +20,27 @@ from anfc_jax.controllers import registry
 from anfc_jax.jsonio import dump_json
 
 
+def _plain(v: Any) -> Any:
+    """A gains value as JSON-ready lists of numbers; a non-finite number as the string "inf",
+    "-inf" or "nan" (strict JSON has none, and reading parses the strings back)."""
+
+    def one(x: Any) -> Any:
+        if isinstance(x, list):
+            return [one(y) for y in x]
+        return x if np.isfinite(x) else str(float(x))
+
+    return one(np.asarray(v, float).tolist())
+
+
 def gains_to_dict(gains: Any) -> dict[str, Any]:
     """A JSON-ready dict of the gains, with a `controller` key."""
     out: dict[str, Any] = {"controller": registry.kind_of(gains)}
     for f in dataclasses.fields(gains):
         v = getattr(gains, f.name)
         if dataclasses.is_dataclass(v):
-            out[f.name] = {
-                g.name: np.asarray(getattr(v, g.name)).tolist() for g in dataclasses.fields(v)
-            }
+            out[f.name] = {g.name: _plain(getattr(v, g.name)) for g in dataclasses.fields(v)}
         else:
-            out[f.name] = np.asarray(v).tolist()
+            out[f.name] = _plain(v)
     return out
 
 

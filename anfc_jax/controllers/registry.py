@@ -96,8 +96,8 @@ class ControllerKind:
         (`controllers.base.SurfaceFrame` in `Reference.frame`); the simulator refuses a
         non-flat surface for a controller without it.
       record: the `Recorder` of its own series (None: nothing beyond the generic ones);
-        "w", "theta" and "sKs" fill `Trajectory.w`, `.theta`, `.sKs`, other names
-        `Trajectory.extras`.
+        "w", "theta" and "sKs" fill those fields of `anfc_jax.sim.Trajectory`, other names
+        its extras dict.
     """
 
     name: str

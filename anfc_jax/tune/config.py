@@ -1,12 +1,13 @@
 """Tuning configs (`sweeps/tune_*.toml`): read, override with ``--set``, validate, hash.
 
 Top-level keys: ``controller`` (a registered controller), ``start`` (a preset, e.g. "paper",
-"working", "default", or a gains file: relative to the config file, then to the cwd), ``dt`` (s), ``integrator``, ``dtype``. Tables: ``[params]`` (see
-`anfc_jax.tune.params`), ``[space]`` (plant variations, `anfc_jax.sweep.space.ParameterSpace`),
-``[batch]``, ``[loss]`` (`LossSpec`), ``[grad]`` (`GradSpec`), ``[optimizer]``, ``[loop]``,
-``[[stages]]`` (the horizon curriculum), ``[evaluate]`` and, with ``loss.objective =
-"worst_case"``, ``[minmax]`` (`anfc_jax.tune.minmax.MinmaxSpec`). Every key is checked before
-anything runs; an unknown key or a value out of range raises ValueError naming it.
+"working", "default", or a gains file: relative to the config file, then to the cwd), ``dt`` (s),
+``integrator``, ``dtype``. Tables: ``[params]`` (see `anfc_jax.tune.params`), ``[space]`` (plant
+variations, `anfc_jax.sweep.space.ParameterSpace`), ``[batch]``, ``[loss]`` (`LossSpec`),
+``[grad]`` (`GradSpec`), ``[optimizer]``, ``[loop]``, ``[[stages]]`` (the horizon curriculum),
+``[evaluate]`` and, with ``loss.objective = "worst_case"``, ``[minmax]``
+(`anfc_jax.tune.minmax.MinmaxSpec`). Every key is checked before anything runs; an unknown key or a
+value out of range raises ValueError naming it.
 ``--set KEY=VALUE`` overrides work as for sweeps (`anfc_jax.experiment.apply_overrides`):
 ``stages.0.steps=5``, ``space.surface.stiffness.high=5000``.
 """

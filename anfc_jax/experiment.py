@@ -22,6 +22,7 @@ all three:
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import sys
 import tomllib
@@ -265,7 +266,7 @@ def field_names(sc: Any) -> tuple[str, ...]:
     return tuple(".".join(str(getattr(k, "name", k)) for k in path) for path, _ in leaves)
 
 
-def set_fields(sc: Any, values: Mapping[str, Any]) -> Any:
+def set_fields(sc: Any, values: Mapping[str, Any], *, validate: bool = False) -> Any:
     """`sc` with each named field (dotted, e.g. ``surface.stiffness``) set to its value.
 
     A value's axes line up with the leading axes of the field, and it is broadcast over the
@@ -273,6 +274,13 @@ def set_fields(sc: Any, values: Mapping[str, Any]) -> Any:
     field (the joint frictions) takes the value on every joint. Values may be traced; the
     Scenario is rebuilt through its pytree, so no validation sees a tracer, and a numpy value
     stays numpy. Unknown names raise ValueError listing the allowed ones.
+
+    Args:
+      sc: a Scenario, or a stack of them.
+      values: field name -> value.
+      validate: rebuild the result through its constructors, so that each group's and the
+        Scenario's own checks (ranges, reach) run on the new values, which must then be
+        concrete; the fields come back as JAX arrays, as from any constructor.
     """
     names = field_names(sc)
     for n in values:
@@ -290,7 +298,18 @@ def set_fields(sc: Any, values: Mapping[str, Any]) -> Any:
         shape = np.shape(leaf)
         v = v.reshape(*v.shape, *[1] * (len(shape) - v.ndim))
         out.append(xp.broadcast_to(v, shape).astype(v.dtype))
-    return jax.tree_util.tree_unflatten(treedef, out)
+    sc = jax.tree_util.tree_unflatten(treedef, out)
+    return _rebuilt(sc) if validate else sc
+
+
+def _rebuilt(obj: Any) -> Any:
+    """`obj` through its constructor, nested dataclasses first, so every __post_init__ runs."""
+    groups = {
+        f.name: _rebuilt(getattr(obj, f.name))
+        for f in dataclasses.fields(obj)
+        if dataclasses.is_dataclass(getattr(obj, f.name))
+    }
+    return dataclasses.replace(obj, **groups)
 
 
 # ------------------------------------------------------------------------------ progress

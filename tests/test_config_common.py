@@ -25,7 +25,6 @@ from anfc_jax.experiment import (
     resolve_gains,
     set_fields,
 )
-from anfc_jax.falsify.box import assign
 from anfc_jax.falsify.config import load_config as load_falsify
 from anfc_jax.gains_io import gains_to_dict, save_gains
 from anfc_jax.scenario import Scenario
@@ -208,12 +207,11 @@ def test_set_fields_sets_scalars_columns_and_vector_fields():
     )
     assert float(one.mass_factor) == 2.0 and float(one.surface.stiffness) == 5000.0
     np.testing.assert_allclose(np.asarray(one.arm.joint_viscous), [0.3, 0.3, 0.3])
-    # the same as the search's own assignment, traced values included
+    # traced values, as in the falsification search's objective
     vals = {"mass_factor": jnp.float32(1.5), "arm.joint_viscous": jnp.float32(0.2)}
-    ref = assign(sc, vals)
-    got = set_fields(sc, vals)
-    for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    got = jax.jit(lambda v: set_fields(sc, v))(vals)
+    assert float(got.mass_factor) == 1.5 and float(got.surface.stiffness) == sc.surface.stiffness
+    np.testing.assert_allclose(np.asarray(got.arm.joint_viscous), [0.2, 0.2, 0.2])
     # a batched scenario: a (B,) column per field, broadcast over the joints
     batch = jax.tree_util.tree_map(lambda a: np.stack([np.asarray(a)] * 3), sc)
     col = np.array([0.1, 0.2, 0.3])

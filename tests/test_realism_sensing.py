@@ -275,7 +275,8 @@ def test_options_are_derived_from_the_values_and_stack():
 
 
 def test_sweep_and_falsify_spaces_vary_the_continuous_fields():
-    from anfc_jax.falsify.box import assign, box_from_space
+    from anfc_jax.experiment import set_fields
+    from anfc_jax.falsify.box import box_from_space
     from anfc_jax.sweep.space import ParameterSpace, allowed_names
 
     names = allowed_names()
@@ -291,7 +292,7 @@ def test_sweep_and_falsify_spaces_vary_the_continuous_fields():
     assert "torque_limit" in sc.actuators.active and "force_filter" in sc.sensors.active
     box, base = box_from_space(space)
     assert "torque_limit" in base.actuators.active  # the searched option is compiled in
-    one = assign(base, {"actuators.torque_limit": jnp.asarray(7.0)})
+    one = set_fields(base, {"actuators.torque_limit": jnp.asarray(7.0)})
     np.testing.assert_array_equal(np.asarray(one.actuators.torque_limit), [7.0, 7.0, 7.0])
     with pytest.raises(ValueError, match="actuators.torque_limit"):
         ParameterSpace.from_dict(

@@ -197,19 +197,3 @@ def check_nominal_inside(box: Box, where: str = "config") -> None:
                 f"{where}.falsify.nominal.{n} = {v:g} lies outside the box [{lo:g}, {hi:g}]: "
                 f"set falsify.nominal.{n} inside it (the margin scales the box around it)"
             )
-
-
-def assign(base: Scenario, values: Mapping[str, jax.Array]) -> Scenario:
-    """`base` with each named field set to a (traced) scalar; vector fields get it on every
-    joint. Rebuilt through the pytree, so no validation sees a tracer."""
-    leaves = jax.tree_util.tree_flatten_with_path(base)[0]
-    treedef = jax.tree_util.tree_structure(base)
-    out = []
-    for path, leaf in leaves:
-        name = ".".join(str(getattr(k, "name", k)) for k in path)
-        if name in values:
-            v = values[name]
-            out.append(jnp.broadcast_to(v, np.shape(leaf)).astype(v.dtype))
-        else:
-            out.append(leaf)
-    return jax.tree_util.tree_unflatten(treedef, out)

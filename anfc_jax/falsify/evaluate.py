@@ -26,7 +26,8 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from anfc_jax._pytree import cast_floats
-from anfc_jax.falsify.box import Box, assign
+from anfc_jax.experiment import set_fields
+from anfc_jax.falsify.box import Box
 from anfc_jax.falsify.objective import Spec, spec_margin
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.scenario import Scenario
@@ -52,7 +53,7 @@ def _row(
     remat: str,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     kind, n_steps, integrator, noisy = statics
-    sc = assign(base, box.values_jax(u, scale))
+    sc = set_fields(base, box.values_jax(u, scale))
     m, _ = rollout(
         sc, gains, key, dt, transient, controller=kind, n_steps=n_steps, integrator=integrator,
         record=False, noisy=noisy, remat=remat, loss_terms=loss_terms,

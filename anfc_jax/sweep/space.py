@@ -67,6 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anfc_jax.experiment import set_fields
 from anfc_jax.scenario import Scenario, named_scenario, paper_scenario
 from anfc_jax.sweep.design import DESIGNS, Design, parse_design
 from anfc_jax.sweep.dists import DISTRIBUTIONS, Dist, parse_spec, transform, unit_uniforms
@@ -298,23 +299,15 @@ class ParameterSpace:
         sc = jax.tree_util.tree_map(
             lambda a: np.broadcast_to(np.asarray(a), (batch, *np.shape(a))).copy(), self.base
         )
-        top: dict[str, Any] = {}
-        sub: dict[str, dict[str, Any]] = {s: {} for s in _SUB}
+        fields: dict[str, np.ndarray] = {}
         for n, v in values.items():
             if n == "case":
                 cases = [paper_scenario(str(c)) for c in v]
                 for f in _CASE_FIELDS:
-                    top[f] = np.array([float(getattr(c, f)) for c in cases])
-                continue
-            if "." in n:
-                s, f = n.split(".", 1)
-                shape = np.shape(getattr(getattr(sc, s), f))[1:]
-                col = np.asarray(v, float).reshape(-1, *[1] * len(shape))
-                sub[s][f] = np.broadcast_to(col, (batch, *shape)).copy()
+                    fields[f] = np.array([float(getattr(c, f)) for c in cases])
             else:
-                top[n] = np.asarray(v, float)
-        parts = {s: dataclasses.replace(getattr(sc, s), **sub[s]) for s in _SUB}
-        return dataclasses.replace(sc, **parts, **top)
+                fields[n] = np.asarray(v, float)
+        return set_fields(sc, fields, validate=True)
 
     def _words(self, seed: int, indices: np.ndarray) -> np.ndarray:
         if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from anfc_jax.experiment import set_fields
 from anfc_jax.metrics import METRIC_NAMES
 
 __all__ = [
@@ -590,23 +591,7 @@ def gradient_factors(space: Any) -> tuple[str, ...]:
 
 def _with_factors(sc: Any, names: Sequence[str], x: Any) -> Any:
     """The stacked Scenario with each name set to its column of x (B, d); traceable."""
-    import dataclasses
-
-    import jax.numpy as jnp
-
-    top: dict[str, Any] = {}
-    sub: dict[str, dict[str, Any]] = {}
-    for k, n in enumerate(names):
-        col = x[:, k]
-        if "." in n:  # a vector field (joint frictions) takes the value on every joint
-            s, f = n.split(".", 1)
-            shape = getattr(getattr(sc, s), f).shape
-            col = jnp.broadcast_to(col.reshape(-1, *[1] * (len(shape) - 1)), shape)
-            sub.setdefault(s, {})[f] = col
-        else:
-            top[n] = col
-    parts = {s: dataclasses.replace(getattr(sc, s), **v) for s, v in sub.items()}
-    return dataclasses.replace(sc, **parts, **top)
+    return set_fields(sc, {n: x[:, k] for k, n in enumerate(names)})
 
 
 _PROGRAMS: dict[Any, Any] = {}

@@ -20,7 +20,8 @@ the same and fail the same way); ``[space]`` is read as a box (`anfc_jax.falsify
     rms_position_error = 0.01      #   m
     [space]                        # the box: each entry's low/high (see anfc_jax.sweep.space)
     [falsify]
-    methods = ["random", "sobol", "cmaes", "gradient", "hybrid"]   # or one name
+    methods = ["portfolio"]        # or one name; any of ALL_METHODS (anfc_jax.falsify.methods,
+                                   #   anfc_jax.falsify.rare) [["portfolio"]]
     budget = 300                   # simulation-equivalents per trial (forward rollout = 1)
     trials = 10                    # seeded trials per method
     seed = 0                       # trial t of method m draws from SeedSequence([seed, t, m])
@@ -37,6 +38,13 @@ the same and fail the same way); ``[space]`` is read as a box (`anfc_jax.falsify
     popsize = 16                   # cmaes, hybrid: candidates per generation
     sigma = 0.3                    # cmaes: initial step size (unit cube)
     hybrid_sigma = 0.1             # hybrid: CMA-ES step size around the screen's best point
+    vertices = 64                  # vertex, portfolio: at most this many box corners first
+    restart_steps = 10             # multistart: Adam steps per chain before a fresh screen
+    elite = 0.2                    # cem: fraction of each generation that updates the law
+    subset_n = 100                 # subset: samples per level
+    subset_p0 = 0.1                # subset: conditional probability of each level
+    pool = 1024                    # surrogate, portfolio: candidate points per acquisition
+    kappa = 2.0                    # surrogate, portfolio: exploration weight of the acquisition
     nominal = { mass_factor = 1.0 }  # the nominal plant (margin; default: Scenario()'s values)
     [margin]                       # `anfc falsify --margin` / robustness_margin
     method = "cmaes"               # the search run at each alpha
@@ -79,12 +87,18 @@ from anfc_jax.sim import REMATS
 from anfc_jax.sweep.config import SweepConfig
 from anfc_jax.sweep.config import load_config as load_sweep_config
 
+# The first methods, in their seed order (a method's index in ALL_METHODS is part of its seed,
+# so new methods go at the end).
 METHODS = ("random", "sobol", "cmaes", "gradient", "hybrid")
+# The methods for rare and deceptive failures (anfc_jax.falsify.rare).
+RARE_METHODS = ("vertex", "ipop", "bipop", "multistart", "cem", "subset", "surrogate", "portfolio")
+ALL_METHODS = METHODS + RARE_METHODS
+DEFAULT_METHODS = ("portfolio",)
 GRAD_MODES = ("forward", "reverse")
 _COMMON = ("name", "description", "duration", "dt", "integrator", "dtype", "transient", "tile")
 _TOP = (*_COMMON, "controller", "gains", "success", "space", "falsify", "margin")
 FALSIFY_DEFAULTS: dict[str, Any] = {
-    "methods": list(METHODS),
+    "methods": list(DEFAULT_METHODS),
     "budget": 300,
     "trials": 10,
     "seed": 0,
@@ -101,6 +115,13 @@ FALSIFY_DEFAULTS: dict[str, Any] = {
     "popsize": 16,
     "sigma": 0.3,
     "hybrid_sigma": 0.1,
+    "vertices": 64,
+    "restart_steps": 10,
+    "elite": 0.2,
+    "subset_n": 100,
+    "subset_p0": 0.1,
+    "pool": 1024,
+    "kappa": 2.0,
     "nominal": {},
 }
 MARGIN_DEFAULTS: dict[str, Any] = {
@@ -132,6 +153,13 @@ class SearchSettings:
     popsize: int
     sigma: float
     hybrid_sigma: float
+    vertices: int = 64
+    restart_steps: int = 10
+    elite: float = 0.2
+    subset_n: int = 100
+    subset_p0: float = 0.1
+    pool: int = 1024
+    kappa: float = 2.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,7 +218,7 @@ def _search(f: dict[str, Any]) -> SearchSettings:
     if not isinstance(methods, list) or not methods:
         raise ValueError("config.falsify.methods must be a method name or a non-empty list")
     for m in methods:
-        check_choice("config.falsify.methods", m, METHODS)
+        check_choice("config.falsify.methods", m, ALL_METHODS)
     if len(set(methods)) != len(methods):
         raise ValueError("config.falsify.methods: a method is listed twice")
     s = SearchSettings(
@@ -215,7 +243,21 @@ def _search(f: dict[str, Any]) -> SearchSettings:
         hybrid_sigma=check_float(
             "config.falsify.hybrid_sigma", f["hybrid_sigma"], 0.0, 1.0, lo_open=True
         ),
+        vertices=check_int("config.falsify.vertices", f["vertices"], 0, 10**6),
+        restart_steps=check_int("config.falsify.restart_steps", f["restart_steps"], 1, 10**6),
+        elite=check_float("config.falsify.elite", f["elite"], 0.0, 1.0, lo_open=True),
+        subset_n=check_int("config.falsify.subset_n", f["subset_n"], 10, 10**7),
+        subset_p0=check_float("config.falsify.subset_p0", f["subset_p0"], 0.0, 0.5,
+                              lo_open=True),  # fmt: skip
+        pool=check_int("config.falsify.pool", f["pool"], 1, 10**7),
+        kappa=check_float("config.falsify.kappa", f["kappa"], 0.0, 1e6),
     )
+    chains, length = round(s.subset_n * s.subset_p0), round(1 / s.subset_p0)
+    if chains < 1 or chains * length != s.subset_n:
+        raise ValueError(
+            f"config.falsify.subset_p0 = {s.subset_p0} must be 1 / an integer k that divides "
+            f"falsify.subset_n = {s.subset_n} (subset_n / k chains of k states per level)"
+        )
     if s.starts > s.screen:
         raise ValueError(
             f"config.falsify.starts = {s.starts} must not exceed falsify.screen = {s.screen} "
@@ -263,7 +305,7 @@ def load_config(
     box, base = box_from_space(sweep.space, f["nominal"])
     m = check_table("config.margin", raw.get("margin", {}), MARGIN_DEFAULTS)
     margin = MarginSettings(
-        method=check_choice("config.margin.method", m["method"], METHODS),
+        method=check_choice("config.margin.method", m["method"], ALL_METHODS),
         budget=check_int("config.margin.budget", m["budget"], 1, 10**8),
         alpha_max=check_float("config.margin.alpha_max", m["alpha_max"], 0.0, 1e3, lo_open=True),
         iterations=check_int("config.margin.iterations", m["iterations"], 1, 60),

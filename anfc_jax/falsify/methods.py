@@ -19,7 +19,9 @@ run at budget B is the prefix, up to B, of a run at any larger budget.
 The trials of a group run in lockstep: at every round each trial proposes its candidates and
 all of them go to the evaluator in one compiled call. Trial t of method m draws its random
 numbers from ``numpy.random.SeedSequence([seed, t, index of m in METHODS])``, so it is the same
-whatever group it runs in.
+whatever group it runs in. The methods for rare and deceptive failures (vertex screening,
+restarted CMA-ES, multi-start gradient, cross-entropy, subset simulation, a surrogate and the
+default portfolio) are in `anfc_jax.falsify.rare`.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import numpy as np
 import optax
 from scipy.stats import qmc
 
-from anfc_jax.falsify.config import METHODS, SearchSettings
+from anfc_jax.falsify.config import ALL_METHODS, SearchSettings
 from anfc_jax.falsify.evaluate import Evaluator
 
 
@@ -65,7 +67,7 @@ class TrialLog:
 
 def trial_rng(seed: int, trial: int, method: str) -> np.random.Generator:
     """The random generator of trial `trial` of `method`."""
-    return np.random.default_rng(np.random.SeedSequence([seed, trial, METHODS.index(method)]))
+    return np.random.default_rng(np.random.SeedSequence([seed, trial, ALL_METHODS.index(method)]))
 
 
 def _split(values: Any, sizes: list[int]) -> list[Any]:
@@ -251,7 +253,9 @@ RUNNERS: dict[str, Callable[..., None]] = {
 def run_trials(ev: Evaluator, method: str, trials: list[int], s: SearchSettings, budget: int
                ) -> list[TrialLog]:  # fmt: skip
     """Run `trials` of `method` in lockstep on budget simulation-equivalents each."""
+    from anfc_jax.falsify.rare import RARE_RUNNERS  # it builds on this module
+
     logs = [TrialLog(t) for t in trials]
     rngs = [trial_rng(s.seed, t, method) for t in trials]
-    RUNNERS[method](ev, logs, rngs, s, budget)
+    {**RUNNERS, **RARE_RUNNERS}[method](ev, logs, rngs, s, budget)
     return logs

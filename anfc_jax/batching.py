@@ -2,7 +2,8 @@
 
 A stacked `Scenario` (a leading batch axis on every field) runs natively batched in
 `anfc_jax.sim.rollout`; these helpers decide how much of it runs at once (`default_tile`,
-`tiled`) and on which device (`shard_batch`). Neither changes any member's result.
+`tiled`) and on which device (`shard_batch`); `map_members` does both for any per-member
+function (the tuning gradient's per-plant value-and-grad). None changes any member's result.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from anfc_jax.scenario import Scenario, batch_size
+from anfc_jax.scenario import Scenario
 
 Array = jax.Array
 
@@ -26,26 +27,71 @@ def default_tile() -> int | None:
     return 256 if jax.default_backend() == "cpu" else None
 
 
-def tiled(fn: Any, tile: int, sc: Scenario, gains: Any, key: Array, dt: Array,
-           transient: Array) -> tuple[dict[str, Array], dict[str, Array] | None]:  # fmt: skip
-    """fn over a stacked batch, tile by tile: padded with copies of its last member to a whole
-    number of tiles, then cut back."""
-    n = batch_size(sc)
+def map_tiles(fn: Any, tile: int, batched: Any) -> Any:
+    """fn over a batch (every leaf of `batched` with the leading batch axis), `tile` members
+    at a time (`lax.map`): padded with copies of its last member to a whole number of tiles,
+    then cut back. fn maps a tile (the same tree, `tile` members) to a tree of (tile, ...)."""
+    n = jax.tree_util.tree_leaves(batched)[0].shape[0]
     n_tiles = -(-n // tile)
-    per_member_keys = jnp.ndim(key) == 2
 
     def split(a: Array) -> Array:
         a = jnp.concatenate([a, jnp.repeat(a[-1:], n_tiles * tile - n, axis=0)])
         return a.reshape(n_tiles, tile, *a.shape[1:])
 
-    tiles = jax.tree_util.tree_map(split, (sc, key) if per_member_keys else sc)
-
-    def one(t: Any) -> Any:
-        sc_t, key_t = t if per_member_keys else (t, key)
-        return fn(sc_t, gains, key_t, dt, transient)
-
-    out = jax.lax.map(one, tiles)
+    out = jax.lax.map(fn, jax.tree_util.tree_map(split, batched))
     return jax.tree_util.tree_map(lambda a: a.reshape(-1, *a.shape[2:])[:n], out)
+
+
+def tiled(fn: Any, tile: int, sc: Scenario, gains: Any, key: Array, dt: Array,
+           transient: Array) -> tuple[dict[str, Array], dict[str, Array] | None]:  # fmt: skip
+    """fn over a stacked batch, tile by tile (`map_tiles`); a (B, 2) key travels with its
+    members, a (2,) key is shared."""
+    if jnp.ndim(key) == 2:
+        return map_tiles(lambda t: fn(t[0], gains, t[1], dt, transient), tile, (sc, key))
+    return map_tiles(lambda t: fn(t, gains, key, dt, transient), tile, sc)
+
+
+def _devices() -> list[Any]:
+    """The devices `map_members` spreads a batch over: every local one."""
+    return jax.local_devices()
+
+
+def map_members(fn: Any, batched: Any, *shared: Any, tile: int | None = None) -> Any:
+    """``jax.vmap(fn)`` over the members of a batch, spread over every local device and run
+    `tile` members at a time on each: each device maps its contiguous slice (`shard_map`, no
+    communication; the batch is padded with copies of its last member to a multiple of the
+    device count, and cut back), tile by tile (`map_tiles`; None: the whole slice at once).
+
+    fn(member, *shared) -> a tree of arrays: `batched` has the leading batch axis on every leaf
+    (a member is one row of each), `shared` (e.g. the gains, or the parameters a gradient is
+    taken w.r.t.) is the same for every member. Jit it; differentiate inside fn (a per-member
+    `jax.value_and_grad`), not through it: each member's result does not depend on the device
+    count or the tile. The tuning gradient (`anfc_jax.tune.loss.per_plant_value_and_grad`)
+    runs through it; so can any per-member gradient or sensitivity (a falsifier's, DGSM's).
+    """
+    n = jax.tree_util.tree_leaves(batched)[0].shape[0]
+    per = jax.vmap(fn, in_axes=(0,) + (None,) * len(shared))
+
+    def local(b: Any, *s: Any) -> Any:
+        rows = jax.tree_util.tree_leaves(b)[0].shape[0]
+        if tile is None or rows <= tile:
+            return per(b, *s)
+        return map_tiles(lambda t: per(t, *s), int(tile), b)
+
+    devices = _devices()
+    if len(devices) < 2:
+        return local(batched, *shared)
+    pad = -n % len(devices)
+    if pad:
+        batched = jax.tree_util.tree_map(
+            lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), batched
+        )
+    mesh = Mesh(np.array(devices), ("batch",))
+    rows, rep = PartitionSpec("batch"), PartitionSpec()
+    fn_sharded = jax.shard_map(local, mesh=mesh, in_specs=(rows,) + (rep,) * len(shared),
+                               out_specs=rows, check_vma=False)  # fmt: skip
+    out = fn_sharded(batched, *shared)
+    return jax.tree_util.tree_map(lambda a: a[:n], out) if pad else out
 
 
 def shard_batch(tree: Any) -> Any:

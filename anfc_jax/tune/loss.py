@@ -17,10 +17,11 @@ is not zero at 0. The contact max(0, .) of eq. 8 stays exact; the contact-gap te
 gradient off the surface. Evaluation (`tracking_cost`, `anfc_jax.tune.evaluate`) uses the exact
 model through `anfc_jax.sim.rollout`.
 
-Gradients are computed per plant (reverse: vmap of value-and-grad; forward: vmap of `jacfwd`
-over the few gain parameters) and combined with the batch weights dL/dL_i, so a plant whose
-gradient is not finite (a divergence, whose frozen state still meets NaNs in the branch `where`
-throws away) is masked and counted instead of turning the batch gradient into NaN.
+Gradients are computed per plant (reverse: value-and-grad; forward: `jacfwd` over the few gain
+parameters), spread over every local device and tiled (`per_plant_value_and_grad`), and
+combined with the batch weights dL/dL_i, so a plant whose gradient is not finite (a divergence,
+whose frozen state still meets NaNs in the branch `where` throws away) is masked and counted
+instead of turning the batch gradient into NaN.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from anfc_jax.batching import map_members
 from anfc_jax.controllers import Gains
 from anfc_jax.scenario import Scenario
 from anfc_jax.tune.closed_loop import LOSS_TERMS, REMATS, closed_loop_metrics
@@ -231,6 +233,53 @@ def masked_batch_weights(losses: Array, valid: Array, cvar_alpha: float) -> Arra
     return jnp.where(valid & (rank < k), 1.0 / k, 0.0).astype(losses.dtype)
 
 
+def grad_tile() -> int | None:
+    """Plants per tile of the per-plant gradient on this backend (`batching.map_members`): 64
+    on CPU (a tile's checkpointed segment and its adjoint then stay near the core's cache;
+    measured: benchmarks/RESULTS.md), None (each device's whole slice at once) elsewhere."""
+    return 64 if jax.default_backend() == "cpu" else None
+
+
+def per_plant_value_and_grad(
+    u: Array,
+    base: Any,
+    sc: Scenario,
+    keys: Array,
+    *,
+    space: ParamSpace,
+    loss: LossSpec,
+    sim: SimSpec,
+    grad: GradSpec,
+    tile: int | None = None,
+) -> tuple[Array, dict[str, Array], Array]:
+    """Each plant's loss, aux (``diverged``, ``bad``) and gradient w.r.t. u: (B,), (B,), (B, P).
+
+    The plants are spread over every local device and run `tile` at a time on each
+    (`batching.map_members`; None: `grad_tile()`); a plant's value and gradient do not depend on
+    either. Reverse mode: value-and-grad per plant; forward: `jacfwd` over the few parameters.
+    Jit it (`batch_value_and_grad` does).
+    """
+    fn = functools.partial(plant_loss, space=space, loss=loss, sim=sim, grad=grad)
+    if grad.mode == "reverse":
+        per = jax.value_and_grad(fn, has_aux=True)
+
+        def one(member, u_, base_):
+            (value, aux), g = per(u_, base_, *member)
+            return value, aux, g
+
+    else:
+
+        def one(member, u_, base_):
+            def with_value(v):
+                value, aux = fn(v, base_, *member)
+                return value, (value, aux)
+
+            jac, (value, aux) = jax.jacfwd(with_value, has_aux=True)(u_)
+            return value, aux, jac
+
+    return map_members(one, (sc, keys), u, base, tile=grad_tile() if tile is None else tile)
+
+
 @functools.partial(jax.jit, static_argnames=("space", "loss", "sim", "grad"))
 def batch_value_and_grad(
     u: Array,
@@ -246,28 +295,19 @@ def batch_value_and_grad(
 ) -> tuple[Array, Array, dict[str, Array]]:
     """Batch loss, its gradient w.r.t. u and diagnostics, for a stacked scenario and (B, 2) keys.
 
-    `valid` (B,) bool, if given, masks rows out of the loss (min-max tuning's empty pool slots;
-    see `masked_batch_weights`); None is the whole batch.
+    The per-plant values and gradients come from `per_plant_value_and_grad` (every local
+    device, in tiles); the batch weights, the masking and the clipping then combine them, so
+    they are exact whatever the device count. `valid` (B,) bool, if given, masks rows out of
+    the loss (min-max tuning's empty pool slots; see `masked_batch_weights`); None is the whole
+    batch.
 
     Returns:
       (loss, grad, info): info has ``losses`` (B,), ``diverged`` (B,), ``masked`` (B,) (plants
       whose gradient was dropped: diverged or non-finite) and ``grad_norm``.
     """
-    fn = functools.partial(plant_loss, space=space, loss=loss, sim=sim, grad=grad)
-    if grad.mode == "reverse":
-        per = jax.value_and_grad(fn, has_aux=True)
-        (values, aux), grads = jax.vmap(per, in_axes=(None, None, 0, 0))(u, base, sc, keys)
-    else:
-
-        def value_and_jac(u_, sc_, key_):
-            def with_value(v):
-                value, aux = fn(v, base, sc_, key_)
-                return value, (value, aux)
-
-            jac, value_aux = jax.jacfwd(with_value, has_aux=True)(u_)
-            return value_aux, jac
-
-        (values, aux), grads = jax.vmap(value_and_jac, in_axes=(None, 0, 0))(u, sc, keys)
+    values, aux, grads = per_plant_value_and_grad(
+        u, base, sc, keys, space=space, loss=loss, sim=sim, grad=grad
+    )
     masked = aux["bad"] | ~jnp.all(jnp.isfinite(grads), axis=-1)
     diverged = aux["diverged"]
     if valid is not None:

@@ -315,15 +315,34 @@ def _rebuilt(obj: Any) -> Any:
 # ------------------------------------------------------------------------------ progress
 
 
+class _NoBar:
+    """What a run calls on its progress bar, where tqdm is not installed: the counts go
+    nowhere, a message line is printed as tqdm would print it."""
+
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def set_postfix(self, **values: Any) -> None:
+        pass
+
+    def write(self, line: str) -> None:
+        print(line)
+
+    def close(self) -> None:
+        pass
+
+
 def progress(total: int, initial: int, quiet: bool, desc: str, unit: str = "it") -> Any:
-    """A tqdm bar on stderr (with the time left), or None when tqdm is not installed; off
-    when `quiet` or stderr is not a terminal."""
+    """A tqdm bar on stderr (with the time left); off when `quiet` or stderr is not a
+    terminal. Without tqdm, an object with the same `update`, `set_postfix`, `write` and
+    `close` that shows no bar."""
     try:
+        # optional: tqdm comes with the 'sweep' extra
         from tqdm.auto import tqdm
     except ImportError:  # pragma: no cover - depends on the environment
         if not quiet:
             print("(install tqdm, the 'sweep' extra, for a progress bar)", file=sys.stderr)
-        return None
+        return _NoBar()
     return tqdm(
         total=total,
         initial=initial,

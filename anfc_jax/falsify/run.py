@@ -186,12 +186,10 @@ def find_worst(
         logs = run_trials(ev, method, trials, cfg.search, budget)
         store.write_group(method, g, log_rows(cfg, cfg.box, method, logs))
         wall[method] += time.perf_counter() - t0
-        if bar is not None:
-            bar.update(len(trials) * budget)
+        bar.update(len(trials) * budget)
         if on_group is not None:
             on_group(method, g)
-    if bar is not None:
-        bar.close()
+    bar.close()
     if process != 0:
         return {"process": process, "processes": n_processes,
                 "groups": [[m, g] for m, g, _ in mine]}  # fmt: skip

@@ -251,11 +251,9 @@ def run_sweep(
             m = {k: np.asarray(v) for k, v in out.items()}
             tables.append(chunk_rows(cfg, lab, idx[:b], values, m))
         store.write_chunk(c, concat_tables(tables), plan.process)
-        if bar is not None:
-            bar.update(b * n_ctrl)
+        bar.update(b * n_ctrl)
     run_s = time.perf_counter() - t1
-    if bar is not None:
-        bar.close()
+    bar.close()
 
     if plan.process != 0:
         return _as_frame(concat_tables([store.read_chunk(c) for c in plan.mine]))

@@ -23,7 +23,6 @@ import io
 import json
 import math
 import os
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -35,6 +34,7 @@ import numpy as np
 import optax
 
 from anfc_jax._pytree import cast_floats
+from anfc_jax.experiment import progress
 from anfc_jax.tune import minmax as mmx
 from anfc_jax.tune.config import Stage, TuneConfig
 from anfc_jax.tune.evaluate import batch_cost
@@ -198,18 +198,6 @@ def load_checkpoint(out: Path, config_hash: str) -> TunerState:
 # ------------------------------------------------------------------------------------ loop
 
 
-def _progress(total: int, initial: int, quiet: bool) -> Any:
-    from tqdm.auto import tqdm
-
-    return tqdm(
-        total=total,
-        initial=initial,
-        disable=quiet or not sys.stderr.isatty(),
-        desc="tune",
-        dynamic_ncols=True,
-    )
-
-
 def tune(
     cfg: TuneConfig,
     out: str | Path,
@@ -244,7 +232,7 @@ def tune(
             state.pool = np.zeros((0, cfg.minmax.box.dim))
     total = sum(s.steps for s in cfg.stages)
     done_before = sum(s.steps for s in cfg.stages[: state.stage]) + state.stage_step
-    bar = _progress(total, done_before, quiet)
+    bar = progress(total, done_before, quiet, "tune", unit="step")
     loop = cfg["loop"]
     try:
         while state.stage < len(cfg.stages):

@@ -147,6 +147,8 @@ def test_import_strings_resolve_and_the_built_in_switch_refuses_them(tmp_path, m
     monkeypatch.delenv(registry.BUILTIN_ONLY_ENV)
     kind = resolve("my_pd_plugin:KIND")
     assert kind is sys.modules["my_pd_plugin"].KIND and resolve("test_plugin_pd") is kind
+    with pytest.raises(ValueError, match="is a plug-in, refused"):  # loaded, still refused by name
+        resolve("test_plugin_pd", allow_plugins=False)
     r = anfc.simulate(anfc.paper_scenario("nominal"), "my_pd_plugin:KIND", duration=DUR)
     assert bool(jnp.all(jnp.isfinite(r.tau)))
     with pytest.raises(ValueError, match="has no attribute"):
@@ -173,6 +175,7 @@ def test_entry_points_appear_by_name(monkeypatch):
     # the entry point's object is the registered ctm: adopting it under another name is no
     # clash (its own name is "ctm")
     assert resolve("test_ep_ctm") is resolve("ctm")
+    assert resolve("ctm", allow_plugins=False) is registry.get("ctm")  # still a built-in
 
 
 def test_jit_keys_on_the_object_not_the_name():

@@ -220,6 +220,10 @@ def _code_token(obj: Any) -> str | None:
 
 
 _KINDS: dict[str, ControllerKind] = {}
+# The names registered by `resolve` from an import string or an entry point: refused by name too
+# when plug-ins are refused, so a foreign config cannot select plug-in code that an earlier
+# config of the same process loaded. Kinds the user's own code registers stay allowed.
+_ADOPTED: set[str] = set()
 # Gains files shipped with the package, loadable as presets: `presets/KIND.PRESET.json` (e.g.
 # `pid_force.tuned.json`, written by `anfc tune`); `load_packaged_presets` registers them.
 PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
@@ -276,8 +280,9 @@ def resolve(controller: str | ControllerKind, allow_plugins: bool | None = None
       controller: a `ControllerKind` (returned as it is), a registered name, a
         "package.module:attribute" import string, or the name of an installed entry point of
         group ``anfc_jax.controllers``.
-      allow_plugins: False refuses import strings and entry points (built-in and registered
-        controllers only); None (default) allows them unless ANFC_BUILTIN_CONTROLLERS_ONLY=1.
+      allow_plugins: False refuses import strings and entry points, and the names of kinds an
+        earlier call loaded from one (built-in kinds and those the caller's own code registered
+        only); None (default) allows them unless ANFC_BUILTIN_CONTROLLERS_ONLY=1.
 
     A kind found by an import string or an entry point is registered under its name (a name
     taken by another kind is a ValueError), so gains files and labels find it by name later.
@@ -288,20 +293,26 @@ def resolve(controller: str | ControllerKind, allow_plugins: bool | None = None
         raise ValueError(
             f"controller = {controller!r}: allowed a ControllerKind, a name or 'module:attribute'"
         )
-    if controller in _KINDS:
-        return _KINDS[controller]
     allowed = plugins_allowed(allow_plugins)
+    if controller in _KINDS and (allowed or controller not in _ADOPTED):
+        return _KINDS[controller]
     if ":" in controller:
         if not allowed:
             raise ValueError(
                 f"controller = {controller!r}: import strings are refused (built-in controllers "
-                f"only: {BUILTIN_ONLY_ENV} or allow_plugins=False): allowed {', '.join(_KINDS)}"
+                f"only: {BUILTIN_ONLY_ENV} or allow_plugins=False): allowed "
+                f"{', '.join(_allowed_names())}"
             )
         return _adopt(_import_string(controller), controller)
     if allowed:
         for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
             if ep.name == controller:
                 return _adopt(ep.load(), f"entry point {ep.value!r}")
+    if controller in _ADOPTED:
+        raise ValueError(
+            f"controller {controller!r} is a plug-in, refused (built-in controllers only: "
+            f"{BUILTIN_ONLY_ENV} or allow_plugins=False): allowed {', '.join(_allowed_names())}"
+        )
     raise ValueError(
         f"controller {controller!r} is unknown: allowed {', '.join(available(allowed))}"
         + (", or 'package.module:attribute'" if allowed else "")
@@ -326,7 +337,15 @@ def _import_string(text: str) -> Any:
 def _adopt(obj: Any, source: str) -> ControllerKind:
     if not isinstance(obj, ControllerKind):
         raise ValueError(f"controller {source}: {type(obj).__name__} is not a ControllerKind")
-    return register(obj)
+    known = _KINDS.get(obj.name) is obj  # a built-in reached through an entry point stays one
+    kind = register(obj)
+    if not known:
+        _ADOPTED.add(kind.name)
+    return kind
+
+
+def _allowed_names() -> tuple[str, ...]:
+    return tuple(n for n in _KINDS if n not in _ADOPTED)
 
 
 def kind_of(gains: Any) -> str:

@@ -3,6 +3,7 @@ plants, a worst-case search of 8 simulations; resume, strict JSON and one-line u
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -10,6 +11,7 @@ import pytest
 from anfc_jax import cli
 from anfc_jax.compare import parse_entries, parse_entry
 from anfc_jax.compare import parts as compare_parts
+from anfc_jax.controllers import registry
 
 TINY = [
     "--controllers", "anfc,ctm:default", "--cases", "nominal,mass", "--duration", "0.5",
@@ -101,6 +103,12 @@ def test_entry_specs():
         parse_entry("anfc:bogus")
     with pytest.raises(ValueError, match="twice"):
         parse_entries("anfc,anfc")
+    ctm = registry.get("ctm")
+    (obj,) = parse_entries([ctm])  # a controller object is an entry like its name
+    assert obj.kind is ctm and obj.label == "ctm"
+    clash = dataclasses.replace(ctm)  # another object under a taken name
+    with pytest.raises(ValueError, match="registered already"):
+        parse_entry(clash)
 
 
 def test_set_needs_a_part_prefix(tmp_path, capsys):

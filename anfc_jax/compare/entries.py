@@ -86,8 +86,14 @@ def _with_gains(label: str, controller: str, kind: ControllerKind, ref: str) -> 
     return entry
 
 
-def parse_entry(spec: str) -> Entry:
-    """The entry of "CONTROLLER" or "CONTROLLER:PRESET" (PRESET may be a gains file)."""
+def parse_entry(spec: str | ControllerKind) -> Entry:
+    """The entry of "CONTROLLER" or "CONTROLLER:PRESET" (PRESET may be a gains file), or of a
+    `ControllerKind` object with its default preset (registered under its name, so that the
+    sweep and search configs, which name controllers, find it; a name taken by another kind
+    is a ValueError)."""
+    if isinstance(spec, ControllerKind):
+        kind = registry.register(spec)
+        return Entry(kind.name, kind.name, kind, kind.default_preset)
     spec = spec.strip()
     try:
         kind = resolve_controller(spec)
@@ -106,15 +112,21 @@ def parse_entry(spec: str) -> Entry:
     raise ValueError(f"controller {spec!r} is unknown: allowed {known_controllers()}")
 
 
-def parse_entries(specs: str | list[str]) -> list[Entry]:
-    """Entries of a comma-separated list (or a list of such lists); labels must be unique."""
-    items = [specs] if isinstance(specs, str) else list(specs)
+def parse_entries(specs: str | ControllerKind | list[str | ControllerKind]) -> list[Entry]:
+    """Entries of a comma-separated list (or a list of such lists and `ControllerKind`
+    objects); labels must be unique."""
+    items = [specs] if isinstance(specs, str | ControllerKind) else list(specs)
+    kinds = [item for item in items if isinstance(item, ControllerKind)]
+    items = [item for item in items if not isinstance(item, ControllerKind)]
     names = [s.strip() for item in items for s in item.split(",") if s.strip()]
+    names += [k.name for k in kinds]
     if not names:
         raise ValueError(f"--controllers names no controller: allowed {known_controllers()}")
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         raise ValueError(f"--controllers lists {', '.join(dup)} twice")
+    for k in kinds:
+        registry.register(k)
     return [parse_entry(n) for n in names]
 
 

@@ -51,7 +51,7 @@ class PaperPart:
 
     def run(self, entry: Entry, work: Path, resume: bool, quiet: bool) -> dict[str, Any]:
         batch = stack_scenarios([paper_scenario(c) for c in self.cases])
-        tr = simulate_batch(batch, entry.kind.name, entry.gains(), duration=self.duration,
+        tr = simulate_batch(batch, entry.kind, entry.gains(), duration=self.duration,
                             record=False)  # fmt: skip
         m = {k: np.asarray(v) for k, v in tr.metrics.items()}
         return {

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from anfc_jax.atomic import atomic_file
+
 __all__ = ["dump_json", "dumps", "loads", "nan_for_null", "to_strict"]
 
 
@@ -77,8 +79,6 @@ def dump_json(
     default: Callable[[Any], Any] | None = None,
 ) -> None:
     """Write `obj` as strict JSON (and a final newline) to `path` atomically."""
-    from anfc_jax.sweep.store import atomic_file  # the package's one atomic writer
-
     text = dumps(obj, indent=indent, sort_keys=sort_keys, default=default) + "\n"
     with atomic_file(Path(path)) as f:
         f.write(text.encode())

@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
+from anfc_jax.atomic import atomic_file
 from anfc_jax.jsonio import dump_json
 from anfc_jax.plots import file_subplots
 from anfc_jax.scenario import PAPER_CASES
-from anfc_jax.sweep.store import atomic_file
 
 
 def _num(v: Any, fmt: str, scale: float = 1.0) -> str:

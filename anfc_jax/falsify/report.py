@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax._pytree import cast_floats
+from anfc_jax.atomic import atomic_file
 from anfc_jax.experiment import set_fields
 from anfc_jax.falsify.box import BLACK_BOX_FIELDS, Box
 from anfc_jax.falsify.config import FalsifyConfig
@@ -17,7 +18,6 @@ from anfc_jax.falsify.objective import GRADIENT_METRICS, spec_margin
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.scenario import Scenario
 from anfc_jax.sim import simulate_batch
-from anfc_jax.sweep.store import atomic_file
 
 
 def resimulate(cfg: FalsifyConfig, box: Box, U: np.ndarray) -> Any:

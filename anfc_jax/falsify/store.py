@@ -11,7 +11,7 @@ Layout of DIR::
     report.md                     what was searched, the table, the witnesses
     margin.json, margin/          (with --margin) the robustness margin and its witness
 
-Files are written atomically (`anfc_jax.sweep.store.atomic_file`): a group file that exists
+Files are written atomically (`anfc_jax.atomic.atomic_file`): a group file that exists
 is complete, which is all `--resume` needs.
 """
 

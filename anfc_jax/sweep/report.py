@@ -25,9 +25,10 @@ from typing import Any
 
 import numpy as np
 
+from anfc_jax.atomic import atomic_file
 from anfc_jax.jsonio import nan_for_null
 from anfc_jax.sweep import stats as st_
-from anfc_jax.sweep.store import atomic_file, read_table, write_json
+from anfc_jax.sweep.store import read_table, write_json
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
 ERRORS = (

@@ -9,9 +9,8 @@ Layout of DIR::
     worst/<controller>.npz   time series of the k worst scenarios (optional)
     report/report.md + *.png the report (see report.py)
 
-Every file is written atomically: to a temporary file in the same directory, flushed and
-fsync'ed, then renamed over its final name (and the directory fsync'ed), so a crash or kill -9
-leaves either the old file or the new one, never a torn one. A chunk file that exists is
+Every file is written atomically (`anfc_jax.atomic.atomic_file`), so a crash or kill -9 leaves
+either the old file or the new one, never a torn one. A chunk file that exists is
 complete, which is all `--resume` needs. Tables are Parquet (pyarrow, the "sweep" extra) or NPZ
 (numpy, no pickle); both read without this package (`pandas.read_parquet`, `numpy.load`).
 """
@@ -20,17 +19,16 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import re
 import sys
-import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
+from anfc_jax.atomic import atomic_file
 from anfc_jax.jsonio import dump_json
 from anfc_jax.sweep.config import SweepConfig, config_hash, diff_keys
 
@@ -48,40 +46,6 @@ def require_pyarrow() -> Any:
             'format = "npz" in the sweep config)'
         ) from None
     return pq
-
-
-@contextlib.contextmanager
-def atomic_file(path: Path, tag: str = "") -> Iterator[IO[bytes]]:
-    """Open a temporary file beside `path`; on success fsync it and rename it to `path`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".tmp{tag}-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            yield f
-            f.flush()
-            os.fchmod(f.fileno(), 0o666 & ~_umask())  # mkstemp makes 0600; use the usual mode
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(path.parent)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _fsync_dir(d: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(d, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 def write_json(path: Path, obj: Any) -> None:

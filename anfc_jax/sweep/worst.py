@@ -18,10 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax._pytree import cast_floats
+from anfc_jax.atomic import atomic_file
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.sim import rollout
 from anfc_jax.sweep.config import SweepConfig
-from anfc_jax.sweep.store import atomic_file
 
 
 def worst_rows(table: dict[str, np.ndarray], label: str, metric: str, k: int) -> np.ndarray:

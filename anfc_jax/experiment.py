@@ -261,13 +261,13 @@ def resolve_gains(key: str, controller: str, value: Any, root: Path) -> tuple[An
 
 
 def field_names(sc: Any) -> tuple[str, ...]:
-    """The dotted names of a Scenario's array fields (``mass_factor``, ``arm.l2``, ...)."""
+    """The dotted names of a Scenario's array fields ("mass_factor", "arm.l2", ...)."""
     leaves = jax.tree_util.tree_flatten_with_path(sc)[0]
     return tuple(".".join(str(getattr(k, "name", k)) for k in path) for path, _ in leaves)
 
 
 def set_fields(sc: Any, values: Mapping[str, Any], *, validate: bool = False) -> Any:
-    """`sc` with each named field (dotted, e.g. ``surface.stiffness``) set to its value.
+    """`sc` with each named field (dotted, e.g. "surface.stiffness") set to its value.
 
     A value's axes line up with the leading axes of the field, and it is broadcast over the
     rest: a scalar fills a field, a (B,) column fills a batched field row by row, and a vector

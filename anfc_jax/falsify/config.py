@@ -247,8 +247,9 @@ def _search(f: dict[str, Any]) -> SearchSettings:
         restart_steps=check_int("config.falsify.restart_steps", f["restart_steps"], 1, 10**6),
         elite=check_float("config.falsify.elite", f["elite"], 0.0, 1.0, lo_open=True),
         subset_n=check_int("config.falsify.subset_n", f["subset_n"], 10, 10**7),
-        subset_p0=check_float("config.falsify.subset_p0", f["subset_p0"], 0.0, 0.5,
-                              lo_open=True),  # fmt: skip
+        subset_p0=check_float(
+            "config.falsify.subset_p0", f["subset_p0"], 0.0, 0.5, lo_open=True
+        ),  # fmt: skip
         pool=check_int("config.falsify.pool", f["pool"], 1, 10**7),
         kappa=check_float("config.falsify.kappa", f["kappa"], 0.0, 1e6),
     )

@@ -220,16 +220,12 @@ def run_multistart(ev: Evaluator, logs: list[TrialLog], rngs: list[np.random.Gen
         if not any(len(a) for a in asks):
             return
         values = _forward_round(ev, logs, asks, "screen")
-        live = [i for i, (a, log) in enumerate(zip(asks, logs, strict=True))
-                if len(a) >= k and _room(log, budget, g_cost) >= k]  # fmt: skip
-        if not live:
-            continue
+        live = [i for i, a in enumerate(asks) if len(a) >= k]
         u = np.concatenate([asks[i][np.argsort(values[i], kind="stable")[:k]] for i in live])
         state = opt.init(u)
         for _ in range(s.restart_steps):
-            live_now = [j for j, i in enumerate(live) if _room(logs[i], budget, g_cost) >= k]
-            if len(live_now) < len(live):
-                break  # a trial ran out: stop this cycle for all, in lockstep
+            if not live or any(_room(logs[i], budget, g_cost) < k for i in live):
+                return  # the end (so that a run at a smaller budget is a prefix of this one)
             rho, g, m = ev.value_and_grad(u)
             parts = zip(live, _split(rho, [k] * len(live)), _split(m, [k] * len(live)), strict=True)
             for j, (i, r, mm) in enumerate(parts):

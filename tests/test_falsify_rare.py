@@ -1,0 +1,175 @@
+"""Methods for rare failures: a planted needle found by the default method, subset simulation
+against a known probability, every new method deterministic per seed and resumable.
+
+The search tests run the methods on analytic objectives through a stand-in evaluator (no
+simulation, nothing compiled); one search on the small real problem of tests/test_falsify.py
+(0.2 s horizon, tile 8, the same compiled programs) checks resume through `find_worst`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from anfc_jax.falsify import find_worst, load_config
+from anfc_jax.falsify.config import DEFAULT_METHODS, RARE_METHODS
+from anfc_jax.falsify.methods import run_trials
+from anfc_jax.falsify.rare import subset_simulation, vertex_sequence
+from anfc_jax.sweep.store import read_table
+
+
+class _Box:
+    def __init__(self, d: int) -> None:
+        self.dim = d
+        self.gradient_mask = np.ones(d, bool)
+
+
+class Needle:
+    """An evaluator of an analytic margin on [0, 1]^d: a bowl whose smallest value (0.3, no
+    violation) is at the corner u = 1, and a narrow dip around c, far from it, below 0 only
+    within about 0.1 of c (a failure probability of about 2e-4 for d = 4)."""
+
+    def __init__(self, d: int = 4) -> None:
+        self.box = _Box(d)
+        self.c = np.array([0.25, 0.7, 0.3, 0.6, 0.4, 0.5][:d])
+
+    def f(self, u: np.ndarray) -> np.ndarray:
+        bowl = 0.3 + 0.7 * np.mean((u - 1) ** 2, -1)
+        return bowl - 0.6 * np.exp(-np.sum((u - self.c) ** 2, -1) / (2 * 0.15**2))
+
+    def forward(self, u: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        u = np.asarray(u, float).reshape(-1, self.box.dim)
+        return self.f(u), {"m": u.sum(1)}
+
+    def value_and_grad(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+        u = np.asarray(u, float).reshape(-1, self.box.dim)
+        e = np.eye(self.box.dim) * 1e-6
+        g = np.stack([(self.f(u + e[j]) - self.f(u - e[j])) / 2e-6 for j in range(len(e))], 1)
+        return self.f(u), g, {"m": u.sum(1)}
+
+
+def _settings(**falsify):
+    space = {"mass_factor": {"dist": "uniform", "low": 0.5, "high": 1.0}}
+    return load_config({"space": space, "falsify": {"grad_cost": 2.0, **falsify}}).search
+
+
+def _first_hits(logs) -> np.ndarray:
+    out = []
+    for log in logs:
+        rho, sims = np.concatenate(log.rho), np.cumsum(np.concatenate(log.cost))
+        hit = np.nonzero(rho < 0)[0]
+        out.append(sims[hit[0]] if len(hit) else np.inf)
+    return np.array(out)
+
+
+def test_default_is_the_portfolio():
+    assert DEFAULT_METHODS == ("portfolio",)
+    assert _settings().methods == ("portfolio",)
+
+
+def test_planted_needle_found_by_the_default_not_by_sampling():
+    ev, s = Needle(), _settings()
+    u = np.random.default_rng(0).random((200_000, 4))
+    p = float(np.mean(ev.f(u) < 0))
+    assert 5e-5 < p < 5e-4  # rare: uniform sampling at 300 plants succeeds in < 15% of trials
+    default = _first_hits(run_trials(ev, "portfolio", list(range(10)), s, 300))
+    assert np.mean(default <= 300) >= 0.7, default
+    sampled = _first_hits(run_trials(ev, "random", list(range(10)), s, 300))
+    assert np.mean(sampled <= 300) <= 0.2, sampled
+    # the local searches from the centre are drawn to the bowl's minimum, not the dip
+    assert np.mean(_first_hits(run_trials(ev, "cmaes", list(range(10)), s, 300)) <= 300) < 0.5
+
+
+def test_corner_pocket_found_by_vertex_screening():
+    """A failure only within 0.15 of one corner (probability ~5e-4 in 4-D) is among the first
+    16 points of the vertex screen."""
+    corner = np.array([0.0, 1.0, 0.0, 1.0])
+
+    class Corner(Needle):
+        def f(self, u):
+            return np.sqrt(np.sum((u - corner) ** 2, -1)) - 0.15 + 0.01 * u.sum(-1)
+
+    hits = _first_hits(run_trials(Corner(), "vertex", list(range(5)), _settings(), 40))
+    assert np.all(hits <= 16), hits
+    seq = vertex_sequence(3, np.random.default_rng(0), 64)
+    assert len(seq) == 8 + 6 and len(np.unique(seq[:8], axis=0)) == 8
+
+
+@pytest.mark.parametrize("method", RARE_METHODS)
+def test_deterministic_and_independent_of_its_group(method):
+    """Each trial depends only on (seed, trial, method): the same twice, the same alone as in a
+    group of trials run in lockstep (what makes a resumed search equal an uninterrupted one),
+    and spends exactly its budget or less."""
+    ev, s = Needle(), _settings(subset_n=50)
+    a = run_trials(ev, method, [0, 1, 2], s, 120)
+    b = run_trials(ev, method, [0, 1, 2], s, 120)
+    alone = run_trials(ev, method, [1], s, 120)
+    for x, y in ((a[1], b[1]), (a[1], alone[0])):
+        np.testing.assert_array_equal(np.concatenate(x.u), np.concatenate(y.u))
+        np.testing.assert_array_equal(np.concatenate(x.rho), np.concatenate(y.rho))
+    assert all(lg.used <= 120 + 1e-9 for lg in a)
+    assert a[0].used >= 120 - 2 * s.grad_cost * s.starts
+    other = run_trials(ev, method, [1], _settings(seed=1, subset_n=50), 120)
+    assert not np.array_equal(np.concatenate(other[0].u), np.concatenate(alone[0].u))
+    # anytime: a smaller budget is a prefix of a larger one
+    short = run_trials(ev, method, [1], s, 60)
+    n = len(np.concatenate(short[0].u))
+    m = min(n, len(np.concatenate(alone[0].u)))
+    np.testing.assert_array_equal(np.concatenate(short[0].u)[:m], np.concatenate(alone[0].u)[:m])
+
+
+def test_subset_simulation_covers_a_known_probability():
+    """P(sum of d standard normals > t sqrt(d)) = 1 - Phi(t), here 1e-4 in 10-D."""
+    d, t = 10, float(norm.isf(1e-4))
+
+    def g(u):
+        return t - norm.ppf(u).sum(1) / math.sqrt(d)
+
+    est = subset_simulation(g, d, n=1000, p0=0.1, runs=4, seed=0)
+    assert est["low"] <= 1e-4 <= est["high"], est
+    assert 0.5e-4 < est["p"] < 2e-4 and est["cov"] < 0.5
+    # 4 or 5 levels of 1000 (the first) and 900 new samples: < 20,000 evaluations where plain
+    # Monte Carlo needs 1e6 for a CoV of 10%
+    assert all(r["levels"] in (4, 5) for r in est["per_run"])
+    assert est["evaluations"] == sum(r["evaluations"] for r in est["per_run"]) < 20_000
+    # a probability of about 0.5 is estimated at level 0 by plain sampling
+    half = subset_simulation(lambda u: u[:, 0] - 0.5, 2, n=1000, runs=2, seed=1)
+    assert half["per_run"][0]["levels"] == 1 and half["low"] < 0.5 < half["high"]
+
+
+def test_bad_rare_settings_name_the_key():
+    with pytest.raises(ValueError, match="falsify.subset_p0"):
+        _settings(subset_p0=0.3)
+    with pytest.raises(ValueError, match="falsify.elite"):
+        _settings(elite=0.0)
+    with pytest.raises(ValueError, match="falsify.methods"):
+        _settings(methods=["anneal"])
+
+
+def test_resumed_rare_search_equals_uninterrupted(tmp_path):
+    """The new methods through `find_worst` on the small real problem of test_falsify.py,
+    interrupted after three groups and resumed: the same rows."""
+    from tests.test_falsify import CONFIG
+
+    cfg = {**CONFIG, "falsify": {**CONFIG["falsify"], "methods": list(RARE_METHODS),
+                                 "budget": 20, "subset_n": 10, "vertices": 4}}  # fmt: skip
+    cfg = load_config(cfg)
+    full = find_worst(cfg, tmp_path / "a", witnesses=False)
+    assert set(full["methods"]) == set(RARE_METHODS)
+    seen = []
+
+    def crash(method, group):
+        seen.append((method, group))
+        if len(seen) == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        find_worst(cfg, tmp_path / "b", witnesses=False, on_group=crash)
+    find_worst(cfg, tmp_path / "b", resume=True, witnesses=False)
+    a = read_table(tmp_path / "a" / "evaluations.parquet")
+    b = read_table(tmp_path / "b" / "evaluations.parquet")
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)

@@ -26,6 +26,7 @@ from anfc_jax.frame import Framed, check_surface_frame, desired_point, driver, p
 from anfc_jax.metrics import MetricsAccumulator, finalize_metrics, init_metrics, update_metrics
 from anfc_jax.paths import reference
 from anfc_jax.plant import (
+    RUNAWAY,
     Contact,
     PlantState,
     cartesian_energy,
@@ -49,6 +50,11 @@ LOSS_TERMS = (
     "mean_square_torque",
     "mean_square_contact_gap",
 )
+# Beside them, the smooth runaway measure a diverging plant's surrogate loss pulls on
+# (``loss.divergence = "barrier"``, `anfc_jax.tune.loss`): the mean over all steps of
+# rho = max((rate / limit)^2, (penetration / limit)^2, (|tau| / limit)^2) against `RUNAWAY`,
+# rho < 1 while the plant lives, and 1 for every step from its divergence on.
+RUNAWAY_MEASURE = "runaway_measure"
 
 
 class Carry(NamedTuple):
@@ -71,6 +77,19 @@ def loss_step(loss: tuple, counted: Array, pos_sq: Array, force_err: Array, tau:
     gap = stiffness * jnp.maximum(height, 0.0)
     terms = (pos_sq, force_err * force_err, tau_sq, gap * gap)
     return tuple(e + jnp.where(counted, v, 0.0) for e, v in zip(loss, terms, strict=True))
+
+
+def runaway_step(total: Array, alive: Array, qd: Vec3, height: Array, tau_max: Array) -> Array:
+    """Add one step's rho (see `RUNAWAY_MEASURE`) to `total`: the step's value while `alive`,
+    else 1. The inputs are zeroed first where not alive, so that a runaway state's huge or
+    non-finite values reach neither the sum nor its gradient."""
+    rate = functools.reduce(jnp.maximum, [jnp.abs(a) for a in qd])
+    pen = jnp.maximum(-height, 0.0)
+    terms = [
+        (jnp.where(alive, v, 0.0) / RUNAWAY[name]) ** 2
+        for v, name in ((rate, "joint_rate"), (pen, "penetration"), (tau_max, "torque"))
+    ]
+    return total + jnp.where(alive, functools.reduce(jnp.maximum, terms), 1.0)
 
 
 def record_step(kind: ControllerKind, cstate: Any, gains: Any, cmd: Command, con: Contact,
@@ -221,7 +240,7 @@ def rollout(
             return tree
         return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, bshape), tree)
 
-    loss0 = batched((jnp.zeros((), dtype),) * len(LOSS_TERMS)) if loss_terms else ()
+    loss0 = batched((jnp.zeros((), dtype),) * (len(LOSS_TERMS) + 1)) if loss_terms else ()
     chain_step, chain0 = None, None
     if not (sc.sensors.ideal and sc.actuators.ideal):  # real sensors and actuators
         chain_step, chain0 = make_chain(sc, impl, gains, dt, key, noisy, record, bshape, dtype)
@@ -249,6 +268,7 @@ def rollout(
         plant_new = integrate(integrator, arm_t, surf_t, plant, tau, dt, con)
 
         ok, tau_max = runaway_check(cmd.tau, plant_new.qd, con.height())
+        tau_checked = tau_max
         if chain_step is not None:  # the runaway check on the command, the peak on the applied
             tau_max = functools.reduce(jnp.maximum, [jnp.abs(a) for a in tau])
             cmd = cmd._replace(tau=tau)
@@ -271,8 +291,10 @@ def rollout(
         loss = carry.loss
         if loss_terms:
             counted = acc_new.alive & (t >= transient)  # the metrics' window
-            loss = loss_step(loss, counted, pos_sq, force_err, cmd.tau, con.height(),
+            loss = loss_step(loss[:-1], counted, pos_sq, force_err, cmd.tau, con.height(),
                              surf_t.stiffness)  # fmt: skip
+            loss = loss + (runaway_step(carry.loss[-1], acc_new.alive, plant_new.qd,
+                                        con.height(), tau_checked),)  # fmt: skip
         out = None
         if record:
             out = record_step(kind, cstate, gains, cmd, con, reading, ref, arm_t, surf_t,
@@ -284,8 +306,10 @@ def rollout(
         records = jax.tree_util.tree_map(lambda r: jnp.moveaxis(r, 0, 1), records)
     metrics = finalize_metrics(carry.acc)
     n_window = jnp.maximum(carry.acc.n_window, 1.0)
-    for name, total in zip(LOSS_TERMS if loss_terms else (), carry.loss, strict=True):
+    for name, total in zip(LOSS_TERMS if loss_terms else (), carry.loss[:-1], strict=True):
         metrics[name] = total / n_window
+    if loss_terms:
+        metrics[RUNAWAY_MEASURE] = carry.loss[-1] / n_steps
     return metrics, records
 
 

@@ -111,6 +111,8 @@ class TuneConfig:
         # keys added with min-max tuning leave the hash of every earlier config unchanged
         if train["loss"].get("objective") is None:
             train["loss"] = {k: v for k, v in train["loss"].items() if k != "objective"}
+        if train["loss"].get("divergence") == "mask":  # likewise the divergence surrogate's
+            train["loss"] = {k: v for k, v in train["loss"].items() if k != "divergence"}
         if self.minmax is None:
             train.pop("minmax", None)
         text = json.dumps(train, sort_keys=True, default=str)

@@ -4,7 +4,9 @@ Per plant (one scenario of the batch), over the steps with t >= transient:
   L = w_x <|x - x_d|^2> + w_f <(f_e - f_d)^2> + w_tau <|tau|^2> + w_c <(k_e max(0, x3))^2>
 with w_x in 1/m^2, w_f in 1/N^2, w_tau in 1/(N m)^2, w_c in 1/N^2 (the defaults make a plant at
 the paper-case thresholds, 5 mm and 0.5 N, cost 1 + 1). A diverged plant costs the finite
-`divergence_penalty` with zero gradient, so one bad plant does not poison the batch. The batch
+`divergence_penalty` with zero gradient (``divergence = "mask"``), so one bad plant does not
+poison the batch, or, with ``divergence = "barrier"``, a surrogate between half the penalty and
+the penalty whose gradient pulls the gains away from the runaway (`LossSpec`). The batch
 loss is the mean of L, or its CVaR at level alpha (the mean of the worst ceil((1 - alpha) B)).
 With ``objective = "worst_case"`` (min-max tuning, `anfc_jax.tune.minmax`) the batch is the
 random training plants plus a pool of adversarial plants found by a worst-case search, the pool's
@@ -36,6 +38,7 @@ import jax.numpy as jnp
 
 from anfc_jax.batching import map_members
 from anfc_jax.controllers import Gains
+from anfc_jax.loop import RUNAWAY_MEASURE
 from anfc_jax.scenario import Scenario
 from anfc_jax.tune.closed_loop import LOSS_TERMS, REMATS, closed_loop_metrics
 from anfc_jax.tune.params import ParamSpace
@@ -43,6 +46,7 @@ from anfc_jax.tune.params import ParamSpace
 Array = jax.Array
 
 GRAD_MODES = ("reverse", "forward")
+DIVERGENCES = ("mask", "barrier")
 OBJECTIVES = ("mean", "cvar", "worst_case")
 
 
@@ -54,7 +58,15 @@ class LossSpec:
       position_weight: w_x (1/m^2). force_weight: w_f (1/N^2).
       torque_weight: w_tau (1/(N m)^2). contact_weight: w_c (1/N^2).
       cvar_alpha: 0 is the batch mean; in (0, 1) the CVaR (mean of the worst 1 - alpha).
-      divergence_penalty: loss of a diverged plant (dimensionless, zero gradient).
+      divergence_penalty: loss of a diverged plant (dimensionless).
+      divergence: what a diverged plant's loss is: "mask" (the default, as before this key
+        existed: the penalty, with zero gradient, so the plant pulls nothing) or "barrier"
+        (penalty (1 + B) / 2, B in [0, 1] the runaway measure `loop.RUNAWAY_MEASURE`: the mean
+        over all steps of the state's squared distance to the `RUNAWAY` limits, 1 for each
+        step from the divergence on, so B also grows the earlier it came; its gradient pulls
+        the gains away from the runaway; it grows like the runaway itself, so a diverged
+        plant's gradient is rescaled to the largest live plant's norm: only its direction
+        counts). The default keeps every earlier config's results and hash.
       smooth_width: added to the boundary layer of sgn(s) in training (m/s).
       objective: None (the default: "cvar" if cvar_alpha > 0, else "mean", as before this key
         existed), "mean" (needs cvar_alpha = 0), "cvar" (needs cvar_alpha > 0) or "worst_case"
@@ -70,8 +82,14 @@ class LossSpec:
     divergence_penalty: float = 1.0e4
     smooth_width: float = 0.005
     objective: str | None = None
+    divergence: str = "mask"
 
     def __post_init__(self) -> None:
+        if self.divergence not in DIVERGENCES:
+            raise ValueError(
+                f"loss.divergence = {self.divergence!r} is unknown: allowed "
+                f"{', '.join(DIVERGENCES)}"
+            )
         if self.objective is not None and self.objective not in OBJECTIVES:
             raise ValueError(
                 f"loss.objective = {self.objective!r} is unknown: allowed {', '.join(OBJECTIVES)}"
@@ -205,9 +223,14 @@ def plant_loss(
     weights = (loss.position_weight, loss.force_weight, loss.torque_weight, loss.contact_weight)
     value = sum(w * m[name] for w, name in zip(weights, LOSS_TERMS, strict=True))
     bad = m["diverged"] | ~jnp.isfinite(value)
-    value = jnp.where(
-        bad, jax.lax.stop_gradient(jnp.asarray(loss.divergence_penalty, value.dtype)), value
-    )
+    penalty = jnp.asarray(loss.divergence_penalty, value.dtype)
+    value = jnp.where(bad, jax.lax.stop_gradient(penalty), value)
+    if loss.divergence == "barrier":  # a diverged plant pulls on its runaway measure
+        runaway = m[RUNAWAY_MEASURE]
+        pull = m["diverged"] & jnp.isfinite(runaway)
+        surrogate = penalty * 0.5 * (1.0 + jnp.minimum(jnp.where(pull, runaway, 1.0), 1.0))
+        value = jnp.where(pull, surrogate, value)
+        bad = bad & ~pull
     return value, {"diverged": m["diverged"], "bad": bad}
 
 
@@ -280,6 +303,25 @@ def per_plant_value_and_grad(
     return map_members(one, (sc, keys), u, base, tile=grad_tile() if tile is None else tile)
 
 
+def _norms(grads: Array) -> Array:
+    """Each row's Euclidean norm, scaled first so that rows of 1e20 do not overflow float32."""
+    scale = jnp.max(jnp.abs(grads), axis=-1)
+    safe = jnp.where(scale > 0, scale, 1.0)
+    return scale * jnp.sqrt(jnp.sum((grads / safe[:, None]) ** 2, axis=-1))
+
+
+def _bound_pulls(grads: Array, pulled: Array, live: Array) -> Array:
+    """The diverged plants' gradients (rows `pulled`) rescaled to the largest norm of a live
+    plant's (1 if none lives): the barrier's gradient through a runaway grows like the runaway
+    itself (1e20 is common), so only its direction is kept, pulling as hard as the hardest
+    live plant. The step is then not the surrogate's exact gradient (as with `plant_clip`)."""
+    norms = _norms(grads)
+    top = jnp.max(jnp.where(live, norms, 0.0))
+    cap = jnp.where(top > 0, top, 1.0)
+    factor = jnp.where(pulled & (norms > 0), cap / jnp.where(norms > 0, norms, 1.0), 1.0)
+    return grads * factor[:, None]
+
+
 @functools.partial(jax.jit, static_argnames=("space", "loss", "sim", "grad"))
 def batch_value_and_grad(
     u: Array,
@@ -314,6 +356,8 @@ def batch_value_and_grad(
         masked, diverged = masked & valid, diverged & valid
     drop = masked if valid is None else masked | ~valid
     grads = jnp.where(drop[:, None], 0.0, grads)
+    if loss.divergence == "barrier":
+        grads = _bound_pulls(grads, diverged & ~drop, ~drop & ~diverged)
     if grad.plant_clip > 0:
         norms = jnp.sqrt(jnp.sum(grads * grads, axis=-1))
         live = jnp.where(drop, jnp.nan, norms)

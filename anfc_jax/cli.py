@@ -10,7 +10,7 @@ import os
 import sys
 from pathlib import Path
 
-from anfc_jax import xla_flags
+from anfc_jax import export_cache, xla_flags
 
 # Modules that provide subcommands, in the order `anfc --help` lists them.
 SUBCOMMAND_MODULES = (
@@ -37,8 +37,6 @@ def enable_compilation_cache(cache_dir: Path | None) -> None:
     the cache of exported closed-loop programs (`anfc_jax.export_cache`, in `cache_dir/exports`)
     so that it does not trace and lower them again either."""
     import jax
-
-    from anfc_jax import export_cache
 
     if cache_dir is None:
         return

@@ -37,6 +37,7 @@ from anfc_jax.paths import (
     fourier_from_waypoints,
     path_points,
     path_radius_range,
+    start_point,
 )
 from anfc_jax.sensors import SensorModel
 from anfc_jax.surface import SurfaceParams, nominal_surface, surface_fields, surface_over_points
@@ -153,8 +154,6 @@ class Scenario:
         model errors `tilt_error`, `radius_error`, `offset_error`, anchored at the path's start
         (`anfc_jax.paths.start_point`; `anfc_jax.surface.nominal_surface`). The flat default:
         the surface itself."""
-        from anfc_jax.paths import start_point
-
         start = start_point(self)
         return nominal_surface(self.surface, start, self.tilt_error, self.radius_error,
                                self.offset_error)  # fmt: skip

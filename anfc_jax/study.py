@@ -23,6 +23,7 @@ from anfc_jax.controllers import Gains, registry
 from anfc_jax.gains_io import load_gains
 from anfc_jax.jsonio import dump_json
 from anfc_jax.metrics import METRIC_NAMES
+from anfc_jax.plots import comparison_figure, member, scenario_figure
 from anfc_jax.scenario import PAPER_CASES, paper_scenario, stack_scenarios
 from anfc_jax.sim import INTEGRATORS, Trajectory, simulate_batch
 
@@ -138,8 +139,6 @@ def write_table(rows: list[dict[str, Any]], out: Path) -> None:
 
 def write_figures(trajs: dict[str, Trajectory], cases: tuple[str, ...], out: Path) -> None:
     """One 3x3 PNG per case and controller, and one comparison PNG per case."""
-    from anfc_jax.plots import comparison_figure, member, scenario_figure
-
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     for i, case in enumerate(cases):

@@ -17,9 +17,10 @@ Python::
     doc = run_compare(parse_entries("anfc,ctm"), [PaperPart(("nominal", "mass"))], "runs/c")
 """
 
+import importlib
+from typing import Any
+
 from anfc_jax.compare.entries import Entry, parse_entries, parse_entry, resolve_controller
-from anfc_jax.compare.parts import MonteCarloPart, PaperPart, WorstPart
-from anfc_jax.compare.run import run_compare
 
 __all__ = [
     "Entry",
@@ -31,3 +32,20 @@ __all__ = [
     "resolve_controller",
     "run_compare",
 ]
+
+
+# The parts and the runner load on first use, so that `anfc` (which imports every
+# subcommand's module to build its parser, this package's `cli` among them) does not load the
+# sweep and falsify machinery and their optional dependencies (scipy) at start-up.
+_LAZY = {
+    "MonteCarloPart": "anfc_jax.compare.parts",
+    "PaperPart": "anfc_jax.compare.parts",
+    "WorstPart": "anfc_jax.compare.parts",
+    "run_compare": "anfc_jax.compare.run",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(name)

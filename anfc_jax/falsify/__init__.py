@@ -26,14 +26,14 @@ Python::
 CLI: ``anfc falsify CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...] [--margin]``.
 """
 
+import importlib
+from typing import Any
+
 from anfc_jax.falsify.box import BLACK_BOX_FIELDS, Box, box_from_space
 from anfc_jax.falsify.config import METHODS, FalsifyConfig, load_config
 from anfc_jax.falsify.evaluate import Evaluator
-from anfc_jax.falsify.margin import NOT_A_PROOF, robustness_margin
-from anfc_jax.falsify.methods import CMAES
 from anfc_jax.falsify.objective import GRADIENT_METRICS, OBJECTIVES, Spec, spec_margin
 from anfc_jax.falsify.report import resimulate
-from anfc_jax.falsify.run import find_worst, make_evaluator, summarise
 
 __all__ = [
     "BLACK_BOX_FIELDS",
@@ -55,3 +55,21 @@ __all__ = [
     "robustness_margin",
     "summarise",
 ]
+
+# The search methods (and every module built on them) load on first use, so that `anfc`
+# (which imports every subcommand's module to build its parser, this package's `cli` among
+# them) does not load scipy at start-up.
+_LAZY = {
+    "CMAES": "methods",
+    "NOT_A_PROOF": "margin",
+    "robustness_margin": "margin",
+    "find_worst": "run",
+    "make_evaluator": "run",
+    "summarise": "run",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"anfc_jax.falsify.{_LAZY[name]}"), name)
+    raise AttributeError(name)

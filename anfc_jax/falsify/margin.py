@@ -26,6 +26,10 @@ import numpy as np
 from anfc_jax.falsify.box import Box, check_nominal_inside
 from anfc_jax.falsify.config import FalsifyConfig, load_config
 from anfc_jax.falsify.methods import run_trials
+from anfc_jax.falsify.report import resimulate, save_witness
+from anfc_jax.falsify.run import make_evaluator
+from anfc_jax.plots import member, scenario_figure
+from anfc_jax.sweep.store import write_json
 
 NOT_A_PROOF = (
     "a bound found by search, not a proof: the search found no violation for alpha <= "
@@ -54,8 +58,6 @@ def _check_scaled(cfg: FalsifyConfig, box: Box, where: str) -> None:
 
 
 def _search(cfg: FalsifyConfig, box: Box) -> dict[str, Any]:
-    from anfc_jax.falsify.run import make_evaluator
-
     ev = make_evaluator(cfg, box)
     s = dataclasses.replace(cfg.search, seed=cfg.search.seed)
     log = run_trials(ev, cfg.margin.method, [0], s, cfg.margin.budget)[0]
@@ -101,7 +103,6 @@ def robustness_margin(
     check_nominal_inside(cfg.box)
     mg = cfg.margin
     _check_scaled(cfg, cfg.box.scaled(mg.alpha_max), f"config.margin.alpha_max = {mg.alpha_max:g}")
-    from anfc_jax.falsify.run import make_evaluator
 
     history: list[dict[str, Any]] = []
 
@@ -174,10 +175,6 @@ def robustness_margin(
 
 
 def _write(cfg: FalsifyConfig, out: dict[str, Any], witness: Any, root: Path) -> None:
-    from anfc_jax.falsify.report import resimulate, save_witness
-    from anfc_jax.plots import member, scenario_figure
-    from anfc_jax.sweep.store import write_json
-
     root.mkdir(parents=True, exist_ok=True)
     if witness is not None:
         box, res = witness

@@ -16,6 +16,7 @@ from anfc_jax.falsify.box import BLACK_BOX_FIELDS, Box
 from anfc_jax.falsify.config import FalsifyConfig
 from anfc_jax.falsify.objective import GRADIENT_METRICS, spec_margin
 from anfc_jax.metrics import METRIC_NAMES
+from anfc_jax.plots import file_subplots, member, scenario_figure
 from anfc_jax.scenario import Scenario
 from anfc_jax.sim import simulate_batch
 
@@ -55,8 +56,6 @@ def _u_of(table: dict[str, np.ndarray], names: tuple[str, ...], rows: np.ndarray
 
 def save_witness(path: Path, traj: Any, i: int, extra: dict[str, Any]) -> None:
     """Member i of a batched trajectory (and `extra` arrays) to an NPZ, atomically."""
-    from anfc_jax.plots import member
-
     tr = member(traj, i)
     arrays = {k: np.asarray(v) for k, v in vars(tr).items() if v is not None and k != "metrics"}
     for k, v in tr.metrics.items():
@@ -72,8 +71,6 @@ def write_witnesses(cfg: FalsifyConfig, table: dict[str, np.ndarray], summary: d
 
     Adds ``resim_objective`` (rho of the re-simulation) to each method's summary.
     """
-    from anfc_jax.plots import member, scenario_figure
-
     out.mkdir(parents=True, exist_ok=True)
     methods = list(summary["methods"])
     rows = []
@@ -113,8 +110,6 @@ def best_so_far(table: dict[str, np.ndarray], method: str, grid: np.ndarray) -> 
 def best_value_figure(table: dict[str, np.ndarray], methods: list[str], budget: int,
                       path: Path) -> Path:  # fmt: skip
     """Median (and quartiles over trials) of the best rho found against simulations spent."""
-    from anfc_jax.plots import file_subplots
-
     grid = np.unique(np.round(np.geomspace(1, budget, 200)))
     fig, ax = file_subplots(1, 1, figsize=(7, 4.5))
     for m in methods:

@@ -39,6 +39,8 @@ from anfc_jax.sweep.space import ParameterSpace, allowed_names
 __all__ = ["ParameterSpace", "allowed_names", "load_config", "run_sweep", "write_report"]
 
 
+# The runner, the config loader and the report load on first use, so that `anfc` (which imports
+# every subcommand's module to build its parser, this package's `cli` among them) stays quick.
 def __getattr__(name: str) -> Any:
     if name == "run_sweep":
         from anfc_jax.sweep.run import run_sweep

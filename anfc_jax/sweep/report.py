@@ -19,6 +19,7 @@ is below its bound (default RMS force error < 1 N and RMS position error < 1 cm)
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -26,8 +27,11 @@ from typing import Any
 import numpy as np
 
 from anfc_jax.atomic import atomic_file
+from anfc_jax.gains_io import gains_from_dict
 from anfc_jax.jsonio import nan_for_null
+from anfc_jax.plots import file_subplots
 from anfc_jax.sweep import stats as st_
+from anfc_jax.sweep.config import load_config
 from anfc_jax.sweep.store import read_table, write_json
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
@@ -123,8 +127,6 @@ def influence(
 
 def _plots(table, factors, controllers, success, ok, infl, out: Path) -> list[str]:
     import matplotlib
-
-    from anfc_jax.plots import file_subplots
 
     made = []
     colors = {c: f"C{i}" for i, c in enumerate(controllers)}
@@ -345,10 +347,6 @@ def write_report(
 
 def config_from_manifest(manifest: dict[str, Any]) -> Any:
     """The `SweepConfig` a manifest records (gains by value, so no gains file is needed)."""
-    import dataclasses
-
-    from anfc_jax.gains_io import gains_from_dict
-    from anfc_jax.sweep.config import load_config
 
     raw = dict(manifest["config"])
     ctrls = raw.pop("controllers")
@@ -595,7 +593,6 @@ def _tornado(extra: dict[str, Any], out: Path) -> list[str]:
     """Bars of S1 and ST (whiskers: intervals) per factor, DGSM bounds as diamonds."""
     if "sobol" not in extra or not extra["sobol_factors"]:
         return []
-    from anfc_jax.plots import file_subplots
 
     outputs = ("failure", "log10 rms_position_error", "log10 rms_force_error")
     panels = [

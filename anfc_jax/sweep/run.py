@@ -32,11 +32,13 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from anfc_jax import __version__
 from anfc_jax._pytree import cast_floats
 from anfc_jax.experiment import progress
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.sim import rollout
 from anfc_jax.sweep.config import SweepConfig, load_config
+from anfc_jax.sweep.report import write_report
 from anfc_jax.sweep.store import (
     SweepStore,
     concat_tables,
@@ -180,8 +182,6 @@ def run_sweep(
       installed, else a dict of numpy arrays. With several processes, process 0 returns every
       row and the others their own.
     """
-    from anfc_jax import __version__
-
     t_start = time.perf_counter()
     cfg = load_config(config, overrides)
     if cfg.dtype == "float64" and not jax.config.jax_enable_x64:
@@ -283,8 +283,6 @@ def run_sweep(
         },
     )
     if cfg.report:
-        from anfc_jax.sweep.report import write_report
-
         write_report(store.root)
     return _as_frame(table)
 

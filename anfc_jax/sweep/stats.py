@@ -32,10 +32,15 @@ import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from anfc_jax._pytree import cast_floats
 from anfc_jax.experiment import set_fields
 from anfc_jax.metrics import METRIC_NAMES
+from anfc_jax.sim import rollout
+from anfc_jax.sweep.space import ParameterSpace
 
 __all__ = [
     "INTERVAL_METHODS",
@@ -602,10 +607,6 @@ def _program(kind: str, n_steps: int, integrator: str, noisy: bool, names: tuple
     key = (kind, n_steps, integrator, noisy, names, smooth)
     if key in _PROGRAMS:
         return _PROGRAMS[key]
-    import jax
-    import jax.numpy as jnp
-
-    from anfc_jax.sim import rollout
 
     def run(x, sc, gains, keys, dt, transient):
         def obj(x):
@@ -649,11 +650,6 @@ def metric_gradients(
       ``y`` (B, M) log10 RMS errors (log10 m, log10 N), ``grad`` (B, M, d) their gradients
       (per unit of each factor), ``diverged`` (B,).
     """
-    import jax
-    import jax.numpy as jnp
-
-    from anfc_jax._pytree import cast_floats
-
     spec = cfg.controllers[0] if label is None else {s.label: s for s in cfg.controllers}[label]
     for m in metrics:
         if m not in SMOOTH:
@@ -771,8 +767,6 @@ def _boot_mean_square(g: np.ndarray, level: float, n_boot: int = 500) -> np.ndar
 
 def space_of(config: Mapping[str, Any]) -> Any:
     """The `ParameterSpace` of a canonical config (a manifest's ``config``)."""
-    from anfc_jax.sweep.space import ParameterSpace
-
     return ParameterSpace.from_dict(config["space"], n=config["n"])
 
 

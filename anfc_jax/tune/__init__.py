@@ -9,13 +9,8 @@ is the batch loss and its gradient (reverse mode with checkpointed segments, or 
 current gains feeds a pool of adversarial plants that each step trains on with the batch.
 """
 
-from anfc_jax.tune.closed_loop import closed_loop_metrics
-from anfc_jax.tune.config import TuneConfig, build_config, load_config
-from anfc_jax.tune.evaluate import batch_metrics, evaluate_run
-from anfc_jax.tune.loop import tune
-from anfc_jax.tune.loss import GradSpec, LossSpec, SimSpec, batch_value_and_grad, tracking_cost
-from anfc_jax.tune.params import ParamSpace, ParamSpec
-from anfc_jax.tune.run import run_tuning
+import importlib
+from typing import Any
 
 __all__ = [
     "GradSpec",
@@ -34,3 +29,30 @@ __all__ = [
     "tracking_cost",
     "tune",
 ]
+
+# Each name loads its module on first use, so that `anfc` (which imports every subcommand's
+# module to build its parser, this package's `cli` among them) does not load the tuner, the
+# worst-case search and their dependencies (scipy) at start-up.
+_LAZY = {
+    "GradSpec": "loss",
+    "LossSpec": "loss",
+    "ParamSpace": "params",
+    "ParamSpec": "params",
+    "SimSpec": "loss",
+    "TuneConfig": "config",
+    "batch_metrics": "evaluate",
+    "batch_value_and_grad": "loss",
+    "build_config": "config",
+    "closed_loop_metrics": "closed_loop",
+    "evaluate_run": "evaluate",
+    "load_config": "config",
+    "run_tuning": "run",
+    "tracking_cost": "loss",
+    "tune": "loop",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"anfc_jax.tune.{_LAZY[name]}"), name)
+    raise AttributeError(name)

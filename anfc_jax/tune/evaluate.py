@@ -21,8 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax._pytree import cast_floats
+from anfc_jax.plots import file_subplots
 from anfc_jax.sim import rollout
 from anfc_jax.tune.loss import LossSpec, SimSpec, tracking_cost
+from anfc_jax.tune.plants import paper_batch, plant_batch
 
 Array = jax.Array
 
@@ -103,8 +105,6 @@ def evaluate_run(
     Returns:
       (summary rows per gains set, plant set and horizon; paper-case rows per gains set and case).
     """
-    from anfc_jax.tune.plants import paper_batch, plant_batch
-
     out = Path(out)
     ev = cfg["evaluate"]
     dtype = jnp.float64 if cfg["dtype"] == "float64" else jnp.float32
@@ -176,8 +176,6 @@ def plot_history(
     history: list[dict[str, Any]], labels: list[str], out: str | Path, log_scale: list[bool]
 ) -> None:
     """loss_curve.png (training and validation loss per step) and gains_history.png."""
-    from anfc_jax.plots import file_subplots
-
     out = Path(out)
     step = np.array([r["step"] for r in history])
     loss = np.array([r["loss"] for r in history])

@@ -49,7 +49,7 @@ def enable_compilation_cache(cache_dir: Path | None) -> None:
 
 # Subcommands whose batches are sharded over every local device: on CPU they get one forced
 # host device per core by default (see `configure_host_devices`).
-SHARDED_COMMANDS = ("sweep",)
+SHARDED_COMMANDS = ("sweep", "compare")
 
 
 def host_device_flags(n: int) -> str:

@@ -1,4 +1,4 @@
-"""Min-max tuning against mean and CVaR tuning (issue 11, point 6), checked independently.
+"""Min-max tuning against mean and CVaR tuning, checked independently.
 
 From the same start (`Gains.working()`) and the same budget of gradient steps on the
 robustness_100k box (`sweeps/tune_minmax.toml`: 3 s horizon, 32 random plants, 30 Adam steps),

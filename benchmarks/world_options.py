@@ -1,5 +1,5 @@
-"""What each of issue 14's options costs: closed-loop throughput with one option on, against the
-default paper world, in one run (the same process, the same batch, interleaved repeats).
+"""What each option beyond the paper's world costs: closed-loop throughput with one option on,
+against the default paper world, in one run (the same process, the same batch, interleaved repeats).
 
 For each named scenario of `anfc_jax.scenario.WORLD_CASES` (and the paper's nominal case as
 the baseline) a batch of B identical copies runs `--steps` steps with `record=False` through

@@ -1,4 +1,4 @@
-"""Issue 14's table: the controllers on every named scenario beyond the paper's world.
+"""The world table: the controllers on every named scenario beyond the paper's world.
 
 Each named scenario of `anfc_jax.scenario.WORLD_CASES` (paths and force profiles, sensors and
 actuators and timing, surfaces; the paper's nominal case for reference) is run for 10 s at

@@ -1,4 +1,4 @@
-"""Issue 14, part C: paths, desired-force profiles and the singularity-robust Jacobian inverse."""
+"""Paths, desired-force profiles and the singularity-robust Jacobian inverse."""
 
 from __future__ import annotations
 

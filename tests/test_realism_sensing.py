@@ -1,5 +1,5 @@
-"""Issue 14, part A: real sensors (`anfc_jax.sensors`), actuators and control timing
-(`anfc_jax.actuators`), against analytic responses and in recorded closed-loop runs."""
+"""Real sensors (`anfc_jax.sensors`), actuators and control timing (`anfc_jax.actuators`),
+against analytic responses and in recorded closed-loop runs."""
 
 from __future__ import annotations
 

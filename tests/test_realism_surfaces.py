@@ -1,4 +1,4 @@
-"""Issue 14, part B: curved and tilted surfaces, and the controller's nominal surface frame."""
+"""Curved and tilted surfaces, and the controller's nominal surface frame."""
 
 from __future__ import annotations
 

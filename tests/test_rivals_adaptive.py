@@ -1,4 +1,4 @@
-"""Issue 12's impedance and Slotine-Li rivals: tracking, force loop, regressor, Lyapunov, gradients.
+"""The impedance and Slotine-Li rivals: tracking, force loop, regressor, Lyapunov, gradients.
 
 One module-scoped `simulate_batch` of the six paper cases per controller (4 s, the change moved
 to 2 s, metrics from 1 s); a free-motion scan of the Slotine-Li law on the bare arm; one

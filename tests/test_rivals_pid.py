@@ -1,4 +1,4 @@
-"""Issue 12's rivals pid_force (hybrid PD + PI force) and ctm_i (computed torque + integral).
+"""The rivals pid_force (hybrid PD + PI force) and ctm_i (computed torque + integral).
 
 One recorded `simulate_batch` of the six paper cases (4 s, the change at 2 s) per controller
 and gains set, sharing one compiled loop per controller; the float64 gradient check runs in a

@@ -150,7 +150,7 @@ def build_parts(args: argparse.Namespace) -> list[Any]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from anfc_jax.compare.run import run_compare
+    from anfc_jax.compare.run import run_compare  # loaded when the command runs, as above
 
     try:
         entries = parse_entries(args.controllers or ",".join(default_specs()))

@@ -98,7 +98,7 @@ def _print_summary(out: Path, table: object) -> None:
 
 
 def _run_report(args: argparse.Namespace) -> int:
-    from anfc_jax.sweep.report import write_report
+    from anfc_jax.sweep.report import write_report  # loaded when the subcommand runs, as above
 
     try:
         path = write_report(args.dir, gradient_rows=args.gradient_rows)

@@ -29,7 +29,7 @@ not depend on it) and deterministic per (seed, trial, method):
   threshold the ``subset_p0`` quantile of rho of the previous one, until rho < 0 is reached;
   then a fresh run, as long as the budget lasts. It drives the search towards lower margins
   by the whole population, not one point, and `subset_simulation` turns the same levels into a
-  failure probability with an interval.
+  failure probability with an interval (`failure_probability` on a config's box).
 - ``surrogate``: an acquisition over the evaluation log: a Nadaraya-Watson (Gaussian kernel)
   estimate of rho, minus ``kappa`` times an uncertainty that grows with the distance to the
   nearest evaluated plant, minimised over ``pool`` random points and perturbations of the best
@@ -421,6 +421,28 @@ def subset_simulation(g: Callable[[np.ndarray], np.ndarray], d: int, *, n: int =
         evaluations += len(u)
     return {**combine_runs(sus.runs, level), "evaluations": evaluations,
             "per_run": sus.runs}  # fmt: skip
+
+
+def failure_probability(config: Any, *, n: int = 1000, p0: float = 0.1, runs: int = 10,
+                        seed: int = 0, overrides: tuple[str, ...] = ()
+                        ) -> dict[str, Any]:  # fmt: skip
+    """The failure probability of a falsification config's box (plants uniform in its search
+    scale: uniform, or log-uniform for ``loguniform`` entries) by `subset_simulation` on rho.
+
+    Args:
+      config: a TOML path, a config dict or a loaded `anfc_jax.falsify.FalsifyConfig`.
+      n, p0, runs, seed: as for `subset_simulation`. overrides: ``KEY=VALUE`` strings.
+
+    Returns:
+      `subset_simulation`'s result (p, cov, low, high, evaluations, per_run).
+    """
+    from anfc_jax.falsify.config import FalsifyConfig, load_config
+    from anfc_jax.falsify.run import make_evaluator
+
+    cfg = config if isinstance(config, FalsifyConfig) else load_config(config, overrides)
+    ev = make_evaluator(cfg)
+    return subset_simulation(lambda u: ev.forward(u)[0], ev.box.dim, n=n, p0=p0, runs=runs,
+                             seed=seed)  # fmt: skip
 
 
 def run_subset(ev: Evaluator, logs: list[TrialLog], rngs: list[np.random.Generator],

@@ -121,6 +121,15 @@ def test_deterministic_and_independent_of_its_group(method):
     np.testing.assert_array_equal(np.concatenate(short[0].u)[:m], np.concatenate(alone[0].u)[:m])
 
 
+def test_pycma_backend_deterministic_and_restarting():
+    pytest.importorskip("cma")
+    ev, s = Needle(), _settings(cma="pycma", popsize=8)
+    a = run_trials(ev, "bipop", [0, 1], s, 200)
+    alone = run_trials(ev, "bipop", [1], s, 200)
+    np.testing.assert_array_equal(np.concatenate(a[1].u), np.concatenate(alone[0].u))
+    assert a[0].used == 200
+
+
 def test_subset_simulation_covers_a_known_probability():
     """P(sum of d standard normals > t sqrt(d)) = 1 - Phi(t), here 1e-4 in 10-D."""
     d, t = 10, float(norm.isf(1e-4))

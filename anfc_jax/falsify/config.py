@@ -45,6 +45,8 @@ the same and fail the same way); ``[space]`` is read as a box (`anfc_jax.falsify
     subset_p0 = 0.1                # subset: conditional probability of each level
     pool = 1024                    # surrogate, portfolio: candidate points per acquisition
     kappa = 2.0                    # surrogate, portfolio: exploration weight of the acquisition
+    cma = "numpy"                  # ipop, bipop, portfolio: CMA-ES of anfc_jax.falsify.methods,
+                                   #   or "pycma" (the optional cma package)
     nominal = { mass_factor = 1.0 }  # the nominal plant (margin; default: Scenario()'s values)
     [margin]                       # `anfc falsify --margin` / robustness_margin
     method = "cmaes"               # the search run at each alpha
@@ -122,6 +124,7 @@ FALSIFY_DEFAULTS: dict[str, Any] = {
     "subset_p0": 0.1,
     "pool": 1024,
     "kappa": 2.0,
+    "cma": "numpy",
     "nominal": {},
 }
 MARGIN_DEFAULTS: dict[str, Any] = {
@@ -160,6 +163,7 @@ class SearchSettings:
     subset_p0: float = 0.1
     pool: int = 1024
     kappa: float = 2.0
+    cma: str = "numpy"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -252,6 +256,7 @@ def _search(f: dict[str, Any]) -> SearchSettings:
         ),  # fmt: skip
         pool=check_int("config.falsify.pool", f["pool"], 1, 10**7),
         kappa=check_float("config.falsify.kappa", f["kappa"], 0.0, 1e6),
+        cma=check_choice("config.falsify.cma", f["cma"], ("numpy", "pycma")),
     )
     chains, length = round(s.subset_n * s.subset_p0), round(1 / s.subset_p0)
     if chains < 1 or chains * length != s.subset_n:

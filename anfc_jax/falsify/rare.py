@@ -17,7 +17,9 @@ not depend on it) and deterministic per (seed, trial, method):
   values, no improvement in 10 + 30 d / lambda generations, or a condition number above 1e12).
   IPOP doubles the population at each restart (Auger and Hansen 2005); BIPOP (Hansen 2009)
   alternates such runs with short runs of a small population and a small step, started
-  whenever the large runs have used more evaluations than the small ones.
+  whenever the large runs have used more evaluations than the small ones. ``cma = "pycma"``
+  runs each CMA-ES of these (and of ``portfolio``) with pycma (the ``cma`` package, optional:
+  ``pip install 'anfc-jax[falsify]'``) and its stopping tests instead.
 - ``multistart``: the projected-gradient method restarted: a fresh Sobol' screen of ``screen``
   points, ``restart_steps`` Adam steps of ``starts`` chains from its best points, repeated.
 - ``cem``: the cross-entropy method: a diagonal Gaussian law in the cube from its centre,
@@ -133,17 +135,54 @@ def run_vertex(ev: Evaluator, logs: list[TrialLog], rngs: list[np.random.Generat
 # ----------------------------------------------------------------------- restarted CMA-ES
 
 
+class PyCMA:
+    """pycma's ``CMAEvolutionStrategy`` (bounds [0, 1], seeded from `rng`) behind the ask/tell
+    of `anfc_jax.falsify.methods.CMAES`, with pycma's own stopping tests in `stopped`."""
+
+    def __init__(self, mean: np.ndarray, sigma: float, popsize: int, rng: np.random.Generator
+                 ) -> None:  # fmt: skip
+        try:
+            import cma
+        except ImportError as e:  # pragma: no cover - the optional dependency
+            raise ValueError(
+                "config.falsify.cma = 'pycma' needs the cma package: pip install "
+                "'anfc-jax[falsify]' (or pip install cma)"
+            ) from e
+        # its normal deviates from this trial's generator, not numpy's global one (which
+        # pycma seeds and draws from by default)
+        draw = _child(rng)
+        opts = {"popsize": popsize, "bounds": [0, 1], "verbose": -9, "seed": np.nan,
+                "randn": lambda *shape: draw.standard_normal(shape)}  # fmt: skip
+        self.es = cma.CMAEvolutionStrategy(np.clip(mean, 0, 1), sigma, opts)
+        self.lam = popsize
+        self._x: np.ndarray | None = None
+
+    def ask(self) -> np.ndarray:
+        if self._x is None:
+            self._x = np.clip(np.array(self.es.ask()), 0.0, 1.0)
+        return self._x
+
+    def tell(self, x: np.ndarray, f: np.ndarray) -> None:
+        self.es.tell(list(x), list(np.asarray(f, float)))
+        self._x = None
+
+    def stopped(self) -> bool:
+        return bool(self.es.stop())
+
+
 class RestartCMA:
     """CMA-ES with IPOP or BIPOP restarts from uniformly random points of the cube.
 
     Args:
       d: dimension. rng: its random numbers. sigma0, popsize: the first run's step size and
         population. regime: "ipop" or "bipop". start: the first run's mean (default: a random
-        point).
+        point). backend: "numpy" (`anfc_jax.falsify.methods.CMAES`) or "pycma" (`PyCMA`).
     """
 
     def __init__(self, d: int, rng: np.random.Generator, sigma0: float, popsize: int,
-                 regime: str, start: np.ndarray | None = None) -> None:  # fmt: skip
+                 regime: str, start: np.ndarray | None = None, backend: str = "numpy"
+                 ) -> None:  # fmt: skip
+        self.backend = backend
         self.d, self.rng, self.sigma0, self.lam0, self.regime = d, rng, sigma0, popsize, regime
         self.lam_large = popsize
         self.used = {"large": 0, "small": 0}
@@ -152,7 +191,8 @@ class RestartCMA:
                     sigma0, popsize, "large")  # fmt: skip
 
     def _start(self, mean: np.ndarray, sigma: float, lam: int, kind: str) -> None:
-        self.es = CMAES(mean, sigma, lam, _child(self.rng))
+        kind_es = PyCMA if self.backend == "pycma" else CMAES
+        self.es = kind_es(mean, sigma, lam, _child(self.rng))
         self.kind, self.best, self.history = kind, math.inf, []
         self.runs += 1
 
@@ -175,6 +215,8 @@ class RestartCMA:
 
     def _stop(self, f: np.ndarray) -> bool:
         es = self.es
+        if isinstance(es, PyCMA):
+            return es.stopped() or np.ptp(f) < 1e-12
         if es.sigma * es.D.max() < 1e-3 or np.ptp(f) < 1e-12:
             return True
         if es.D.max() / es.D.min() > 1e6:  # condition number of C above 1e12
@@ -197,7 +239,8 @@ def _run_restart(regime: str) -> Runner:
     def run(ev: Evaluator, logs: list[TrialLog], rngs: list[np.random.Generator],
             s: SearchSettings, budget: int) -> None:  # fmt: skip
         d = ev.box.dim
-        agents = [RestartCMA(d, r, s.sigma, s.popsize, regime, np.full(d, 0.5)) for r in rngs]
+        agents = [RestartCMA(d, r, s.sigma, s.popsize, regime, np.full(d, 0.5), s.cma)
+                  for r in rngs]  # fmt: skip
         _drive(ev, logs, agents, budget, regime)
 
     run.__doc__ = f"CMA-ES from the centre with {regime.upper()} restarts."
@@ -534,7 +577,7 @@ class Portfolio:
         if self.cma is None:
             start = self.surrogate.u[int(np.argmin(self.surrogate.v))]
             lam = max(4, self.s.popsize // 2)
-            self.cma = RestartCMA(self.d, self.cma_rng, 0.2, lam, "bipop", start)
+            self.cma = RestartCMA(self.d, self.cma_rng, 0.2, lam, "bipop", start, self.s.cma)
         sur = self.surrogate.ask(room)
         self.n_sur = len(sur)
         return np.concatenate([sur, self.cma.ask(room - len(sur))])

@@ -334,6 +334,49 @@ def render(results: dict) -> str:
     return "\n".join(lines)
 
 
+def render_compact(results: dict) -> str:
+    """One table per problem: each method's falsification rate at every budget, median
+    simulations to the first violation and worst rho (at the largest budget); with the Monte
+    Carlo rate where measured."""
+    lines = []
+    for name, r in results["problems"].items():
+        budgets = list(r["budgets"])
+        mc = r.get("monte_carlo")
+        head = f"### {name} (`{r['config']}`, grad_cost {r['grad_cost']})"
+        lines += [head, ""]
+        if mc is not None:
+            lo, hi = mc["wilson95"]
+            lines.append(
+                f"Monte Carlo: {100 * mc['rate']:.3f}% of {mc['n']:,} plants fail "
+                f"[{100 * lo:.3f}, {100 * hi:.3f}]% (Wilson 95%); sampling falsifies "
+                + ", ".join(
+                    f"{100 * v:.0f}% at {b}" for b, v in mc["sampling_falsifies_at"].items()
+                )
+                + "."
+            )
+            if "working_min_margin" in mc:
+                lines.append(
+                    f"Smallest margin of a working plant: rho {mc['working_min_margin']:.3f}, "
+                    f"{mc['working_min_distance_to_failures']:.2f} from the nearest failure "
+                    f"(unit cube, diagonal {mc['diagonal']:.2f})."
+                )
+            lines.append("")
+        top = budgets[-1]
+        lines += ["| method | " + " | ".join(f"falsified at {b}" for b in budgets)
+                  + f" | median sims to falsify ({top}) | worst rho ({top}): min, median |",
+                  "|---|" + "---|" * (len(budgets) + 2)]  # fmt: skip
+        for m in r["budgets"][top]:
+            cells = [f"{100 * r['budgets'][b][m]['falsification_rate']:.0f}%" for b in budgets]
+            s = r["budgets"][top][m]
+            med = s["median_sims_to_falsify"]
+            lines.append(
+                f"| {m} | " + " | ".join(cells) + f" | {'-' if med is None else f'{med:.0f}'} | "
+                f"{s['worst_value_min']:.3f}, {s['worst_value_median']:.3f} |"
+            )
+        lines.append(f"\n{r['budgets'][top][m]['trials']} trials per method.\n")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
@@ -362,6 +405,7 @@ def main() -> None:
         help="subset-simulation estimates of these problems' failure probability",
     )
     ap.add_argument("--subset-runs", type=int, default=10)
+    ap.add_argument("--render", action="store_true", help="only print the tables of --json")
     ap.add_argument(
         "--cma-compare",
         action="store_true",
@@ -375,6 +419,12 @@ def main() -> None:
         help="only recompute the budget rows of --json from the run directories in RUNS, and print",
     )
     args = ap.parse_args()
+    if args.render:
+        print(render_compact(json.loads(args.json.read_text())))
+        return
+    if args.render:
+        print(render_compact(json.loads(args.json.read_text())))
+        return
     if args.cma_compare:
         print(json.dumps(cma_compare(), indent=2))
         return

@@ -94,6 +94,19 @@ def map_members(fn: Any, batched: Any, *shared: Any, tile: int | None = None) ->
     return jax.tree_util.tree_map(lambda a: a[:n], out) if pad else out
 
 
+def replicate(tree: Any) -> Any:
+    """Put every leaf of `tree` on all local devices (replicated over the mesh `shard_batch`
+    and `map_members` use). A jitted function's result over that mesh comes back replicated
+    so; putting its inputs the same way first gives every call the same input placement, so
+    the next call's inputs (the last call's outputs, updated) reuse the compiled program
+    instead of compiling it again for the new placement. A no-op on one device."""
+    devices = _devices()
+    if len(devices) < 2:
+        return tree
+    rep = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec())
+    return jax.tree_util.tree_map(lambda a: jax.device_put(jnp.asarray(a), rep), tree)
+
+
 def shard_batch(tree: Any) -> Any:
     """Spread a batch (every leaf with the leading batch axis) over all local devices, each
     holding one contiguous slice, padded with copies of the last member to a multiple of the

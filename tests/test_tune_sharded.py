@@ -3,7 +3,8 @@ same CVaR-weighted, clipped batch gradient, as on one device.
 
 Needs two host devices: if this process has one, the module re-runs itself in a subprocess with
 ``--xla_force_host_platform_device_count=2``. Tiny on purpose: 5 plants of the smoke config's
-space (padded to 6 for 2 devices, 3 each, run 2 at a time: both paddings are exercised), 0.2 s.
+space (padded to 6 for 2 devices, 3 each, run 2 at a time: both paddings are exercised; one
+device: 5 padded to 6, 2 at a time), 0.2 s, CVaR 0.5 and per-plant clipping on.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import pytest
 
 from anfc_jax import batching
 from anfc_jax._pytree import cast_floats
+from anfc_jax.controllers import Gains
 from anfc_jax.tune import loss as tune_loss
 from anfc_jax.tune.config import load_config
 from anfc_jax.tune.loss import GradSpec, SimSpec, batch_value_and_grad
@@ -28,9 +30,10 @@ from anfc_jax.tune.plants import plant_batch
 
 SMOKE = Path(__file__).resolve().parents[1] / "sweeps" / "tune_smoke.toml"
 STATICS = ("space", "loss", "sim", "grad")
-# float32 values and gradients of a 200-step closed loop compiled for 2-row tiles and for one
-# 5-row batch: XLA vectorises the two differently, so they may differ by a few ulps per step
-RTOL = 2e-5
+# float32: the two runs' programs are compiled separately (one partitioned over 2 devices) and
+# XLA may round a step's sums differently: 1 ulp of a plant's loss and gradient measured. (A
+# plant near divergence amplifies ulps over the steps; the working gains keep these five tame.)
+RTOL = 1e-5
 
 two_devices = len(jax.local_devices()) >= 2
 
@@ -42,8 +45,9 @@ def problem():
     sim = SimSpec(cfg["controller"], cfg["dt"], 200, 0.05, cfg["integrator"], train.noisy)
     grad = GradSpec(mode="reverse", remat="segment", segment_steps=50, plant_clip=3.0)
     loss = dataclasses.replace(cfg.loss, smooth_width=0.005)
-    u = cfg.space.from_gains(cfg.start_gains)
-    base = cast_floats(cfg.start_gains, jnp.float32)
+    start = Gains.working()  # well-behaved on these plants (the paper's gains nearly diverge)
+    u = cfg.space.from_gains(start)
+    base = cast_floats(start, jnp.float32)
     kw = dict(space=cfg.space, loss=loss, sim=sim, grad=grad)
     return (u, base, train.scenarios, train.keys), kw
 
@@ -64,7 +68,7 @@ def one_device(problem):
     args, kw = problem
     mp = pytest.MonkeyPatch()
     mp.setattr(batching, "_devices", lambda: jax.local_devices()[:1])
-    mp.setattr(tune_loss, "grad_tile", lambda: None)
+    mp.setattr(tune_loss, "grad_tile", lambda: 2)
     try:  # a fresh jit: batch_value_and_grad's cache holds the sharded program
         fresh = jax.jit(batch_value_and_grad.__wrapped__, static_argnames=STATICS)
         return jax.block_until_ready(fresh(*args, **kw))
@@ -94,6 +98,22 @@ def test_the_gradient_program_runs_on_both_devices(problem):
     assert "num_partitions = 2" in text or "mhlo.num_partitions = 2" in text
 
 
+@pytest.mark.skipif(not two_devices, reason="needs 2 host devices (see test_in_two_devices)")
+def test_the_next_step_reuses_the_compiled_gradient(problem, sharded):
+    """An optimiser step's u (computed from the gradient, so placed on the devices' mesh) runs
+    the program the first call compiled, not a second one for the new placement."""
+    (u, *rest), kw = problem
+    u_next = jax.jit(lambda a, g: a - 1e-3 * g)(u, sharded[1])
+    before = tune_loss._batch_value_and_grad_jit._cache_size()
+    mp = pytest.MonkeyPatch()
+    mp.setattr(tune_loss, "grad_tile", lambda: 2)  # as the `sharded` fixture compiled it
+    try:
+        jax.block_until_ready(batch_value_and_grad(u_next, *rest, **kw))
+    finally:
+        mp.undo()
+    assert tune_loss._batch_value_and_grad_jit._cache_size() == before
+
+
 @pytest.mark.skipif(two_devices, reason="this process has 2 devices: the tests above ran")
 def test_in_two_devices():
     env = dict(os.environ)
@@ -108,4 +128,4 @@ def test_in_two_devices():
         text=True,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "2 passed" in proc.stdout, proc.stdout[-1000:]
+    assert "3 passed" in proc.stdout, proc.stdout[-1000:]

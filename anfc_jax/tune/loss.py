@@ -36,7 +36,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from anfc_jax.batching import map_members
+from anfc_jax.batching import map_members, replicate
 from anfc_jax.controllers import Gains
 from anfc_jax.loop import RUNAWAY_MEASURE
 from anfc_jax.scenario import Scenario
@@ -322,8 +322,7 @@ def _bound_pulls(grads: Array, pulled: Array, live: Array) -> Array:
     return grads * factor[:, None]
 
 
-@functools.partial(jax.jit, static_argnames=("space", "loss", "sim", "grad"))
-def batch_value_and_grad(
+def _batch_value_and_grad(
     u: Array,
     base: Any,
     sc: Scenario,
@@ -377,3 +376,28 @@ def batch_value_and_grad(
         "grad_norm": jnp.sqrt(jnp.sum(g * g)),
     }
     return total, g, info
+
+
+_batch_value_and_grad_jit = jax.jit(
+    _batch_value_and_grad, static_argnames=("space", "loss", "sim", "grad")
+)
+
+
+@functools.wraps(_batch_value_and_grad)
+def batch_value_and_grad(
+    u: Array,
+    base: Any,
+    sc: Scenario,
+    keys: Array,
+    *,
+    space: ParamSpace,
+    loss: LossSpec,
+    sim: SimSpec,
+    grad: GradSpec,
+    valid: Array | None = None,
+) -> tuple[Array, Array, dict[str, Array]]:
+    # the parameters on every device (`batching.replicate`), as the last step's outputs are
+    u, base, valid = replicate((u, base, valid))
+    return _batch_value_and_grad_jit(
+        u, base, sc, keys, space=space, loss=loss, sim=sim, grad=grad, valid=valid
+    )

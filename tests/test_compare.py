@@ -119,9 +119,15 @@ def test_set_needs_a_part_prefix(tmp_path, capsys):
 def test_plugin_import_string_with_and_without_preset(tmp_path, monkeypatch):
     (tmp_path / "cmp_plugin_mod.py").write_text(
         "import dataclasses\n"
-        "from anfc_jax.controllers import registry\n"
+        "from anfc_jax.controllers import PidForceGains, pytree_dataclass, registry\n"
         "_pd = registry.get('pid_force')\n"
-        "KIND = dataclasses.replace(_pd, name='cmp_plugin_pd', presets=dict(_pd.presets))\n"
+        "@pytree_dataclass\n"
+        "class CmpGains(PidForceGains):\n"
+        "    pass\n"
+        "KIND = dataclasses.replace(_pd, name='cmp_plugin_pd', gains_cls=CmpGains,\n"
+        "    presets={k: (lambda k=k: CmpGains(**{f.name: getattr(_pd.preset(k), f.name)\n"
+        "                                         for f in dataclasses.fields(CmpGains)}))\n"
+        "             for k in _pd.presets})\n"
     )
     monkeypatch.syspath_prepend(str(tmp_path))
     plain, tuned = parse_entries("cmp_plugin_mod:KIND,cmp_plugin_mod:KIND:tuned")

@@ -230,11 +230,18 @@ PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
 
 
 def register(kind: ControllerKind) -> ControllerKind:
-    """Add a kind under its name; ValueError if the name is taken (by any other object)."""
+    """Add a kind under its name; ValueError if the name or the gains class is taken (by any
+    other kind)."""
     if not isinstance(kind, ControllerKind):
         raise ValueError(f"register takes a ControllerKind, got {type(kind).__name__}")
     if _KINDS.get(kind.name, kind) is not kind:
         raise ValueError(f"controller kind {kind.name!r} is registered already")
+    for other in _KINDS.values():  # a gains file names its kind through the gains class
+        if other is not kind and other.gains_cls is kind.gains_cls:
+            raise ValueError(
+                f"controller kind {kind.name!r}: gains class {kind.gains_cls.__name__} belongs "
+                f"to {other.name!r} already; give the kind a gains class of its own (a subclass)"
+            )
     _KINDS[kind.name] = kind
     return kind
 

@@ -184,6 +184,8 @@ def _run_spec(spec: dict[str, Any], tree: Path | None = None) -> list[dict[str, 
         env["PYTHONPATH"] = str(tree)
         env.pop(xla_flags.ENV_SWITCH, None)
     n = spec.get("devices", 1)
+    if n == 1:  # not the one host device per core `import anfc_jax` asks for by default
+        env[xla_flags.HOST_DEVICES_ENV] = "1"
     if n > 1 and bench_worker.platform() == "cpu":
         # one forced host device per core, one thread each; appended, so the row's count wins
         env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + host_device_flags(n)).strip()

@@ -165,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     n_host = args.host_devices
     if n_host is None:
         n_host = (os.cpu_count() or 1) if args.command in SHARDED_COMMANDS else 1
+    xla_flags.release_host_devices()  # the import's one device per core: this decides
     configure_host_devices(n_host)
     if args.no_fusion:
         os.environ[xla_flags.ENV_SWITCH] = "0"  # for this process and its workers

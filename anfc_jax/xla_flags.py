@@ -19,6 +19,20 @@ cannot set (it accepts scalar fields only: "not a valid message value"), so it g
 - The `anfc` command does the same before it imports JAX; `anfc --no-fusion` turns it off.
 - `fusion_enabled()` says whether the option is in force in this process; the export cache
   (`anfc_jax.export_cache`) keys its programs on it.
+
+One host device per core, likewise: XLA:CPU runs a process as one device by default, and a
+batch spread over one device per core (`anfc_jax.batching.shard_batch`, `map_members`) runs
+about 1.7x faster on 2 cores than one device using XLA's intra-op threads. So the first
+`configure` (at `import anfc_jax`) also appends `host_device_flags(n)`: n host devices, n the
+cores this process may run on, each device running its kernels on one thread
+(``--xla_cpu_multi_thread_eigen=false``; XLA's intra-op pool is shared by all host devices).
+For a user's own JAX code in the same process this means: ``jax.devices("cpu")`` lists n
+devices; unsharded arrays and jitted functions still live on the first one, as before, and get
+the same results, but a single big CPU kernel (a large matmul) no longer splits over threads.
+Not done when the environment variable `ANFC_HOST_DEVICES` is "0" (leave XLA alone) or "1" (one
+device), when it is N >= 2 (N devices instead), when `XLA_FLAGS` already sets a device count
+(the user's wins), or when JAX's backends already started. GPU and TPU devices are unaffected;
+the `anfc` command takes the flags out again and decides the count itself (``--host-devices``).
 """
 
 from __future__ import annotations
@@ -28,6 +42,8 @@ import os
 FUSION_OPTION = "xla_cpu_use_multi_output_fusion"
 FUSION_FLAG = f"--xla_backend_extra_options={FUSION_OPTION}"
 ENV_SWITCH = "ANFC_XLA_FUSION"
+HOST_DEVICE_OPTION = "xla_force_host_platform_device_count"
+HOST_DEVICES_ENV = "ANFC_HOST_DEVICES"
 
 
 def _backends_initialised() -> bool:
@@ -39,10 +55,74 @@ def _backends_initialised() -> bool:
         return True
 
 
+def host_device_flags(n: int) -> str:
+    """The XLA_FLAGS that split the CPU into n host devices, each running its kernels on its own
+    thread."""
+    return f"--{HOST_DEVICE_OPTION}={n} --xla_cpu_multi_thread_eigen=false"
+
+
+def cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+_HOST_ADDED: str | None = None  # the host-device flags the first `configure` appended
+_HOST_DONE = False
+
+
+def default_host_devices() -> int:
+    """How many host devices `configure` asks for: `ANFC_HOST_DEVICES` if set (0 and 1: none
+    added), else `cores()`. A value that is not a whole number counts as 0, with a warning."""
+    env = os.environ.get(HOST_DEVICES_ENV, "").strip()
+    if not env:
+        return cores()
+    try:
+        return max(0, int(env))
+    except ValueError:
+        import warnings
+
+        warnings.warn(f"{HOST_DEVICES_ENV}={env!r} is not a whole number: ignored", stacklevel=2)
+        return 0
+
+
+def configure_host_devices(n: int | None = None) -> bool:
+    """Append `host_device_flags(n)` to `XLA_FLAGS` (n None: `default_host_devices()`) while
+    that can still take effect: not if n < 2, `XLA_FLAGS` already sets a device count or JAX's
+    backends started. Returns whether it did."""
+    global _HOST_ADDED
+    n = default_host_devices() if n is None else n
+    flags = os.environ.get("XLA_FLAGS", "")
+    if n < 2 or HOST_DEVICE_OPTION in flags or _backends_initialised():
+        return False
+    _HOST_ADDED = host_device_flags(n)
+    os.environ["XLA_FLAGS"] = (flags + " " + _HOST_ADDED).strip()
+    return True
+
+
+def release_host_devices() -> bool:
+    """Take the host-device flags `configure` added out of `XLA_FLAGS` again (for a caller that
+    sets the count itself, as the `anfc` command does), while that can still take effect."""
+    global _HOST_ADDED
+    if _HOST_ADDED is None or _backends_initialised():
+        return False
+    flags = os.environ.get("XLA_FLAGS", "")
+    os.environ["XLA_FLAGS"] = " ".join(flags.replace(_HOST_ADDED, " ").split())
+    _HOST_ADDED = None
+    return True
+
+
 def configure(enable: bool | None = None) -> bool:
     """Put `FUSION_FLAG` into `XLA_FLAGS` (enable True) or take it out (False) while that can
     still take effect; `enable` None reads `ANFC_XLA_FUSION` ("0" is off). A user's own
-    `xla_backend_extra_options` is left alone. Returns whether the option will be in force."""
+    `xla_backend_extra_options` is left alone. The first call also asks for one host device
+    per core (`configure_host_devices`). Returns whether the fusion option will be in force."""
+    global _HOST_DONE
+    if not _HOST_DONE:
+        _HOST_DONE = True
+        configure_host_devices()
     if enable is None:
         enable = os.environ.get(ENV_SWITCH, "1").strip() != "0"
     if _backends_initialised():

@@ -178,6 +178,8 @@ def _run_spec(spec: dict[str, Any], tree: Path | None = None) -> list[dict[str, 
     """Run one spec in a fresh worker process: this package, or the one in source tree `tree`
     (a baseline, with XLA_FLAGS as it would see them: without this package's fusion flag)."""
     env = dict(os.environ)
+    # each row sets its own device count: not the one this process got at import
+    env["XLA_FLAGS"] = xla_flags.without_added_host_devices(env.get("XLA_FLAGS", ""))
     if tree is not None:
         flags = env.get("XLA_FLAGS", "").split()
         env["XLA_FLAGS"] = " ".join(f for f in flags if f != xla_flags.FUSION_FLAG)

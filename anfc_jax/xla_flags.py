@@ -108,10 +108,17 @@ def release_host_devices() -> bool:
     global _HOST_ADDED
     if _HOST_ADDED is None or _backends_initialised():
         return False
-    flags = os.environ.get("XLA_FLAGS", "")
-    os.environ["XLA_FLAGS"] = " ".join(flags.replace(_HOST_ADDED, " ").split())
+    os.environ["XLA_FLAGS"] = without_added_host_devices(os.environ.get("XLA_FLAGS", ""))
     _HOST_ADDED = None
     return True
+
+
+def without_added_host_devices(flags: str) -> str:
+    """`flags` (an `XLA_FLAGS` value) without the host-device flags this process's `configure`
+    added: what a child process that chooses its own device count should start from."""
+    if _HOST_ADDED is None:
+        return flags
+    return " ".join(flags.replace(_HOST_ADDED, " ").split())
 
 
 def configure(enable: bool | None = None) -> bool:

@@ -72,7 +72,7 @@ print(json.dumps({"devices": jax.local_device_count(),
 
 def _run(code: str, **env: str) -> dict:
     base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", ANFC_SWITCH)}
-    base.update(JAX_PLATFORMS="cpu", **env)
+    base.update(JAX_PLATFORMS="cpu", ANFC_HOST_DEVICES="0", **env)  # the fusion flag alone
     r = subprocess.run([sys.executable, "-c", code], env=base, capture_output=True, text=True,
                        timeout=TIMEOUT, check=False)  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]

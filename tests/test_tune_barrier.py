@@ -61,7 +61,7 @@ def test_barrier_gradient_steps_out_of_divergence(planted):
     (u, *rest), kw = planted
     loss, g, info = batch_value_and_grad(u, *rest, **kw("barrier"))
     assert bool(np.all(info["diverged"])) and not np.any(info["masked"])
-    assert 500 < float(loss) < 1e3  # penalty (1 + B) / 2, B in (0, 1): early steps alive
+    assert 1e3 < float(loss) < 2e3  # penalty (1 + B), B in (0, 1): the early steps alive
     g = np.asarray(g)
     assert np.all(np.isfinite(g)) and np.linalg.norm(g) > 0
     u1 = u - 0.1 * jnp.asarray(g / np.linalg.norm(g), u.dtype)

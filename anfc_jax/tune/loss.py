@@ -5,8 +5,9 @@ Per plant (one scenario of the batch), over the steps with t >= transient:
 with w_x in 1/m^2, w_f in 1/N^2, w_tau in 1/(N m)^2, w_c in 1/N^2 (the defaults make a plant at
 the paper-case thresholds, 5 mm and 0.5 N, cost 1 + 1). A diverged plant costs the finite
 `divergence_penalty` with zero gradient (``divergence = "mask"``), so one bad plant does not
-poison the batch, or, with ``divergence = "barrier"``, a surrogate between half the penalty and
-the penalty whose gradient pulls the gains away from the runaway (`LossSpec`). The batch
+poison the batch, or, with ``divergence = "barrier"``, a surrogate between the penalty and twice
+it (never less than masking charges, so a diverged plant stays among the worst) whose gradient
+pulls the gains away from the runaway (`LossSpec`). The batch
 loss is the mean of L, or its CVaR at level alpha (the mean of the worst ceil((1 - alpha) B)).
 With ``objective = "worst_case"`` (min-max tuning, `anfc_jax.tune.minmax`) the batch is the
 random training plants plus a pool of adversarial plants found by a worst-case search, the pool's
@@ -61,7 +62,7 @@ class LossSpec:
       divergence_penalty: loss of a diverged plant (dimensionless).
       divergence: what a diverged plant's loss is: "mask" (the default, as before this key
         existed: the penalty, with zero gradient, so the plant pulls nothing) or "barrier"
-        (penalty (1 + B) / 2, B in [0, 1] the runaway measure `loop.RUNAWAY_MEASURE`: the mean
+        (penalty (1 + B), B in [0, 1] the runaway measure `loop.RUNAWAY_MEASURE`: the mean
         over all steps of the state's squared distance to the `RUNAWAY` limits, 1 for each
         step from the divergence on, so B also grows the earlier it came; its gradient pulls
         the gains away from the runaway; it grows like the runaway itself, so a diverged
@@ -228,7 +229,7 @@ def plant_loss(
     if loss.divergence == "barrier":  # a diverged plant pulls on its runaway measure
         runaway = m[RUNAWAY_MEASURE]
         pull = m["diverged"] & jnp.isfinite(runaway)
-        surrogate = penalty * 0.5 * (1.0 + jnp.minimum(jnp.where(pull, runaway, 1.0), 1.0))
+        surrogate = penalty * (1.0 + jnp.minimum(jnp.where(pull, runaway, 1.0), 1.0))
         value = jnp.where(pull, surrogate, value)
         bad = bad & ~pull
     return value, {"diverged": m["diverged"], "bad": bad}

@@ -420,7 +420,7 @@ def combine_runs(runs: list[dict[str, Any]], level: float = 0.95) -> dict[str, A
     """The mean of independent subset-simulation estimates, with a log-normal interval.
 
     Args:
-      runs: `SubsetSimulation.runs`. level: the interval's coverage.
+      runs: the runs of a `SubsetSimulation` (its ``runs``). level: the interval's coverage.
 
     Returns:
       p (the mean estimate), cov (its coefficient of variation), low, high, runs.

@@ -128,4 +128,4 @@ def test_in_two_devices():
         text=True,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert "3 passed" in proc.stdout, proc.stdout[-1000:]
+    assert proc.stdout.lstrip().startswith("...s"), proc.stdout[-1000:]  # 3 passed, 1 skipped

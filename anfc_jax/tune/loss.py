@@ -258,10 +258,11 @@ def masked_batch_weights(losses: Array, valid: Array, cvar_alpha: float) -> Arra
 
 
 def grad_tile() -> int | None:
-    """Plants per tile of the per-plant gradient on this backend (`batching.map_members`): 64
-    on CPU (a tile's checkpointed segment and its adjoint then stay near the core's cache;
-    measured: benchmarks/RESULTS.md), None (each device's whole slice at once) elsewhere."""
-    return 64 if jax.default_backend() == "cpu" else None
+    """Plants per tile of the per-plant gradient (`batching.map_members`): None, each device's
+    whole slice at once, on every backend. Unlike the forward pass, reverse mode does not gain
+    from CPU tiles: the backward of the tiles' `lax.map` cost 1.6x (64-plant tiles) and 2.3x
+    (256) the untiled gradient's wall time at 256 plants (benchmarks/RESULTS.md)."""
+    return None
 
 
 def per_plant_value_and_grad(

@@ -1,6 +1,14 @@
-"""Worst-case search benchmark: every method on equal budgets, on three problems.
+"""Worst-case search benchmark: every method on equal budgets, on easy and rare problems.
 
-Problems (configs in sweeps/): the working ANFC preset on the robustness_100k box
+Rare problems (benchmarks/FALSIFY.md, "Rare and deceptive failures"): ``rare_pocket``,
+``rare_soft`` and ``rare_tail`` (`sweeps/falsify_rare_*.toml`; with ``--mc`` their Monte Carlo
+sweeps `sweeps/falsify_rare_*_mc.toml` give the failure rate with a Wilson interval and where
+the working plants' smallest margin lies), and ``needle4d``, the analytic needle of
+tests/test_falsify_rare.py (no simulation). ``--subset`` estimates a problem's failure
+probability by subset simulation; ``--cma-compare`` measures the hand-written CMA-ES against
+pycma; ``--methods all`` runs every method; ``--render`` prints the compact tables of a json.
+
+Easy problems (configs in sweeps/): the working ANFC preset on the robustness_100k box
 (`falsify_working.toml`), on the tuning box of issue 5 (`falsify_tune_box.toml`: surfaces of
 5 kN/m and more, where violations are rare; no tuned gains file is in the repository, so the
 working preset stands in), and computed torque on +/-50% around the nominal plant

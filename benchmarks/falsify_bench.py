@@ -387,7 +387,7 @@ def render_compact(results: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
+    ap.add_argument("--problems", nargs="*", default=list(PROBLEMS), choices=list(PROBLEMS))
     ap.add_argument("--trials", type=int, default=30, help="trials per method (ANFC problems)")
     ap.add_argument("--trials-ctm", type=int, default=50, help="trials per method (ctm)")
     ap.add_argument("--budgets", type=int, nargs="+", default=[100, 300, 1000])
@@ -459,7 +459,8 @@ def main() -> None:
 
     methods = list(ALL_METHODS) if args.methods == ["all"] else args.methods
     if args.json.is_file():  # add to what an earlier run of this json measured
-        results["problems"] = json.loads(args.json.read_text()).get("problems", {})
+        earlier = json.loads(args.json.read_text())
+        results = {**earlier, **results, "problems": earlier.get("problems", {})}
     for name in args.subset:
         results.setdefault("subset", {})[name] = subset_check(
             name, PROBLEMS[name], args.subset_runs, 1000

@@ -22,7 +22,8 @@ cannot set (it accepts scalar fields only: "not a valid message value"), so it g
 
 One host device per core, likewise: XLA:CPU runs a process as one device by default, and a
 batch spread over one device per core (`anfc_jax.batching.shard_batch`, `map_members`) runs
-about 1.7x faster on 2 cores than one device using XLA's intra-op threads. So the first
+faster than on one device using XLA's intra-op threads (1.3x for `simulate_batch` on 2 shared
+cores, 2.4x for the tuning gradient: benchmarks/RESULTS.md). So the first
 `configure` (at `import anfc_jax`) also appends `host_device_flags(n)`: n host devices, n the
 cores this process may run on, each device running its kernels on one thread
 (``--xla_cpu_multi_thread_eigen=false``; XLA's intra-op pool is shared by all host devices).

@@ -11,6 +11,7 @@ import copy
 import json
 import tomllib
 
+import jax
 import numpy as np
 import pytest
 
@@ -249,8 +250,11 @@ def test_two_process_distributed_search_gives_the_same_rows(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
     env.update(JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
     out = tmp_path / "two"
-    cmd = [sys.executable, "-m", "anfc_jax.cli", "--no-cache", "falsify", str(path), "--out",
-           str(out), "--quiet", *(a for s in sets for a in ("--set", s)), "--coordinator", addr,
+    # each process with as many host devices as this one: the same program, so bitwise rows
+    n_dev = str(jax.local_device_count())
+    cmd = [sys.executable, "-m", "anfc_jax.cli", "--no-cache", "--host-devices", n_dev,
+           "falsify", str(path), "--out", str(out), "--quiet",
+           *(a for s in sets for a in ("--set", s)), "--coordinator", addr,
            "--num-processes", "2", "--process-id"]  # fmt: skip
     procs = [
         subprocess.Popen(

@@ -182,3 +182,29 @@ def test_resumed_rare_search_equals_uninterrupted(tmp_path):
     b = read_table(tmp_path / "b" / "evaluations.parquet")
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_probability_command_writes_an_interval(tmp_path, capsys):
+    """`anfc falsify --probability` on the small real problem: strict probability.json with the
+    estimate inside its interval; a second run into the same DIR needs --resume; --margin and
+    --probability together are refused in one line."""
+    from anfc_jax.cli import main
+    from anfc_jax.jsonio import loads
+    from tests.test_falsify import CONFIG_TOML
+
+    path = tmp_path / "planted.toml"
+    path.write_text(CONFIG_TOML)
+    out = tmp_path / "p"
+    args = ["--no-cache", "falsify", str(path), "--out", str(out), "--probability", "--quiet",
+            "--set", "falsify.subset_n=10", "--set", "falsify.trials=2"]  # fmt: skip
+    assert main(args) == 0
+    res = loads((out / "probability.json").read_text())
+    assert res["runs"] == 2 and res["evaluations"] >= 20
+    assert 0.0 < res["p"] <= 1.0  # the planted box fails often: a positive estimate
+    assert res["low"] <= res["p"] <= res["high"]
+    assert "P(failure) = " in capsys.readouterr().out
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "already holds a probability" in err and "\n" not in err
+    assert main([*args, "--resume", "--margin"]) == 2
+    assert "choose one" in capsys.readouterr().err

@@ -1,4 +1,5 @@
-"""`anfc falsify CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...] [--margin]`.
+"""`anfc falsify CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...] [--margin |
+--probability]`.
 
 Multi-process: add ``--coordinator HOST:PORT --num-processes P --process-id p`` on each
 process (or ``--distributed``), as for `anfc sweep`; see `anfc_jax.falsify.run`.
@@ -14,6 +15,8 @@ from anfc_jax.cli import add_distributed_arguments, add_run_arguments, init_dist
 EXAMPLE = """example:
   anfc falsify sweeps/falsify_smoke.toml --out runs/falsify_smoke
   anfc falsify sweeps/falsify_ctm_50pct.toml --out runs/margin_ctm --margin
+  anfc falsify sweeps/falsify_rare_tail.toml --out runs/p_tail --probability \
+      --set falsify.subset_n=1000 --set falsify.trials=10   # P(failure) of the box, +/- interval
   anfc --host-devices 2 falsify sweeps/falsify_working.toml --out runs/fw --set falsify.trials=5
   # two processes (on two hosts, or twice here), sharing DIR; process 0 writes the report:
   anfc falsify sweeps/falsify_smoke.toml --out runs/fs2 --coordinator HOST0:12345 \\
@@ -46,6 +49,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="find the robustness margin (bisection on the box scale) instead; writes "
         "DIR/margin.json and the witness",
     )
+    p.add_argument(
+        "--probability",
+        action="store_true",
+        help="estimate the probability that a plant drawn uniformly from the box (log-uniformly "
+        "on loguniform entries) violates the spec, by subset simulation on the margin: "
+        "falsify.trials independent runs of falsify.subset_n plants per level at conditional "
+        "probability falsify.subset_p0, seeded by falsify.seed; writes DIR/probability.json "
+        "(the estimate, its coefficient of variation and a 95%% log-normal interval)",
+    )
     add_distributed_arguments(p)
     p.set_defaults(run=_run)
 
@@ -62,6 +74,10 @@ def _run(args: argparse.Namespace) -> int:
         cfg = load_config(args.config, args.overrides)
         if cfg.sweep.dtype == "float64":
             jax.config.update("jax_enable_x64", True)
+        if args.margin and args.probability:
+            raise ValueError("--margin and --probability: choose one")
+        if args.probability:
+            return _probability(args, cfg)
         if args.margin:
             from anfc_jax.falsify.margin import robustness_margin
 
@@ -103,4 +119,39 @@ def _run(args: argparse.Namespace) -> int:
                 f"{s['worst_value']:.3g}"
             )
     print(f"report: {args.out / 'report.md'}")
+    return 0
+
+
+def _probability(args: argparse.Namespace, cfg: object) -> int:
+    """`--probability`: subset simulation on the config's box, written to DIR/probability.json."""
+    import jax
+
+    from anfc_jax.falsify.rare import failure_probability
+    from anfc_jax.jsonio import dump_json
+
+    if jax.process_count() > 1:
+        raise ValueError(
+            "--probability runs in one process: drop --coordinator/--num-processes/--distributed"
+        )
+    path = args.out / "probability.json"
+    if path.exists() and not args.resume:
+        raise ValueError(
+            f"{args.out} already holds a probability: pass --resume to compute it again, "
+            "or choose a new --out"
+        )
+    s = cfg.search
+    res = failure_probability(cfg, n=s.subset_n, p0=s.subset_p0, runs=s.trials, seed=s.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
+    dump_json(path, {
+        "method": "subset simulation on the spec margin rho (failure: rho < 0)",
+        "samples_per_level": s.subset_n, "level_probability": s.subset_p0, "runs": s.trials,
+        "seed": s.seed, "interval_level": 0.95, "config": cfg.canonical,
+        **{k: res[k] for k in ("p", "cov", "low", "high", "evaluations")},
+        "per_run": res["per_run"],
+    })  # fmt: skip
+    p, lo, hi = res["p"], res["low"], res["high"]
+    fmt = lambda v: "-" if v is None else f"{100 * v:.4g}%"  # noqa: E731
+    print(f"P(failure) = {fmt(p)} [{fmt(lo)}, {fmt(hi)}] (95%, subset simulation, "
+          f"{res['evaluations']} simulations)")  # fmt: skip
+    print(f"results: {path}")
     return 0

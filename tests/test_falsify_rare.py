@@ -208,3 +208,30 @@ def test_probability_command_writes_an_interval(tmp_path, capsys):
     assert "already holds a probability" in err and "\n" not in err
     assert main([*args, "--resume", "--margin"]) == 2
     assert "choose one" in capsys.readouterr().err
+
+
+def test_subset_simulation_agrees_with_openturns():
+    """Our subset simulation against OpenTURNS's `SubsetSampling` (the oracle) on a nonlinear
+    limit state in standard normal space, P(4.2 - x0 - 0.2 x1^2 + 0.3 x1 < 0) ~ 6e-4: the two
+    estimates agree within three of their combined coefficients of variation (both are seeded:
+    the check is deterministic, the margin is the estimators' own spread)."""
+    ot = pytest.importorskip("openturns")
+    f = ot.SymbolicFunction(["x0", "x1"], ["4.2 - x0 - 0.2 * x1^2 + 0.3 * x1"])
+    event = ot.ThresholdEvent(ot.CompositeRandomVector(f, ot.RandomVector(ot.Normal(2))),
+                              ot.Less(), 0.0)  # fmt: skip
+    ot.RandomGenerator.SetSeed(0)
+    algo = ot.SubsetSampling(event)
+    algo.setMaximumOuterSampling(4000)
+    algo.setConditionalProbability(0.1)
+    algo.run()
+    oracle = algo.getResult()
+    p_ot, cov_ot = oracle.getProbabilityEstimate(), oracle.getCoefficientOfVariation()
+
+    def g(u):
+        x = norm.ppf(np.clip(u, 1e-12, 1 - 1e-12))
+        return 4.2 - x[:, 0] - 0.2 * x[:, 1] ** 2 + 0.3 * x[:, 1]
+
+    ours = subset_simulation(g, 2, n=1000, p0=0.1, runs=4, seed=0)
+    assert 1e-4 < p_ot < 3e-3 and 1e-4 < ours["p"] < 3e-3  # the problem is rare, not empty
+    spread = math.sqrt(ours["cov"] ** 2 + cov_ot**2)
+    assert abs(math.log(ours["p"] / p_ot)) < 3 * spread, (ours["p"], p_ot, spread)

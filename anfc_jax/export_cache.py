@@ -112,6 +112,12 @@ def _static_token(value: Any) -> str | None:
     return repr(value)
 
 
+def _spread(a: Any) -> bool:
+    """Whether an array lives on more than one device."""
+    sharding = getattr(a, "sharding", None)
+    return sharding is not None and len(sharding.device_set) > 1
+
+
 def _identity(value: Any) -> Any:
     return id(value) if callable(getattr(value, "fingerprint", None)) else repr(value)
 
@@ -127,7 +133,11 @@ def _exported(fn: Callable[..., Any], treedef: Any, arrays: list, statics: dict[
     def flat(*xs: Any) -> Any:
         return fn(*jax.tree_util.tree_unflatten(treedef, xs), **statics)
 
-    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type, sharding=a.sharding)
+    # an array sharded over several devices (a batch split over the local devices) keeps its
+    # sharding; one on a single device (gains, keys: placed wherever the caller made them)
+    # stays unspecified, so it goes where the sharded ones are instead of clashing with them
+    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type,
+                                  sharding=a.sharding if _spread(a) else None)
              for a in arrays]  # fmt: skip
     exp = jax.export.export(jax.jit(flat))(*specs)
     tmp = None

@@ -11,14 +11,18 @@ from anfc_jax.controllers import CtmGains, Gains, registry
 from anfc_jax.gains_io import gains_from_dict, save_gains
 from anfc_jax.study import controller_labels
 
+BUILT_IN = ("anfc", "ctm", "pid_force", "ctm_i", "impedance", "slotine_li")
+
 
 def test_every_registered_kind_is_consistent():
-    for name in registry.names():
+    assert set(BUILT_IN) <= set(registry.names())
+    for name in registry.names():  # other tests may have registered their own kinds
         kind = registry.get(name)
         g = kind.default_gains()
         assert type(g) is kind.gains_cls
         assert registry.kind_of(g) == name
-        assert isinstance(kind.fast, registry.FastPath), name
+        if name in BUILT_IN:  # the built-ins run on the scalar fast path; a user's may not
+            assert isinstance(kind.fast, registry.FastPath), name
         assert registry.resolve(name) is kind and hash(kind) == hash(registry.resolve(name))
         assert kind.knows in registry.KNOWLEDGE
 

@@ -138,7 +138,9 @@ def test_lyapunov_terms(paper_runs):
     s_all = np.asarray(r.s, np.float64)
     sKs = -np.sum(np.asarray(anfc.Gains.working().K, np.float64) * s_all**2, axis=-1)
     # float32 products of s ~ 1e-3 m/s: relative rounding, 1e-9 W is zero for this plant
-    np.testing.assert_allclose(np.asarray(r.sKs), sKs, rtol=1e-5, atol=1e-9)
+    # the in-scan sKs and the recorded s are two float32 computations of the same s: fusion
+    # off rounds them apart by up to 3e-5 relative (measured); a wrong formula is off by far more
+    np.testing.assert_allclose(np.asarray(r.sKs), sKs, rtol=1e-4, atol=1e-9)
     assert float(np.abs(sKs[i]).max()) > 1e-6  # it really moves (after the mass change)
     np.testing.assert_allclose(
         np.asarray(r.V_s_dot[i, 1:-1]),

@@ -17,9 +17,7 @@ Python::
     doc = run_compare(parse_entries("anfc,ctm"), [PaperPart(("nominal", "mass"))], "runs/c")
 """
 
-import importlib
-from typing import Any
-
+from anfc_jax._lazy import lazy_getattr
 from anfc_jax.compare.entries import Entry, parse_entries, parse_entry, resolve_controller
 
 __all__ = [
@@ -38,14 +36,10 @@ __all__ = [
 # subcommand's module to build its parser, this package's `cli` among them) does not load the
 # sweep and falsify machinery and their optional dependencies (scipy) at start-up.
 _LAZY = {
-    "MonteCarloPart": "anfc_jax.compare.parts",
-    "PaperPart": "anfc_jax.compare.parts",
-    "WorstPart": "anfc_jax.compare.parts",
-    "run_compare": "anfc_jax.compare.run",
+    "MonteCarloPart": "parts",
+    "PaperPart": "parts",
+    "WorstPart": "parts",
+    "run_compare": "run",
 }
 
-
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(name)
+__getattr__ = lazy_getattr(__name__, _LAZY)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import re
 import sys
 import time
@@ -26,6 +25,7 @@ from typing import Any
 
 from anfc_jax.compare.entries import Entry
 from anfc_jax.compare.report import write_outputs
+from anfc_jax.jsonio import to_strict
 from anfc_jax.sweep.store import write_json
 
 Part = Any  # PaperPart, MonteCarloPart or WorstPart (anfc_jax.compare.parts)
@@ -38,17 +38,6 @@ def file_label(label: str) -> str:
     if safe == label:
         return safe
     return f"{safe}-{hashlib.sha256(label.encode()).hexdigest()[:6]}"
-
-
-def strict_json(obj: Any) -> Any:
-    """A copy of obj with every non-finite float as None, for strict JSON readers."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: strict_json(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [strict_json(v) for v in obj]
-    return obj
 
 
 def _prepare_dir(out: Path, resume: bool) -> None:
@@ -70,7 +59,7 @@ def _stored(path: Path, key: dict[str, Any]) -> dict[str, Any] | None:
         saved = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path} is not valid JSON ({e}): delete it to compute it again") from None
-    if saved.get("key") != strict_json(key):
+    if saved.get("key") != to_strict(key):
         raise ValueError(
             f"{path} was computed with other settings than these: choose a new --out, or delete "
             "it to compute it again"
@@ -110,7 +99,7 @@ def run_compare(
     work = out / "work" if work is None else Path(work)
     labels = [e.label for e in entries]
     manifest = {"entries": labels, "parts": [p.name for p in parts], "settings": settings or {}}
-    write_json(out / "manifest.json", strict_json(manifest))
+    write_json(out / "manifest.json", manifest)
     results: dict[str, dict[str, Any]] = {p.name: {} for p in parts}
     todo = [(p, e) for p in parts for e in entries]
     t0, computed = time.perf_counter(), 0
@@ -120,7 +109,7 @@ def run_compare(
         res = _stored(path, key) if resume else None
         if res is None:
             res = part.run(entry, work / part.name / file_label(entry.label), resume, quiet)
-            write_json(path, strict_json({"label": entry.label, "key": key, "result": res}))
+            write_json(path, {"label": entry.label, "key": key, "result": res})
             res = json.loads(path.read_text())["result"]
             computed += 1
             if on_result is not None:
@@ -137,7 +126,7 @@ def run_compare(
         "settings": settings or {},
         "note": "null stands for a number that is not finite (e.g. a quantile over diverged runs)",
     }
-    doc = strict_json(doc)
+    doc = to_strict(doc)
     write_outputs(doc, out)
     return doc
 

@@ -26,9 +26,7 @@ Python::
 CLI: ``anfc falsify CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...] [--margin]``.
 """
 
-import importlib
-from typing import Any
-
+from anfc_jax._lazy import lazy_getattr
 from anfc_jax.falsify.box import BLACK_BOX_FIELDS, Box, box_from_space
 from anfc_jax.falsify.config import METHODS, FalsifyConfig, load_config
 from anfc_jax.falsify.evaluate import Evaluator
@@ -68,8 +66,4 @@ _LAZY = {
     "summarise": "run",
 }
 
-
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        return getattr(importlib.import_module(f"anfc_jax.falsify.{_LAZY[name]}"), name)
-    raise AttributeError(name)
+__getattr__ = lazy_getattr(__name__, _LAZY)

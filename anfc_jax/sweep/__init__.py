@@ -32,8 +32,7 @@ device count or process count (same machine, dtype and `tile`).
 
 from __future__ import annotations
 
-from typing import Any
-
+from anfc_jax._lazy import lazy_getattr
 from anfc_jax.sweep.space import ParameterSpace, allowed_names
 
 __all__ = ["ParameterSpace", "allowed_names", "load_config", "run_sweep", "write_report"]
@@ -41,17 +40,6 @@ __all__ = ["ParameterSpace", "allowed_names", "load_config", "run_sweep", "write
 
 # The runner, the config loader and the report load on first use, so that `anfc` (which imports
 # every subcommand's module to build its parser, this package's `cli` among them) stays quick.
-def __getattr__(name: str) -> Any:
-    if name == "run_sweep":
-        from anfc_jax.sweep.run import run_sweep
-
-        return run_sweep
-    if name == "load_config":
-        from anfc_jax.sweep.config import load_config
-
-        return load_config
-    if name == "write_report":
-        from anfc_jax.sweep.report import write_report
-
-        return write_report
-    raise AttributeError(name)
+__getattr__ = lazy_getattr(
+    __name__, {"run_sweep": "run", "load_config": "config", "write_report": "report"}
+)

@@ -9,8 +9,7 @@ is the batch loss and its gradient (reverse mode with checkpointed segments, or 
 current gains feeds a pool of adversarial plants that each step trains on with the batch.
 """
 
-import importlib
-from typing import Any
+from anfc_jax._lazy import lazy_getattr
 
 __all__ = [
     "GradSpec",
@@ -51,8 +50,4 @@ _LAZY = {
     "tune": "loop",
 }
 
-
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        return getattr(importlib.import_module(f"anfc_jax.tune.{_LAZY[name]}"), name)
-    raise AttributeError(name)
+__getattr__ = lazy_getattr(__name__, _LAZY)

@@ -360,7 +360,7 @@ def _batch_value_and_grad(
     if loss.divergence == "barrier":
         grads = _bound_pulls(grads, diverged & ~drop, ~drop & ~diverged)
     if grad.plant_clip > 0:
-        norms = jnp.sqrt(jnp.sum(grads * grads, axis=-1))
+        norms = _norms(grads)
         live = jnp.where(drop, jnp.nan, norms)
         cap = grad.plant_clip * jnp.nan_to_num(jnp.nanmedian(live))
         grads = grads * jnp.minimum(1.0, cap / jnp.maximum(norms, 1e-30))[:, None]

@@ -27,7 +27,6 @@ rows, not through their own gradient.
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -36,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax._pytree import cast_floats
+from anfc_jax.experiment import check_float, check_int
 from anfc_jax.falsify.box import Box, box_from_space
 from anfc_jax.falsify.config import METHODS, SearchSettings
 from anfc_jax.falsify.evaluate import Evaluator
@@ -105,21 +105,11 @@ class MinmaxSpec:
 
 
 def _int(key: str, v: Any, lo: int, hi: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-        raise ValueError(
-            f"minmax.{key} = {v!r} is out of range: allowed an integer in [{lo}, {hi}]"
-        )
-    return v
+    return check_int(f"minmax.{key}", v, lo, hi)
 
 
 def _float(key: str, v: Any, lo: float, hi: float, *, lo_closed: bool = False) -> float:
-    ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-    if not (ok and (lo <= v if lo_closed else lo < v) and v <= hi):
-        raise ValueError(
-            f"minmax.{key} = {v!r} is out of range: allowed a number in "
-            f"{'[' if lo_closed else '('}{lo:g}, {hi:g}]"
-        )
-    return float(v)
+    return check_float(f"minmax.{key}", v, lo, hi, lo_open=not lo_closed)
 
 
 def minmax_spec(raw: Mapping[str, Any], plants: ParameterSpace) -> MinmaxSpec:

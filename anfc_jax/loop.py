@@ -41,7 +41,7 @@ from anfc_jax.surface import SurfaceParams
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]
 
-REMATS = ("none", "step", "segment")
+REMATS = ("none", "step", "segment", "nested")
 # The differentiable loss terms of `rollout(..., loss_terms=True)`: mean squared position error
 # (m^2), force error (N^2), joint torque (N^2 m^2) and contact gap (N^2) over the window.
 LOSS_TERMS = (
@@ -136,9 +136,9 @@ def record_step(kind: ControllerKind, cstate: Any, gains: Any, cmd: Command, con
 def scan_steps(step: Any, carry0: Carry, n_steps: int, remat: str, segment_steps: int,
                truncate: bool) -> tuple[Carry, Any]:  # fmt: skip
     """`lax.scan` of `step` over n_steps, flat or in (checkpointed, truncated) segments."""
-    if remat == "step":
+    if remat in ("step", "nested"):
         step = jax.checkpoint(step)
-    if not ((remat == "segment" or truncate) and n_steps > segment_steps):
+    if not ((remat in ("segment", "nested") or truncate) and n_steps > segment_steps):
         return jax.lax.scan(step, carry0, jnp.arange(n_steps))
 
     def segment(carry, start, length):
@@ -152,7 +152,7 @@ def scan_steps(step: Any, carry0: Carry, n_steps: int, remat: str, segment_steps
     seg = int(segment_steps)
     n_seg, tail = divmod(n_steps, seg)
     outer = functools.partial(segment, length=seg)
-    if remat == "segment":
+    if remat in ("segment", "nested"):
         outer = jax.checkpoint(outer)
     carry, records = jax.lax.scan(outer, carry0, jnp.arange(n_seg) * seg)
     if records is not None:  # (n_seg, seg, ...) -> (n_seg * seg, ...)
@@ -193,7 +193,10 @@ def rollout(
     `remat` sets what reverse mode stores: "none" (every step's residuals: memory linear in
     n_steps), "step" (`jax.checkpoint` on each step: only the carry per step, still linear) or
     "segment" (`jax.checkpoint` on segments of `segment_steps` steps: the carry at segment
-    boundaries plus one segment's residuals, O(n_steps / S + S)). The values are the same.
+    boundaries plus one segment's residuals, O(n_steps / S + S)) or "nested" (both: the carry
+    at segment boundaries, and while a segment is differentiated only its steps' carries, each
+    step recomputed in turn: O(n_steps / S + S) carries, no step's residuals beyond one). The
+    values are the same.
 
     For gradient-based tuning (`anfc_jax.tune.closed_loop_metrics`): `loss_terms=True` adds the
     differentiable loss terms `LOSS_TERMS` to the metrics (means over the metrics window; the

@@ -196,15 +196,17 @@ def test_gradient_with_respect_to_gains():
 
     vg = jax.jit(jax.value_and_grad(loss))
     value, grads = vg(anfc.Gains.working())
-    # checkpointed segments recompute the same forward pass: same value, same gradient
-    value_seg, grads_seg = jax.jit(jax.value_and_grad(lambda g: loss(g, "segment")))(
-        anfc.Gains.working()
-    )
-    assert float(value_seg) == pytest.approx(float(value), rel=1e-6)
-    leaves_seg, leaves = jax.tree_util.tree_leaves(grads_seg), jax.tree_util.tree_leaves(grads)
-    for a, b in zip(leaves_seg, leaves, strict=True):
-        b = np.asarray(b)  # float32 rounding: relative to each leaf's largest entry
-        np.testing.assert_allclose(np.asarray(a), b, rtol=1e-3, atol=1e-4 * np.abs(b).max())
+    # checkpointed segments (of checkpointed steps, "nested") recompute the same forward
+    # pass: same value, same gradient
+    for remat in ("segment", "nested"):
+        value_seg, grads_seg = jax.jit(jax.value_and_grad(lambda g, r=remat: loss(g, r)))(
+            anfc.Gains.working()
+        )
+        assert float(value_seg) == pytest.approx(float(value), rel=1e-6)
+        leaves_seg = jax.tree_util.tree_leaves(grads_seg)
+        for a, b in zip(leaves_seg, jax.tree_util.tree_leaves(grads), strict=True):
+            b = np.asarray(b)  # float32 rounding: relative to each leaf's largest entry
+            np.testing.assert_allclose(np.asarray(a), b, rtol=1e-3, atol=1e-4 * np.abs(b).max())
     assert isinstance(grads, anfc.Gains)
     leaves = jax.tree_util.tree_leaves(grads)
     assert all(np.all(np.isfinite(np.asarray(v))) for v in leaves)

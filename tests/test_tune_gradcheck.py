@@ -40,7 +40,7 @@ sc = cast_floats(stack_scenarios([
 keys = jax.random.split(jax.random.PRNGKey(0), 2)
 sim = SimSpec(n_steps=300, transient=0.0, noisy=False)
 kw = dict(space=cfg.space, loss=dataclasses.replace(cfg.loss, smooth_width=0.005), sim=sim)
-rev = GradSpec(mode="reverse", remat="segment", segment_steps=64, plant_clip=0.0)
+rev = GradSpec(mode="reverse", remat="nested", segment_steps=64, plant_clip=0.0)
 u = cfg.space.from_gains(gains, f64)
 loss, g_rev, _ = batch_value_and_grad(u, gains, sc, keys, grad=rev, **kw)
 

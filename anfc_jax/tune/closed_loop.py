@@ -7,6 +7,9 @@ scalar fast path) and chooses what reverse mode stores:
 - ``remat="segment"``: `jax.checkpoint` on each segment of S steps, so only the carry at
   segment boundaries is stored and one segment is recomputed at a time: O(T / S + S) memory
   (the remainder of T / S runs as one short last segment);
+- ``remat="nested"``: both: segments checkpointed, and within a segment each step, so a
+  segment's backward pass stores S carries instead of S steps' residuals (one more forward
+  pass, far less memory traffic);
 - ``truncate=True``: the plant and controller state are cut from the gradient at segment
   boundaries (truncated backpropagation through time); the metric sums still carry it.
 

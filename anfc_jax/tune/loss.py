@@ -133,7 +133,9 @@ class GradSpec:
     """How gradients are computed (see `closed_loop` for remat and truncation).
 
     Attributes:
-      mode: "reverse" or "forward". remat: "none", "step" or "segment".
+      mode: "reverse" or "forward". remat: "none", "step", "segment" or "nested" (the
+        default: checkpointed segments of checkpointed steps, the fastest reverse mode measured
+        and the least memory, benchmarks/RESULTS.md).
       segment_steps: steps per checkpointed (or truncated) segment.
       truncate: cut the state's gradient at segment boundaries (truncated BPTT).
       plant_clip: clip each plant's gradient norm to this multiple of the batch median before
@@ -143,8 +145,8 @@ class GradSpec:
     """
 
     mode: str = "reverse"
-    remat: str = "segment"
-    segment_steps: int = 100
+    remat: str = "nested"
+    segment_steps: int = 50
     truncate: bool = False
     plant_clip: float = 0.0
 

@@ -166,8 +166,12 @@ def main(argv: list[str] | None = None) -> int:
         ],  # fmt: skip
         ("step", dataclasses.replace(d, remat="step"), None, "jax.checkpoint on each step"),
         *[
-            (f"nested {s}", dataclasses.replace(d, remat="nested", segment_steps=s), None,
-             f"checkpointed {s}-step segments of checkpointed steps")
+            (
+                f"nested {s}",
+                dataclasses.replace(d, remat="nested", segment_steps=s),
+                None,
+                f"checkpointed {s}-step segments of checkpointed steps",
+            )
             for s in (50, 100, 200)
         ],  # fmt: skip
         (

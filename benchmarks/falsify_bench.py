@@ -45,6 +45,7 @@ PROBLEMS = {
     "rare_pocket": ROOT / "sweeps" / "falsify_rare_pocket.toml",
     "rare_soft": ROOT / "sweeps" / "falsify_rare_soft.toml",
     "rare_tail": ROOT / "sweeps" / "falsify_rare_tail.toml",
+    "rare_interior": ROOT / "sweeps" / "falsify_rare_interior.toml",
     "needle4d": None,  # the analytic needle of tests/test_falsify_rare.py (no simulation)
     "working_r100k_box": ROOT / "sweeps" / "falsify_working.toml",
     "working_tune_box": ROOT / "sweeps" / "falsify_tune_box.toml",

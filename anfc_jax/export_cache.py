@@ -1,14 +1,18 @@
-"""A persistent cache of exported closed-loop programs: a warm start skips tracing and lowering.
+"""A persistent cache of exported programs: a warm start skips tracing and lowering.
 
 JAX's persistent compilation cache is keyed on the lowered program, so a new process still
-traces and lowers the whole unrolled closed-loop step (about 1.3 s for the paper run) before it
-can load the compiled executable. This cache keeps the lowered program itself, serialised with
-`jax.export`, keyed on everything that determines it: the static arguments (a controller by the
-content hash of its code, `ControllerKind.fingerprint`), the argument tree,
+traces and lowers the whole unrolled closed-loop step (about 1.3 s for the paper run; about
+2.7 s for the tuning gradient, `anfc_jax.tune.loss.batch_value_and_grad`) before it can load the
+compiled executable. This cache keeps the lowered program itself, serialised with
+`jax.export`, keyed on everything that determines it: the static arguments (by content,
+`_static_token`: a controller by the content hash of its code, `ControllerKind.fingerprint`;
+the tuning loss's frozen settings field by field), the argument tree,
 every leaf's shape, dtype and device count, the backend, 64-bit mode, XLA:CPU multi-output
 fusion on or off (`anfc_jax.xla_flags`), and the contents of this package's source files and
 the JAX version (any code change starts a new entry). A hit deserialises the
-program and compiles it, which the compilation cache then serves.
+program and compiles it, which the compilation cache then serves. A program whose inputs are
+spread over several devices (a batch sharded over the local devices, `shard_map` inside) is
+exported with those shardings and runs on the same number of devices (part of the key).
 
 Off unless `enable(directory)` is called (the `anfc` command does, next to the compilation
 cache). Calls with traced arguments (under `jit`, `grad`, `vmap`) bypass it, so `simulate` stays
@@ -17,6 +21,8 @@ differentiable; so do calls when `flatbuffers` (needed by `jax.export` serialisa
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 import functools
 import hashlib
 import os
@@ -27,11 +33,14 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from anfc_jax import xla_flags
 
 _DIR: Path | None = None
 _LOADED: dict[str, Callable[..., Any]] = {}
+# programs read from the directory and programs exported (and written) in this process
+_COUNTS = {"loaded": 0, "exported": 0}
 
 
 def enable(directory: Path | None) -> None:
@@ -46,6 +55,12 @@ def enable(directory: Path | None) -> None:
 def directory() -> Path | None:
     """The cache directory, or None when the cache is off."""
     return _DIR
+
+
+def counts() -> dict[str, int]:
+    """How many programs this process has read from the cache directory ("loaded": hits) and
+    exported and written to it ("exported": misses)."""
+    return dict(_COUNTS)
 
 
 @functools.lru_cache(maxsize=1)
@@ -102,14 +117,52 @@ def cached_call(fn: Callable[..., Any], args: tuple, statics: dict[str, Any]) ->
 
 
 def _static_token(value: Any) -> str | None:
-    """A static argument's part of the persistent key: its `fingerprint()` if it has one (a
-    `ControllerKind`: a content hash of its code, None when that has no stable content: never
-    cached), else its repr."""
+    """A static argument's part of the persistent key, built from its content; None when some
+    part has no stable content across processes (the call is then never cached).
+
+    - an object with a `fingerprint()` (a `ControllerKind`: a content hash of its code, None
+      when that has none): its type's name and the digest;
+    - None, bools, numbers, strings, bytes and enum members: their repr (a float's repr is
+      exact, so two different floats never share a token);
+    - a numpy array or scalar: its dtype, shape and a hash of its bytes (its repr rounds and
+      elides, so two arrays could print alike);
+    - a dataclass (a frozen `LossSpec`, a `ParamSpace` of `ParamSpec`s), a tuple or list, a
+      dict or a (frozen) set: its type's name and the tokens of its fields, items or members,
+      recursively;
+    - anything else (a function, an object whose repr may be its address): None.
+    """
     fingerprint = getattr(value, "fingerprint", None)
     if callable(fingerprint):
         digest = fingerprint()
         return None if digest is None else f"{type(value).__qualname__}:{digest}"
-    return repr(value)
+    if value is None or isinstance(value, bool | int | float | complex | str | bytes | enum.Enum):
+        return repr(value)
+    if isinstance(value, np.ndarray | np.generic):
+        a = np.asarray(value)
+        if a.dtype.hasobject:
+            return None
+        digest = hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+        return f"ndarray({a.dtype.str}, {a.shape}, {digest})"
+    name = f"{type(value).__module__}.{type(value).__qualname__}"
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        items = [(f.name, getattr(value, f.name)) for f in dataclasses.fields(value)]
+    elif isinstance(value, tuple | list):
+        items = list(enumerate(value))
+    elif isinstance(value, dict):
+        items = list(value.items())
+    elif isinstance(value, frozenset | set):
+        items = [(None, v) for v in value]
+    else:
+        return None
+    parts = []
+    for k, v in items:
+        kt, vt = _static_token(k), _static_token(v)
+        if kt is None or vt is None:
+            return None
+        parts.append(f"{kt}={vt}")
+    if isinstance(value, frozenset | set):
+        parts.sort()  # a set's iteration order is not its content
+    return f"{name}({', '.join(parts)})"
 
 
 def _spread(a: Any) -> bool:
@@ -126,7 +179,9 @@ def _exported(fn: Callable[..., Any], treedef: Any, arrays: list, statics: dict[
               path: Path) -> Any:  # fmt: skip
     if path.exists():
         try:
-            return jax.export.deserialize(bytearray(path.read_bytes()))
+            exp = jax.export.deserialize(bytearray(path.read_bytes()))
+            _COUNTS["loaded"] += 1
+            return exp
         except Exception:  # noqa: BLE001 (a torn or stale file: export it again)
             pass
 
@@ -140,6 +195,7 @@ def _exported(fn: Callable[..., Any], treedef: Any, arrays: list, statics: dict[
                                   sharding=a.sharding if _spread(a) else None)
              for a in arrays]  # fmt: skip
     exp = jax.export.export(jax.jit(flat))(*specs)
+    _COUNTS["exported"] += 1
     tmp = None
     try:  # atomically: a reader sees the whole file or none (a failed write only costs speed)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")

@@ -37,8 +37,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from anfc_jax import export_cache
 from anfc_jax.batching import map_members, replicate
-from anfc_jax.controllers import Gains
+from anfc_jax.controllers import ControllerKind, Gains, resolve
 from anfc_jax.loop import RUNAWAY_MEASURE
 from anfc_jax.scenario import Scenario
 from anfc_jax.tune.closed_loop import LOSS_TERMS, REMATS, closed_loop_metrics
@@ -344,7 +345,9 @@ def _batch_value_and_grad(
     device, in tiles); the batch weights, the masking and the clipping then combine them, so
     they are exact whatever the device count. `valid` (B,) bool, if given, masks rows out of
     the loss (min-max tuning's empty pool slots; see `masked_batch_weights`); None is the whole
-    batch.
+    batch. With the cache of exported programs on (`anfc_jax.export_cache`, which the `anfc`
+    command turns on), a call with concrete arguments runs the program it holds for these
+    settings, so a new process does not trace and lower it again.
 
     Returns:
       (loss, grad, info): info has ``losses`` (B,), ``diverged`` (B,), ``masked`` (B,) (plants
@@ -402,6 +405,36 @@ def batch_value_and_grad(
 ) -> tuple[Array, Array, dict[str, Array]]:
     # the parameters on every device (`batching.replicate`), as the last step's outputs are
     u, base, valid = replicate((u, base, valid))
+    statics = dict(space=space, loss=loss, sim=sim, grad=grad)
+    if export_cache.directory() is None:
+        return _batch_value_and_grad_jit(u, base, sc, keys, valid=valid, **statics)
+    # through the persistent cache of exported programs: a new process with the same settings
+    # skips tracing and lowering; traced arguments bypass it (see `export_cache.cached_call`)
+    return export_cache.cached_call(
+        _batch_program, (u, base, sc, keys, valid),
+        dict(statics, kind=resolve(sim.controller), tile=grad_tile()),
+    )  # fmt: skip
+
+
+def _batch_program(
+    u: Array,
+    base: Any,
+    sc: Scenario,
+    keys: Array,
+    valid: Array | None,
+    *,
+    space: ParamSpace,
+    loss: LossSpec,
+    sim: SimSpec,
+    grad: GradSpec,
+    kind: ControllerKind,
+    tile: int | None,
+) -> tuple[Array, Array, dict[str, Array]]:
+    """`_batch_value_and_grad_jit` in the export cache's calling convention (arrays positional,
+    statics by keyword). `kind` (`sim.controller` resolved) and `tile` (`grad_tile()`) only key
+    the cached program: the kind's fingerprint covers the controller's code, which its name in
+    `sim` does not, and the tile is read where the program is traced."""
+    del kind, tile
     return _batch_value_and_grad_jit(
         u, base, sc, keys, space=space, loss=loss, sim=sim, grad=grad, valid=valid
     )

@@ -93,7 +93,7 @@ def cached_call(fn: Callable[..., Any], args: tuple, statics: dict[str, Any]) ->
     leaves, treedef = jax.tree_util.tree_flatten(args)
     if any(isinstance(x, jax.core.Tracer) for x in leaves) or not _serialisation_available():
         return fn(*args, **statics)
-    arrays = [jnp.asarray(x) for x in leaves]
+    arrays = _committed([jnp.asarray(x) for x in leaves])
     if any(jax.dtypes.issubdtype(a.dtype, jax.dtypes.extended) for a in arrays):
         return fn(*args, **statics)  # typed PRNG keys: not handled here
     tokens = {k: _static_token(v) for k, v in statics.items()}
@@ -169,6 +169,22 @@ def _spread(a: Any) -> bool:
     """Whether an array lives on more than one device."""
     sharding = getattr(a, "sharding", None)
     return sharding is not None and len(sharding.device_set) > 1
+
+
+def _committed(arrays: list) -> list:
+    """The arguments, those on no device in particular (uncommitted: made by `jnp.asarray`)
+    committed to the one device the others are on (where they are if none is committed).
+    A call with an earlier call's outputs (committed: a tuning step's updated parameters)
+    then runs the program the first call compiled, not a second one for the new placement.
+    Left as they are when an argument is spread over several devices (the others then go
+    where it is) or when committed ones lie on different devices (the call refuses that)."""
+    if not arrays or any(_spread(a) for a in arrays):
+        return arrays
+    devices = {d for a in arrays if a.committed for d in a.devices()}
+    if len(devices) > 1:
+        return arrays
+    target = devices.pop() if devices else next(iter(arrays[0].devices()))
+    return [a if a.committed else jax.device_put(a, target) for a in arrays]
 
 
 def _identity(value: Any) -> Any:

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from anfc_jax import export_cache
+from anfc_jax import batching, export_cache
 from anfc_jax._pytree import cast_floats
 from anfc_jax.controllers import Gains
 from anfc_jax.tune.config import load_config
@@ -116,8 +116,23 @@ def test_the_next_step_reuses_the_loaded_program(cache, monkeypatch):
     u_next = jax.jit(lambda a, g: a - 1e-3 * g)(args[0], first[1])
     jax.block_until_ready(batch_value_and_grad(u_next, *args[1:], **kw))
     assert export_cache.counts() == counts
-    assert len(export_cache._LOADED) == 1
+    ((_, call),) = export_cache._LOADED.items()
+    assert call._cache_size() == 1  # compiled once: the new placement is the first one's
     assert len(list(path.glob("*.jaxexport"))) == 1
+
+
+def test_on_one_device_the_next_step_reuses_the_compiled_program(tmp_path, monkeypatch):
+    """On one device the first u is uncommitted and the next (an output) committed: the
+    cache commits the first, so both run one compiled program."""
+    monkeypatch.setattr(batching, "_devices", lambda: jax.local_devices()[:1])
+    monkeypatch.setattr(export_cache, "_LOADED", {})
+    export_cache.enable(tmp_path)
+    args, kw = problem()
+    first = batch_value_and_grad(*args, **kw)
+    u_next = jax.jit(lambda a, g: a - 1e-3 * g)(args[0], first[1])
+    jax.block_until_ready(batch_value_and_grad(u_next, *args[1:], **kw))
+    ((_, call),) = export_cache._LOADED.items()
+    assert call._cache_size() == 1
 
 
 def test_a_new_process_loads_the_program_and_gets_the_same_values(cache, tmp_path):

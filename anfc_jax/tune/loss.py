@@ -261,11 +261,13 @@ def masked_batch_weights(losses: Array, valid: Array, cvar_alpha: float) -> Arra
 
 
 def grad_tile() -> int | None:
-    """Plants per tile of the per-plant gradient (`batching.map_members`): None, each device's
-    whole slice at once, on every backend. Unlike the forward pass, reverse mode does not gain
-    from CPU tiles: the backward of the tiles' `lax.map` cost 1.6x (64-plant tiles) and 2.3x
-    (256) the untiled gradient's wall time at 256 plants (benchmarks/RESULTS.md)."""
-    return None
+    """Plants per tile of the per-plant gradient (`batching.map_members`): 512 on CPU, None
+    (each device's whole slice at once) elsewhere. With the nested remat (only carries stored)
+    a device's slice of 2048 plants costs about a sixth less CPU time in 512-plant tiles than
+    at once (the per-step working set then stays nearer the cache), while smaller tiles (64 to
+    256) cost 1.1-2.3x the untiled time (benchmarks/RESULTS.md); a slice of at most 512 plants
+    runs untiled."""
+    return 512 if jax.default_backend() == "cpu" else None
 
 
 def per_plant_value_and_grad(

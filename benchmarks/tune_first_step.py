@@ -12,7 +12,8 @@ and skips the evaluation. Per run it reports:
   (``wall_s``: from the step's start to its end, gradient, optimiser update and bookkeeping);
 - ``startup_s``: from launching the process to the first step's start (imports, config,
   plant batches, the first validation of the start gains);
-- ``to_first_step_end_s``: the two together; ``process_s``: the whole process.
+- ``to_first_step_end_s``: the two together; ``second_step_s``: the second step (it ends the
+  stage, so it validates too); ``process_s``: the whole process.
 
 ``--base DIR`` also runs another tree (say a git worktree of an earlier commit) the same way,
 side by side, with the same Python. Writes benchmarks/tune_first_step.json.
@@ -83,12 +84,13 @@ def run_once(tree: Path, cache: Path, out: Path, host_devices: int) -> dict:
         raise RuntimeError(f"anfc tune in {tree} failed:\n{proc.stderr[-3000:]}")
     end = json.loads(stamp.read_text())["first_step_end"]
     with open(out / "history.csv") as f:
-        first = next(csv.DictReader(f))
+        first, second = list(csv.DictReader(f))[:2]
     step = float(first["wall_s"])
     return {
         "first_step_s": round(step, 3),
         "startup_s": round(end - step - t0, 3),
         "to_first_step_end_s": round(end - t0, 3),
+        "second_step_s": round(float(second["wall_s"]), 3),
         "process_s": round(t1 - t0, 3),
         "loss": float(first["loss"]),
     }

@@ -138,9 +138,14 @@ def test_on_one_device_the_next_step_reuses_the_compiled_program(tmp_path, monke
 def test_a_new_process_loads_the_program_and_gets_the_same_values(cache, tmp_path):
     path, cached = cache
     out = tmp_path / "child.npz"
+    # the child runs on as many host devices as this process (the device count keys the
+    # program; an in-process `anfc` command of an earlier test may have changed this one's)
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    flags.append(f"--xla_force_host_platform_device_count={len(jax.local_devices())}")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=" ".join(flags))
     proc = subprocess.run(
         [sys.executable, "-c", CHILD, str(path), str(out), str(Path(__file__).parent)],
-        env=dict(os.environ, JAX_PLATFORMS="cpu"), capture_output=True, text=True, cwd=ROOT,
+        env=env, capture_output=True, text=True, cwd=ROOT,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     counts = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -203,3 +208,22 @@ def test_static_tokens_follow_content():
     assert token(frozenset({"a", "b"})) == token(frozenset({"b", "a"}))
     # no stable content: never cached
     assert token(lambda: 0) is None and token((1, object())) is None
+
+
+def test_every_step_of_the_loop_runs_the_programs_the_first_compiled(tmp_path, monkeypatch):
+    """In `tune` the first step's parameters and optimiser state are placed as the later
+    steps' (the outputs of the last): the gradient, the update and the validation compile once."""
+    from anfc_jax.tune import evaluate, loop
+
+    cfg = load_config(SMOKE, ["batch.train=4", "batch.validation=4", "stages.0.duration=0.05",
+                              "stages.0.transient=0.01", "stages.0.steps=3",
+                              "loop.validate_every=1"])  # fmt: skip
+    monkeypatch.setattr(export_cache, "_LOADED", {})
+    export_cache.enable(tmp_path / "exports")
+    steps, validations = loop._step._cache_size(), evaluate.batch_metrics._cache_size()
+    state = loop.tune(cfg, tmp_path / "run", quiet=True)
+    assert len(state.history) == 3 and all(np.isfinite(r["loss"]) for r in state.history)
+    ((_, call),) = export_cache._LOADED.items()
+    assert call._cache_size() == 1
+    assert loop._step._cache_size() == steps + 1
+    assert evaluate.batch_metrics._cache_size() == validations + 1

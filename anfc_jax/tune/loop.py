@@ -34,6 +34,7 @@ import numpy as np
 import optax
 
 from anfc_jax._pytree import cast_floats
+from anfc_jax.batching import replicate
 from anfc_jax.experiment import progress
 from anfc_jax.tune import minmax as mmx
 from anfc_jax.tune.config import Stage, TuneConfig
@@ -128,6 +129,21 @@ def apply_update(
     """One optimiser step and projection; returns (u, state, skipped) (skipped: non-finite)."""
     u_new, opt_state = _step(opt, project, u, opt_state, grad)
     return u_new, opt_state, not bool(opt_state.last_finite)
+
+
+def placed(tree: Any) -> Any:
+    """Every leaf placed as the gradient's outputs come back: replicated over the local devices
+    (`batching.replicate`), or committed to the one device there is. The first step's
+    parameters and optimiser state are then placed as every later step's (outputs of the last),
+    so the gradient, the optimiser update and the validation each run the program the first
+    step compiled instead of compiling one more for the new placement."""
+    tree = replicate(tree)
+
+    def commit(a: Any) -> Any:
+        a = jnp.asarray(a)
+        return a if a.committed else jax.device_put(a, next(iter(a.devices())))
+
+    return jax.tree_util.tree_map(commit, tree)
 
 
 # ------------------------------------------------------------------------------ checkpoints
@@ -254,15 +270,15 @@ def tune(
                 batch = mmx.pool_batch(cfg, state.pool, box, train)
             val_sim = dataclasses.replace(sim, noisy=val.noisy)
             opt, sched = make_optimizer(cfg, stage), _schedule(cfg, stage)
-            u = jnp.asarray(state.u, dtype)
+            u = placed(jnp.asarray(state.u, dtype))
             template = opt.init(u)
             if state.opt_leaves is None:
-                opt_state = template
+                opt_state = placed(template)
             else:
                 treedef = jax.tree_util.tree_structure(template)
-                opt_state = jax.tree_util.tree_unflatten(
+                opt_state = placed(jax.tree_util.tree_unflatten(
                     treedef, [jnp.asarray(a) for a in state.opt_leaves]
-                )
+                ))  # fmt: skip
 
             def validate(u_: Any, val=val, val_sim=val_sim) -> float:
                 costs = batch_cost(

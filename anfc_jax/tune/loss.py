@@ -433,9 +433,9 @@ def _batch_program(
     tile: int | None,
 ) -> tuple[Array, Array, dict[str, Array]]:
     """`_batch_value_and_grad_jit` in the export cache's calling convention (arrays positional,
-    statics by keyword). `kind` (`sim.controller` resolved) and `tile` (`grad_tile()`) only key
-    the cached program: the kind's fingerprint covers the controller's code, which its name in
-    `sim` does not, and the tile is read where the program is traced."""
+    statics by keyword). `kind` (the controller of `sim`, resolved) and `tile` (`grad_tile()`)
+    only key the cached program: the kind's fingerprint covers the controller's code, which its
+    name in `sim` does not, and the tile is read where the program is traced."""
     del kind, tile
     return _batch_value_and_grad_jit(
         u, base, sc, keys, space=space, loss=loss, sim=sim, grad=grad, valid=valid

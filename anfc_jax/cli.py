@@ -47,9 +47,10 @@ def enable_compilation_cache(cache_dir: Path | None) -> None:
     export_cache.enable(cache_dir / "exports")
 
 
-# Subcommands whose batches are sharded over every local device: on CPU they get one forced
-# host device per core by default (see `configure_host_devices`).
-SHARDED_COMMANDS = ("sweep", "compare")
+# Subcommands whose batches (plants, candidates, gradients) are sharded over every local
+# device: on CPU they get one forced host device per core by default (see
+# `configure_host_devices`); the others (paper, report, bench's own workers) run on one.
+SHARDED_COMMANDS = ("sweep", "compare", "tune", "falsify")
 
 
 def host_device_flags(n: int) -> str:

@@ -38,8 +38,11 @@ not depend on it) and deterministic per (seed, trial, method):
   ones; 16 points a round, chosen greedily so that each counts as evaluated for the next.
   Plain NumPy: no scikit-learn or GP library in the environment.
 - ``portfolio`` (the default): the vertex and face screen (at most ``vertices`` + 2d plants),
-  then rounds that each ask 8 plants of the surrogate and one generation of BIPOP-CMA-ES
-  (started at the screen's best plant with step 0.2), over one shared log.
+  then rounds that each ask 16 plants of the surrogate and one 4-candidate generation of
+  BIPOP-CMA-ES (started at the screen's best plant with step 0.2), over one shared log. The
+  surrogate's share is what finds failures inside the box (benchmarks/FALSIFY.md: 12 + 8 a
+  round falsified 54% of the trials at 300 on ``rare_interior``, 16 + 4 68%); the CMA-ES
+  refines the worst plant found.
 
 What the searches minimise is rho of `anfc_jax.falsify.objective`: its divergence proximity
 log(tau_runaway / peak torque) falls as the peak torque grows towards the runaway limit, so a
@@ -556,14 +559,14 @@ def run_surrogate(ev: Evaluator, logs: list[TrialLog], rngs: list[np.random.Gene
 
 
 class Portfolio:
-    """The default schedule (see module): vertex and face screen, then rounds of 8 surrogate
-    points and one BIPOP-CMA-ES generation over a shared log."""
+    """The default schedule (see module): vertex and face screen, then rounds of 16 surrogate
+    points and one 4-candidate BIPOP-CMA-ES generation over a shared log."""
 
     def __init__(self, d: int, rng: np.random.Generator, s: SearchSettings) -> None:
         self.d, self.s = d, s
         self.screen = vertex_sequence(d, _child(rng), s.vertices)
         self.pos = 0
-        self.surrogate = Surrogate(d, _child(rng), s.pool, s.kappa, q=12)
+        self.surrogate = Surrogate(d, _child(rng), s.pool, s.kappa, q=16)
         self.cma_rng = _child(rng)
         self.cma: RestartCMA | None = None
         self.n_sur = 0
@@ -576,7 +579,7 @@ class Portfolio:
             return out
         if self.cma is None:
             start = self.surrogate.u[int(np.argmin(self.surrogate.v))]
-            lam = max(4, self.s.popsize // 2)
+            lam = max(4, self.s.popsize // 4)
             self.cma = RestartCMA(self.d, self.cma_rng, 0.2, lam, "bipop", start, self.s.cma)
         sur = self.surrogate.ask(room)
         self.n_sur = len(sur)

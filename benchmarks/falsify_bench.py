@@ -431,9 +431,6 @@ def main() -> None:
     if args.render:
         print(render_compact(json.loads(args.json.read_text())))
         return
-    if args.render:
-        print(render_compact(json.loads(args.json.read_text())))
-        return
     if args.cma_compare:
         print(json.dumps(cma_compare(), indent=2))
         return

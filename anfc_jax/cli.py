@@ -53,11 +53,8 @@ def enable_compilation_cache(cache_dir: Path | None) -> None:
 SHARDED_COMMANDS = ("sweep", "compare", "tune", "falsify")
 
 
-def host_device_flags(n: int) -> str:
-    """The XLA_FLAGS that split the CPU into n host devices, each running its kernels on its own
-    thread (XLA's intra-op thread pool is shared by all host devices, and its splitting of the
-    big kernels would make the devices wait for each other's threads)."""
-    return f"--xla_force_host_platform_device_count={n} --xla_cpu_multi_thread_eigen=false"
+# the XLA_FLAGS that split the CPU into n host devices, one kernel thread each
+host_device_flags = xla_flags.host_device_flags
 
 
 def configure_host_devices(n: int) -> bool:
@@ -66,13 +63,11 @@ def configure_host_devices(n: int) -> bool:
     Must run before JAX initialises its backends. One device per core roughly doubles a sharded
     sweep's throughput on 2 cores against one device with XLA's intra-op threads (see
     benchmarks/RESULTS.md). No-op (returns False) when n < 2 or XLA_FLAGS already sets a device
-    count; only the CPU backend is affected (GPU and TPU devices are not).
+    count, or JAX's backends started; only the CPU backend is affected (GPU and TPU devices are
+    not). The flags added are `xla_flags`'s to take out again (`without_added_host_devices`:
+    what `anfc bench` gives its workers, each of which sets its own count).
     """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if n < 2 or "xla_force_host_platform_device_count" in flags:
-        return False
-    os.environ["XLA_FLAGS"] = (flags + " " + host_device_flags(n)).strip()
-    return True
+    return xla_flags.configure_host_devices(n)
 
 
 def add_run_arguments(p: argparse.ArgumentParser, *, config: str, resume: str, example: str
@@ -165,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"anfc: error: --host-devices = {args.host_devices}: allowed >= 1")
     n_host = args.host_devices
     if n_host is None:
-        n_host = (os.cpu_count() or 1) if args.command in SHARDED_COMMANDS else 1
+        n_host = xla_flags.cores() if args.command in SHARDED_COMMANDS else 1
     xla_flags.release_host_devices()  # the import's one device per core: this decides
     configure_host_devices(n_host)
     if args.no_fusion:

@@ -80,6 +80,10 @@ def test_paper_command_rejects_bad_gains_file(tmp_path, capsys):
 
 
 def test_host_devices_flag_is_set_once_and_respects_the_user(monkeypatch):
+    from anfc_jax import xla_flags
+
+    monkeypatch.setattr(xla_flags, "_backends_initialised", lambda: False)
+    monkeypatch.setattr(xla_flags, "_HOST_ADDED", None)  # restored after the test
     monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
     assert cli.configure_host_devices(4)
     import os

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
+from anfc_jax.trig import sincos
 
 Array = jax.Array
 
@@ -81,7 +82,7 @@ class Kinematics(NamedTuple):
 
 def kinematics(arm: ArmParams, q1: Array, q2: Array, q3: Array) -> Kinematics:
     """Trigonometric terms of the joint angles, computed once per step."""
-    c1, s1, c2, s2, c3, s3 = (f(q) for q in (q1, q2, q3) for f in (jnp.cos, jnp.sin))
+    (s1, c1), (s2, c2), (s3, c3) = (sincos(q) for q in (q1, q2, q3))
     return kinematics_from_trig(arm, c1, s1, c2, s2, c3, s3)
 
 

@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anfc_jax.trig import sincos
+
 Array = jax.Array
 
 
@@ -46,5 +48,6 @@ def sensor_noise(key: Array, i: Array, dtype: Any) -> tuple[Array, ...]:
     out = []
     for a, b in ((u[0], u[1]), (u[2], u[3])):
         r = jnp.sqrt(-2.0 * jnp.log(a))
-        out += [r * jnp.cos(2.0 * np.pi * b), r * jnp.sin(2.0 * np.pi * b)]
+        sin_b, cos_b = sincos(2.0 * np.pi * b)
+        out += [r * cos_b, r * sin_b]
     return tuple(out)

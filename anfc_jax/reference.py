@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from anfc_jax.controllers.base import Reference
+from anfc_jax.trig import sincos
 
 Array = jax.Array
 
@@ -34,7 +35,7 @@ def circle_reference(
 ) -> Reference:
     """Desired position (m), velocity (m/s), acceleration (m/s^2) and force (N) at time t (s)."""
     phi, omega, alpha = ramped_phase(t, angular_speed, ramp_time)
-    c, s = jnp.cos(phi), jnp.sin(phi)
+    s, c = sincos(phi)
     x_d = (radius * c, radius * s)
     xd_d = (-radius * s * omega, radius * c * omega)
     xdd_d = (

@@ -293,6 +293,8 @@ def test_sensor_noise_is_standard_normal_and_independent():
     assert np.abs(c - np.eye(4)).max() < 0.02
     assert abs(np.corrcoef(n[1:, 0].ravel(), n[:-1, 0].ravel())[0, 1]) < 0.02
     assert abs(np.corrcoef(n[:, 0, 1:].ravel(), n[:, 0, :-1].ravel())[0, 1]) < 0.02
-    # a pure function of (key, step): a shared key gives one scenario's stream
+    # a pure function of (key, step): a shared key gives one scenario's stream (to 2 float32
+    # ulps at 4: two programs, and one may contract the sine polynomial into FMAs where the
+    # other rounds every product)
     one = np.asarray(jnp.stack(sensor_noise(keys[3], jnp.int32(5), jnp.float32)))
-    np.testing.assert_array_equal(one, n[5, :, 3])
+    np.testing.assert_allclose(one, n[5, :, 3], rtol=0, atol=1e-6)

@@ -181,8 +181,7 @@ def _run_spec(spec: dict[str, Any], tree: Path | None = None) -> list[dict[str, 
     # each row sets its own device count: not the one this process got at import
     env["XLA_FLAGS"] = xla_flags.without_added_host_devices(env.get("XLA_FLAGS", ""))
     if tree is not None:
-        flags = env.get("XLA_FLAGS", "").split()
-        env["XLA_FLAGS"] = " ".join(f for f in flags if f != xla_flags.FUSION_FLAG)
+        env["XLA_FLAGS"] = xla_flags.without_fusion_flags(env.get("XLA_FLAGS", ""))
         env["PYTHONPATH"] = str(tree)
         env.pop(xla_flags.ENV_SWITCH, None)
     n = spec.get("devices", 1)

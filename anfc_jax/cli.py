@@ -137,7 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--no-fusion",
         action="store_true",
-        help="turn off XLA:CPU multi-output fusion (on by default; see anfc_jax.xla_flags)",
+        help="turn off XLA:CPU multi-output fusion and 512-bit vectors (on by default; see "
+        "anfc_jax.xla_flags)",
     )
     parser.add_argument(
         "--host-devices",

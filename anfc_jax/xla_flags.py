@@ -1,4 +1,5 @@
-"""XLA:CPU multi-output fusion for the closed loop: on by default, set through `XLA_FLAGS`.
+"""XLA:CPU code generation for the closed loop (multi-output fusion, 512-bit vectors) and one
+host device per core: on by default, set through `XLA_FLAGS`.
 
 XLA on CPU fuses an elementwise producer with all of its consumers into one kernel with several
 outputs only behind a backend option (`xla_cpu_use_multi_output_fusion`, off by default in XLA
@@ -19,6 +20,15 @@ cannot set (it accepts scalar fields only: "not a valid message value"), so it g
 - The `anfc` command does the same before it imports JAX; `anfc --no-fusion` turns it off.
 - `fusion_enabled()` says whether the option is in force in this process; the export cache
   (`anfc_jax.export_cache`) keys its programs on it.
+
+A second option rides with it, `VECTOR_FLAG` (``--xla_cpu_prefer_vector_width=512``): LLVM, and
+so XLA:CPU, vectorise for 256-bit registers by default even where the CPU has 512-bit ones (a
+choice made for older Intel CPUs, which slowed their clock for 512-bit instructions). On the
+AVX-512 Xeon of benchmarks/RESULTS.md the closed loop runs 1.2x faster with it (float32 and
+float64); on a CPU without AVX-512 it changes nothing (the preference cannot exceed the registers
+the CPU has). `configure` adds and takes out both together (`FUSION_FLAGS`), by the same switches
+as the fusion option (a user's own backend options keep both out); a vector width the user's
+`XLA_FLAGS` set stays as it is.
 
 One host device per core, likewise: XLA:CPU runs a process as one device by default, and a
 batch spread over one device per core (`anfc_jax.batching.shard_batch`, `map_members`) runs
@@ -42,6 +52,9 @@ import os
 
 FUSION_OPTION = "xla_cpu_use_multi_output_fusion"
 FUSION_FLAG = f"--xla_backend_extra_options={FUSION_OPTION}"
+VECTOR_OPTION = "xla_cpu_prefer_vector_width"
+VECTOR_FLAG = f"--{VECTOR_OPTION}=512"
+FUSION_FLAGS = (FUSION_FLAG, VECTOR_FLAG)  # what `configure` adds and takes out together
 ENV_SWITCH = "ANFC_XLA_FUSION"
 HOST_DEVICE_OPTION = "xla_force_host_platform_device_count"
 HOST_DEVICES_ENV = "ANFC_HOST_DEVICES"
@@ -123,10 +136,11 @@ def without_added_host_devices(flags: str) -> str:
 
 
 def configure(enable: bool | None = None) -> bool:
-    """Put `FUSION_FLAG` into `XLA_FLAGS` (enable True) or take it out (False) while that can
-    still take effect; `enable` None reads `ANFC_XLA_FUSION` ("0" is off). A user's own
-    `xla_backend_extra_options` is left alone. The first call also asks for one host device
-    per core (`configure_host_devices`). Returns whether the fusion option will be in force."""
+    """Put `FUSION_FLAG` and `VECTOR_FLAG` into `XLA_FLAGS` (enable True) or take them out
+    (False) while that can still take effect; `enable` None reads `ANFC_XLA_FUSION` ("0" is
+    off). A user's own `xla_backend_extra_options` or vector width is left alone. The first
+    call also asks for one host device per core (`configure_host_devices`). Returns whether
+    the fusion option will be in force."""
     global _HOST_DONE
     if not _HOST_DONE:
         _HOST_DONE = True
@@ -135,11 +149,18 @@ def configure(enable: bool | None = None) -> bool:
         enable = os.environ.get(ENV_SWITCH, "1").strip() != "0"
     if _backends_initialised():
         return fusion_enabled()
-    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if f != FUSION_FLAG]
+    flags = without_fusion_flags(os.environ.get("XLA_FLAGS", "")).split()
     if enable and not any("xla_backend_extra_options" in f for f in flags):
         flags.append(FUSION_FLAG)
+        if not any(VECTOR_OPTION in f for f in flags):
+            flags.append(VECTOR_FLAG)
     os.environ["XLA_FLAGS"] = " ".join(flags)
     return fusion_enabled()
+
+
+def without_fusion_flags(flags: str) -> str:
+    """`flags` (an `XLA_FLAGS` value) without `FUSION_FLAGS`: XLA's own code generation."""
+    return " ".join(f for f in flags.split() if f not in FUSION_FLAGS)
 
 
 _SEEN: bool | None = None

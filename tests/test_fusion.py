@@ -85,8 +85,14 @@ ANFC_SWITCH = xla_flags.ENV_SWITCH
 def test_fusion_is_on_by_default_and_each_way_to_turn_it_off_works():
     on = _run(PROBE)
     assert on["enabled"] and xla_flags.FUSION_FLAG in on["flags"] and on["multi_output"] >= 1
+    assert xla_flags.VECTOR_FLAG in on["flags"].split()
     off = _run(PROBE, **{ANFC_SWITCH: "0"})
     assert not off["enabled"] and off["multi_output"] == 0
+    assert xla_flags.VECTOR_OPTION not in off["flags"]
+    # a vector width of the user's own stays, the fusion option is still added
+    width = _run(PROBE, XLA_FLAGS="--xla_cpu_prefer_vector_width=256")
+    assert width["enabled"] and xla_flags.VECTOR_FLAG not in width["flags"].split()
+    assert "--xla_cpu_prefer_vector_width=256" in width["flags"].split()
     # a user's own backend options win: left as they are, and ours not added
     own = _run(PROBE, XLA_FLAGS="--xla_backend_extra_options=xla_cpu_enable_fast_math")
     assert own["flags"] == "--xla_backend_extra_options=xla_cpu_enable_fast_math"

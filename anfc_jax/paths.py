@@ -54,6 +54,7 @@ from anfc_jax._pytree import (
 )
 from anfc_jax.controllers.base import Reference
 from anfc_jax.reference import circle_reference, ramped_phase
+from anfc_jax.trig import sin_cos
 
 Array = jax.Array
 Vec2 = tuple[Any, Any]
@@ -175,7 +176,7 @@ class ForceProfile:
 
 
 def _rotated(spec_angle: Any, u: Vec2, xp: Any) -> Vec2:
-    ca, sa = xp.cos(spec_angle), xp.sin(spec_angle)
+    sa, ca = sin_cos(spec_angle, xp)
     return ca * u[0] - sa * u[1], sa * u[0] + ca * u[1]
 
 
@@ -201,8 +202,9 @@ def _stroke(xi: Any, beta: Any, xp: Any) -> tuple[Any, Any, Any]:
 def _superellipse_r(phi: Any, a: Any, b: Any, n: Any, xp: Any) -> tuple[Any, Any, Any]:
     """r(phi) = g^(-1/n), g = |cos phi / a|^n + |sin phi / b|^n, and r', r''."""
     tiny = np.finfo(np.float32).tiny
-    A, B = xp.cos(phi) / a, xp.sin(phi) / b
-    dA, dB = -xp.sin(phi) / a, xp.cos(phi) / b  # A'' = -A, B'' = -B
+    s, c = sin_cos(phi, xp)
+    A, B = c / a, s / b
+    dA, dB = -s / a, c / b  # A'' = -A, B'' = -B
     aA, aB = xp.maximum(xp.abs(A), tiny), xp.maximum(xp.abs(B), tiny)
     pA, pB = aA**n, aB**n
     g = pA + pB
@@ -225,14 +227,14 @@ def shape_point(
     """
     a, b = p["a"], p["b"]
     if kind == "figure_eight":
-        s, c = xp.sin(phi), xp.cos(phi)
-        s2, c2 = xp.sin(2 * phi), xp.cos(2 * phi)
+        s, c = sin_cos(phi, xp)
+        s2, c2 = 2.0 * s * c, c * c - s * s  # sin 2 phi, cos 2 phi
         u = (a * s, 0.5 * b * s2)
         du = (a * c, b * c2)
         ddu = (-a * s, -2.0 * b * s2)
     elif kind == "rounded_rectangle":
         r, dr, ddr = _superellipse_r(phi, a, b, p["exponent"], xp)
-        c, s = xp.cos(phi), xp.sin(phi)
+        s, c = sin_cos(phi, xp)
         u = (r * c, r * s)
         du = (dr * c - r * s, dr * s + r * c)
         ddu = (ddr * c - 2 * dr * s - r * c, ddr * s + 2 * dr * c - r * s)
@@ -248,7 +250,7 @@ def shape_point(
     elif kind == "fourier":
         u, du, ddu = [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]
         for k, (cx, cy, sx, sy) in enumerate(terms, start=1):
-            ck, sk = xp.cos(k * phi), xp.sin(k * phi)
+            sk, ck = sin_cos(k * phi, xp)
             for j, (cj, sj) in enumerate(((cx, sx), (cy, sy))):
                 u[j] = u[j] + cj * ck + sj * sk
                 du[j] = du[j] + k * (sj * ck - cj * sk)

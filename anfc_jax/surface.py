@@ -34,6 +34,7 @@ from anfc_jax._pytree import (
     pytree_dataclass,
     static_field,
 )
+from anfc_jax.trig import sincos
 
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]
@@ -300,16 +301,18 @@ def depth_and_normal(surface: SurfaceParams, x: Vec3) -> tuple[Array, Vec3]:
         n = plane_normal(surface.tilt, surface.azimuth)
         return n[2] * surface.offset - _dot(n, x), n
     if kind == "wavy":
-        ca, sa = jnp.cos(surface.azimuth), jnp.sin(surface.azimuth)
+        sa, ca = sincos(surface.azimuth)
         phase = surface.wavenumber * (ca * x[0] + sa * x[1])
-        h = surface.offset + surface.amplitude * jnp.sin(phase)
-        g = surface.amplitude * surface.wavenumber * jnp.cos(phase)  # dh/du
+        sin_p, cos_p = sincos(phase)
+        h = surface.offset + surface.amplitude * sin_p
+        g = surface.amplitude * surface.wavenumber * cos_p  # dh/du
         inv = 1.0 / jnp.sqrt(1.0 + g * g)
         return (h - x[2]) * inv, (-g * ca * inv, -g * sa * inv, inv)
     c, r = surface.centre, surface.shape_radius
     d = (x[0] - c[0], x[1] - c[1], x[2] - c[2])
     if kind == "cylinder":  # the part of d perpendicular to the horizontal axis
-        a = (jnp.cos(surface.azimuth), jnp.sin(surface.azimuth))
+        sin_a, cos_a = sincos(surface.azimuth)
+        a = (cos_a, sin_a)
         along = a[0] * d[0] + a[1] * d[1]
         d = (d[0] - along * a[0], d[1] - along * a[1], d[2])
     dist = jnp.sqrt(_dot(d, d) + 1e-30)

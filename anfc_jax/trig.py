@@ -19,12 +19,17 @@ place of the dtype's 1 for |x| <= 1e4 rad in float32, 1e6 rad in float64; the er
 beyond as the fixed three-part reduction does (the closed loop's angles are a few radians;
 a runaway arm is frozen long before). NaN and +-inf give NaN, as `jnp.sin` does.
 
+`sin_cos(x, xp)` is the same for code written against either NumPy or `jax.numpy` (`xp`):
+NumPy's own functions for NumPy.
+
 Its derivative is defined (`jax.custom_jvp`) as d(sin, cos) = (cos, -sin) dx from the same
 values, not the polynomials' own derivatives: exact to the same rounding, and reverse mode
 stores nothing beyond the pair. Other dtypes (float16, bfloat16) use `jnp.sin` and `jnp.cos`.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -103,3 +108,10 @@ def _sincos_jvp(primals: tuple[Array], tangents: tuple[Array]) -> tuple:
     (x,), (dx,) = primals, tangents
     s, c = sincos(x)
     return (s, c), (c * dx, -s * dx)
+
+
+def sin_cos(x: Any, xp: Any = jnp) -> tuple[Any, Any]:
+    """(sin x, cos x): `sincos` under `jax.numpy`, NumPy's own functions for `xp` = NumPy."""
+    if xp is np:
+        return np.sin(x), np.cos(x)
+    return sincos(x)

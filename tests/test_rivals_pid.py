@@ -144,10 +144,18 @@ def _tangential_error(r, case):
 def test_ctm_i_without_integral_is_the_literal_ctm(ctm_runs):
     """Equal up to float32 rounding (XLA fuses the two programs differently: 1-ulp differences
     that the closed loop carries along, at most 8e-4 N m with fusion on and 1.3e-2 N m on a
-    53 N m torque of the mass-change transient with fusion off, 2.5e-4 relative, measured)."""
+    53 N m torque with fusion off, 2.5e-4 relative, measured). Except after the mass change:
+    there the literal law's tip bounces off the surface, and the step at which the contact
+    returns is decided by those same 1-ulp differences (a 2.3 N m, 4% difference was measured
+    after it), so that case is compared up to the change."""
     a, b = ctm_runs["no_integral"], ctm_runs["literal"]
+    ta, tb = np.asarray(a.tau), np.asarray(b.tau)
+    bounce = CASES.index("mass")
+    keep = [i for i in range(len(CASES)) if i != bounce]
+    until = int(round(CHANGE / DT))
     # 10 mN m floor (the torque's rounding at small values) plus 1e-3 of large torques
-    np.testing.assert_allclose(a.tau, b.tau, rtol=1e-3, atol=1e-2)
+    np.testing.assert_allclose(ta[keep], tb[keep], rtol=1e-3, atol=1e-2)
+    np.testing.assert_allclose(ta[bounce, :until], tb[bounce, :until], rtol=1e-3, atol=1e-2)
     for name in ("rms_position_error", "rms_force_error"):
         assert_metrics_close(a.metrics[name], b.metrics[name], name, rtol=1e-3)  # 2 programs
 

@@ -1,106 +1,93 @@
 """The divergence surrogate (``loss.divergence = "barrier"``): a diverging plant's gradient
 points away from the divergence, where masking gives none.
 
-The planted case: the paper's gains with a 10x force-adaptation rate Phi on two soft, light
-plants (k_e 2-4 kN/m, masses x0.5-x0.8, noisy) that both diverge by half the 1 s horizon, in the
-exact model (smooth width 0). The case is pinned to one device's program: measured, float32
-rounding of another compiled program (two host devices, XLA's single-threaded kernels) decides
-whether such a plant diverges at all, and whether the barrier's gradient through the runaway
-(1e20 and more) overflows float32; so with more devices the module re-runs itself in a fresh
-process with ``ANFC_HOST_DEVICES=0``. One normalised step of 0.1 in u along the
-barrier's gradient takes them both out of divergence (measured: they then run the whole
-second); the masked loss has a zero gradient there.
+The planted case is a divergence with a known cause and a smooth onset: the hybrid PD/PI-force
+rival (`controllers/pid_force.py`) with its normal damping Kd_3 at 1500 N s/m on two light
+(mass x0.5-0.6), soft plants, noiseless, 0.5 s. That damping is beyond what the explicit 1 ms
+step keeps stable on such a light arm (about 2 m / dt along the normal; the default 100 and
+the tuned 496 N s/m run), so both plants run away within the horizon, whatever the rounding.
+Masking then gives no gradient at all; the barrier's gradient lies along log Kd_3 (measured:
+0.998 of its norm, in float32 and float64 alike), and two normalised steps of 0.2 in u along it
+take both plants out of divergence (Kd_3 1500 -> 1006 N s/m).
+
+An earlier planted case (the ANFC with a 10x force-adaptation rate Phi, noisy) was dropped: its
+runaway is chaotic (the surrogate jumps by 10% for a step of 1e-4 in u, in float64 too), so
+whether the barrier's steps left it was decided by rounding, and another CPU or fusion setting
+failed it.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
-import subprocess
-import sys
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from anfc_jax import xla_flags
 from anfc_jax._pytree import cast_floats
 from anfc_jax.sweep.space import ParameterSpace
 from anfc_jax.tune.config import load_config
 from anfc_jax.tune.loss import GradSpec, LossSpec, SimSpec, batch_value_and_grad
 
-one_device = len(jax.local_devices()) == 1
-pinned = pytest.mark.skipif(not one_device, reason="one device's program: test_in_one_device")
+CONFIG = Path(__file__).resolve().parents[1] / "sweeps" / "tune_rivals_pid_force.toml"
 SMOKE = Path(__file__).resolve().parents[1] / "sweeps" / "tune_smoke.toml"
-CORNER = {  # the soft-and-light corner of the robustness box
+LIGHT = {  # soft, light plants
     "surface.stiffness": {"dist": "uniform", "low": 2000.0, "high": 4000.0},
-    "mass_factor": {"dist": "uniform", "low": 0.5, "high": 0.8},
-    "noise": {"dist": "uniform", "low": 0.0, "high": 0.2},
+    "mass_factor": {"dist": "uniform", "low": 0.5, "high": 0.6},
 }
+KD_NORMAL = 1500.0  # N s/m: beyond the explicit step's stability limit on these plants
 
 
 @pytest.fixture(scope="module")
 def planted():
-    space = ParameterSpace.from_dict(CORNER)
-    idx = np.array([5, 4])  # of seed 7: these gains diverge at 0.44 s and 0.51 s
+    space = ParameterSpace.from_dict(LIGHT)
+    idx = np.array([0, 1])
     sc, _ = space.sample(7, idx)
     keys = jnp.asarray(space.keys(7, idx), jnp.uint32)
-    cfg = load_config(SMOKE, ['params.Phi={transform="log",lo=1e-3,hi=1e4}'])
-    start = dataclasses.replace(cfg.start_gains, Phi=cfg.start_gains.Phi * 10)
-    u = cfg.space.from_gains(start)
-    base = cast_floats(start, jnp.float32)
-    sim = SimSpec("anfc", 1e-3, 1000, 0.2, "semi_implicit_euler", True)
-    grad = GradSpec(mode="reverse", remat="segment", segment_steps=100)
+    cfg = load_config(CONFIG)
+    start = dataclasses.replace(cfg.start_gains, Kd=jnp.asarray([200.0, 200.0, KD_NORMAL]))
+    u = jnp.asarray(cfg.space.from_gains(start), jnp.float32)
+    sim = SimSpec("pid_force", 1e-3, 500, 0.05, "semi_implicit_euler", False)
+    grad = GradSpec(mode="reverse", remat="segment", segment_steps=100, plant_clip=0.0)
 
     def kw(divergence):
         loss = dataclasses.replace(
-            cfg.loss, divergence=divergence, smooth_width=0.0, divergence_penalty=1e3
-        )
+            cfg.loss, divergence=divergence, smooth_width=0.0, divergence_penalty=1e3,
+            cvar_alpha=0.0,
+        )  # fmt: skip
         return dict(space=cfg.space, loss=loss, sim=sim, grad=grad)
 
-    return (u, base, cast_floats(sc, jnp.float32), keys), kw
+    kd_index = cfg.space.labels().index("Kd[2]")
+    return (u, cast_floats(start, jnp.float32), cast_floats(sc, jnp.float32), keys), kw, kd_index
 
 
-@pinned
 def test_masking_gives_no_gradient(planted):
-    args, kw = planted
+    args, kw, _ = planted
     loss, g, info = batch_value_and_grad(*args, **kw("mask"))
-    assert bool(np.any(info["diverged"])) and np.array_equal(info["masked"], info["diverged"])
-    assert not np.any(np.asarray(g)[None] * np.asarray(info["diverged"])[:, None] != 0) or (
-        not np.all(info["diverged"])
-    )
-    if np.all(info["diverged"]):
-        assert float(loss) == 1e3 and not np.any(np.asarray(g))
+    assert np.all(info["diverged"]) and np.array_equal(info["masked"], info["diverged"])
+    assert float(loss) == 1e3 and not np.any(np.asarray(g))
 
 
-@pinned
 def test_barrier_gradient_steps_out_of_divergence(planted):
-    """Normalised steps of 0.1 in u along the barrier's gradient: within three, the surrogate
-    of the diverged plants drops below its start or none diverges any more."""
-    (u, *rest), kw = planted
-    loss0, g, info = batch_value_and_grad(u, *rest, **kw("barrier"))
-    diverged0 = np.asarray(info["diverged"])
-    # a diverged plant carries the barrier's gradient unless its runaway measure itself is not
-    # finite (then it is masked); which of the planted plants that is depends on float32
-    # rounding (fusion off masks one of the two): at least one must carry it
-    assert np.any(diverged0 & ~np.asarray(info["masked"]))
-    for _ in range(3):
-        g = np.asarray(g)
-        assert np.all(np.isfinite(g)) and np.linalg.norm(g) > 0
-        u = u - 0.1 * jnp.asarray(g / np.linalg.norm(g), u.dtype)
+    """The barrier's gradient says "less normal damping"; normalised steps of 0.2 in u along it
+    leave the divergence within four steps, the surrogate falling at every step."""
+    (u, *rest), kw, kd_index = planted
+    loss, g, info = batch_value_and_grad(u, *rest, **kw("barrier"))
+    assert np.all(info["diverged"]) and not np.any(info["masked"])
+    g = np.asarray(g)
+    assert np.all(np.isfinite(g)) and np.linalg.norm(g) > 0
+    assert g[kd_index] > 0.9 * np.linalg.norm(g)  # descent lowers log Kd_3
+    losses = [float(loss)]
+    for _ in range(4):
+        u = u - 0.2 * jnp.asarray(g / np.linalg.norm(g), u.dtype)
         loss, g, info = batch_value_and_grad(u, *rest, **kw("barrier"))
+        losses.append(float(loss))
         if not np.any(info["diverged"]):
             break
-    surrogate0 = np.asarray(info["losses"])  # the plants that diverged at the start
-    left = not np.any(info["diverged"]) or float(loss) < float(loss0)
-    if not left and not xla_flags.fusion_enabled():
-        # measured: with fusion off the same steps raise the loss (1350 -> 2616): through a
-        # runaway the barrier's gradient is as fragile as the rounding that decides the
-        # runaway (benchmarks/RESULTS.md, "A gradient through divergence"); a known failure
-        pytest.xfail("the barrier's steps depend on float32 rounding here (fusion off)")
-    assert left, (surrogate0, diverged0)
+        g = np.asarray(g)
+    assert not np.any(info["diverged"]), losses
+    assert all(b < a for a, b in zip(losses, losses[1:], strict=False)), losses
 
 
 def test_divergence_key_keeps_earlier_hashes():
@@ -109,16 +96,3 @@ def test_divergence_key_keeps_earlier_hashes():
     assert load_config(SMOKE, ['loss.divergence="barrier"']).hash != base.hash
     with pytest.raises(ValueError, match="loss.divergence"):
         LossSpec(divergence="clip")
-
-
-@pytest.mark.skipif(one_device, reason="this process has one device: the tests above ran")
-def test_in_one_device():
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env.update(ANFC_HOST_DEVICES="0", JAX_PLATFORMS="cpu")
-    proc = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__],
-        env=env, capture_output=True, text=True,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    # 3 passed (the barrier's steps an expected failure with fusion off), 1 skipped
-    assert proc.stdout.lstrip()[:4] in ("...s", ".x.s"), proc.stdout[-1000:]

@@ -21,10 +21,12 @@ Array = jax.Array
 
 
 def default_tile() -> int | None:
-    """Members per tile of a natively batched rollout on this backend: 256 on CPU, where a
-    tile's per-step intermediates (about 4 KB per member) then fit in a core's L2 cache
-    (measured: benchmarks/RESULTS.md); None (the whole batch at once) on GPUs and TPUs."""
-    return 256 if jax.default_backend() == "cpu" else None
+    """Members per tile of a natively batched rollout on this backend: 512 on CPU, where a
+    tile's per-step intermediates (about 4 KB per member) then about fill a 2 MB L2 cache while
+    each of the step's ~160 kernels has enough members to amortise its dispatch (measured:
+    benchmarks/RESULTS.md; 128 is 0.7x, 1024 the same); None (the whole batch at once) on GPUs
+    and TPUs."""
+    return 512 if jax.default_backend() == "cpu" else None
 
 
 def map_tiles(fn: Any, tile: int, batched: Any) -> Any:

@@ -17,7 +17,9 @@ arithmetic that XLA fuses into the step's kernels:
 Accuracy, tested against NumPy in float64 (tests/test_trig.py): within 2 units in the last
 place of the dtype's 1 for |x| <= 1e4 rad in float32, 1e6 rad in float64; the error grows
 beyond as the fixed three-part reduction does (the closed loop's angles are a few radians;
-a runaway arm is frozen long before). NaN and +-inf give NaN, as `jnp.sin` does.
+a runaway arm is frozen long before), and from about 1e6 rad in float32 the values are only
+bounded, no longer the sine and cosine (|sin|, |cos| <= 1 to rounding for every finite x up to
+1e30). NaN and +-inf give NaN, as `jnp.sin` does.
 
 `sin_cos(x, xp)` is the same for code written against either NumPy or `jax.numpy` (`xp`):
 NumPy's own functions for NumPy.
@@ -85,7 +87,10 @@ def _sincos(x: Array) -> tuple[Array, Array]:
         return jnp.sin(x), jnp.cos(x)
     p1, p2, p3 = _PIO2[dtype]
     k = jnp.round(x * (2.0 / np.pi))
-    r = ((x - k * p1) - k * p2) - k * p3
+    # |r| <= pi/4 up to the rounding of k (6e-4 rad at 1e4 rad in float32); the clip keeps sin
+    # and cos bounded where the three-part reduction has lost all precision (|x| beyond ~1e6
+    # in float32)
+    r = jnp.clip(((x - k * p1) - k * p2) - k * p3, -0.8, 0.8)
     z = r * r
     s = r + r * z * _horner(z, _SIN[dtype])
     c = 1.0 - 0.5 * z + z * z * _horner(z, _COS[dtype])

@@ -50,6 +50,19 @@ def test_sincos_keeps_dtype_shape_and_nan(dtype):
         assert float(s[1, 1]) == 0.0 and float(c[1, 1]) == 1.0
 
 
+@pytest.mark.parametrize("dtype,top", [(np.float32, 30), (np.float64, 300)])
+def test_sincos_stays_bounded_and_finite_for_huge_angles(dtype, top):
+    """Beyond the promised span the values are no longer the sine and cosine, but a finite
+    angle never gives a non-finite or out-of-range value (a runaway angle stays harmless)."""
+    mags = np.logspace(4, top, 3000)
+    x = np.concatenate([mags, -mags, [np.finfo(dtype).max, -np.finfo(dtype).max]]).astype(dtype)
+    with _x64(dtype):
+        s, c = (np.asarray(v) for v in jax.jit(sincos)(jnp.asarray(x)))
+    assert np.isfinite(s).all() and np.isfinite(c).all()
+    assert np.abs(s).max() <= 1 + 4 * np.finfo(dtype).eps
+    assert np.abs(c).max() <= 1 + 4 * np.finfo(dtype).eps
+
+
 def test_sincos_other_dtypes_fall_back_to_jnp():
     x = jnp.asarray([0.3, 2.0, -5.0], jnp.bfloat16)
     s, c = sincos(x)

@@ -1,8 +1,9 @@
 """XLA:CPU options against the closed loop's forward pass, side by side in one run.
 
 Each variant (a set of extra `XLA_FLAGS`, on top of each tree's own defaults: here multi-output
-fusion, 512-bit vectors and one host device per core) is a resident worker process that compiles the rows once; then the
-variants take turns, run by run, so that a change in the machine's load hits them alike. A row is
+fusion, 512-bit vectors and one host device per core) is a resident worker process that compiles
+the rows once; then the variants take turns, run by run, so that a change in the machine's load
+hits them alike. A row is
 `simulate_batch`'s program as `anfc bench` times it (`bench_worker._rollout_fn`: natively batched,
 in tiles, sharded over every host device): ANFC float32 noiseless, float32 noisy (a key per
 scenario) and float64 noiseless, 4096 paper scenarios, `--steps` steps. Prints one Markdown row

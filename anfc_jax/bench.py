@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 from anfc_jax import bench_worker, xla_flags
-from anfc_jax.cli import host_device_flags
 from anfc_jax.jsonio import dump_json
 
 SECTIONS = ("throughput", "numpy", "grad", "memory", "cache")
@@ -189,7 +188,7 @@ def _run_spec(spec: dict[str, Any], tree: Path | None = None) -> list[dict[str, 
         env[xla_flags.HOST_DEVICES_ENV] = "1"
     if n > 1 and bench_worker.platform() == "cpu":
         # one forced host device per core, one thread each; appended, so the row's count wins
-        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + host_device_flags(n)).strip()
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + xla_flags.host_device_flags(n)).strip()
     rows_spec = spec.get("rows", [])
     if any(r["dtype"] == "float64" for r in rows_spec) or spec.get("x64"):
         env["JAX_ENABLE_X64"] = "1"

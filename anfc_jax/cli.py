@@ -53,10 +53,6 @@ def enable_compilation_cache(cache_dir: Path | None) -> None:
 SHARDED_COMMANDS = ("sweep", "compare", "tune", "falsify")
 
 
-# the XLA_FLAGS that split the CPU into n host devices, one kernel thread each
-host_device_flags = xla_flags.host_device_flags
-
-
 def configure_host_devices(n: int) -> bool:
     """Split the CPU backend into n host devices, each running its kernels on one thread.
 

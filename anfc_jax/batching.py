@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from anfc_jax import xla_flags
 from anfc_jax.scenario import Scenario
 
 Array = jax.Array
@@ -70,17 +71,31 @@ def map_members(fn: Any, batched: Any, *shared: Any, tile: int | None = None) ->
     `jax.value_and_grad`), not through it: each member's result does not depend on the device
     count or the tile. The tuning gradient (`anfc_jax.tune.loss.per_plant_value_and_grad`)
     runs through it; so can any per-member gradient or sensitivity (a falsifier's, DGSM's).
+
+    On a single CPU device of a process with several cores, a slice of at most `tile` members
+    (but more than one) still runs as two tiles. Untiled there, the tuning gradient took
+    1.4-1.7x the time of the same plants as two tiles, which ran as fast as the untiled program
+    with the process pinned to one core: XLA:CPU's runtime executes independent kernels
+    concurrently on its thread pool once their buffers exceed 512 bytes (a fixed threshold of
+    its thunk executor, no flag), and for a gradient's many small kernels the hand-offs cost
+    more than they gain. Why the loop over tiles escapes it we have not traced. With one device
+    per core (the default) the untiled slice is the faster one, so it stays untiled there
+    (benchmarks/RESULTS.md).
     """
     n = jax.tree_util.tree_leaves(batched)[0].shape[0]
     per = jax.vmap(fn, in_axes=(0,) + (None,) * len(shared))
+    devices = _devices()
+    split = len(devices) == 1 and devices[0].platform == "cpu" and xla_flags.cores() > 1
 
     def local(b: Any, *s: Any) -> Any:
         rows = jax.tree_util.tree_leaves(b)[0].shape[0]
-        if tile is None or rows <= tile:
+        size = None if tile is None else int(tile)
+        if split and size is not None and 1 < rows <= size:
+            size = -(-rows // 2)  # at least two tiles: see the docstring
+        if size is None or rows <= size:
             return per(b, *s)
-        return map_tiles(lambda t: per(t, *s), int(tile), b)
+        return map_tiles(lambda t: per(t, *s), size, b)
 
-    devices = _devices()
     if len(devices) < 2:
         return local(batched, *shared)
     pad = -n % len(devices)

@@ -405,24 +405,28 @@ def flat_step(
         )
 
     # eq. (46), one explicit Euler step: dw_i = Gamma_i s_i eta_i, dtheta_i = Phi_i s_i f_e xi_i,
-    # with optional sigma-leakage towards w0, theta0; the row factor dt Gamma_i s_i n_a once
+    # with optional sigma-leakage towards w0, theta0, w <- (1 - dt sigma) w + dt sigma w0 + dw;
+    # the row factor dt Gamma_i s_i n_a and the kept fraction 1 - dt sigma once. (Written so, the
+    # adjoint scales each weight's cotangent by one factor: 30 fewer backward kernels per step
+    # than w + (dw - dt sigma (w - w0)), benchmarks/RESULTS.md.)
     w0, theta0 = jnp.asarray(gains.w0), jnp.asarray(gains.theta0)
     w_new = []
     for i in range(3):
         g = dt * gains.Gamma[i] * s[i] * (e_n[i][1] * inv_p)
         leak = dt * gains.leak_w[i]
+        kept = 1.0 - leak
         for a, e_a in enumerate(e_n[i][0]):
             g_a = g * e_a
             for b in range(n_p):
                 r = a * n_p + b
-                w_new.append(w[i][r] + (g_a * e_p[b] - leak * (w[i][r] - w0[i, r])))
+                w_new.append(kept * w[i][r] + (g_a * e_p[b] + leak * w0[i, r]))
     theta_new = []
     for i in range(2):
         g = dt * gains.Phi[i] * s[i] * f_e * e_v[i][1]
         leak = dt * gains.leak_theta[i]
+        kept = 1.0 - leak
         for j in range(n_v):
-            t = theta[i][j]
-            theta_new.append(t + (g * e_v[i][0][j] - leak * (t - theta0[i, j])))
+            theta_new.append(kept * theta[i][j] + (g * e_v[i][0][j] + leak * theta0[i, j]))
     new = FlatState(w=tuple(w_new), theta=tuple(theta_new), k_hat=k_hat)
     return Command(tau=tau, s=s, k_hat=k_hat, f_s_hat=f_s_hat), new
 

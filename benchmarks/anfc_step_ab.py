@@ -19,14 +19,10 @@ from __future__ import annotations
 
 import argparse
 import ast
-import importlib.util
 import json
 import platform
 import time
 from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-CONFIG = ROOT / "sweeps" / "tune_rivals_anfc.toml"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,22 +35,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     import jax
-    import jax.numpy as jnp
     import numpy as np
+    from grad_kernel_census import census
+    from tuning_problem import tuning_problem
 
     import anfc_jax as anfc
-    from anfc_jax._pytree import cast_floats
-    from anfc_jax.batching import replicate
     from anfc_jax.controllers import anfc as anfc_mod
     from anfc_jax.tune import loss as tl
-    from anfc_jax.tune.config import load_config
-    from anfc_jax.tune.loss import SimSpec
-    from anfc_jax.tune.plants import plant_batch
-
-    spec = importlib.util.spec_from_file_location("census", ROOT / "benchmarks" /
-                                                  "grad_kernel_census.py")  # fmt: skip
-    census_mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(census_mod)
 
     src = (args.tree / "anfc_jax" / "controllers" / "anfc.py").read_text()
     node = next(n for n in ast.parse(src).body
@@ -64,18 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     exec(compile(code, str(args.tree / "anfc_jax/controllers/anfc.py"), "exec"), namespace)
     steps = {"this": anfc_mod.flat_step, "other": namespace["flat_step"]}
 
-    cfg = load_config(str(CONFIG), [f"batch.train={args.batch}"])
-    plants = plant_batch(cfg, "train", args.horizon)
-    n_steps = int(round(args.horizon / cfg["dt"]))
-    transient = 0.2 * args.horizon
-    sim = SimSpec(cfg["controller"], cfg["dt"], n_steps, transient, cfg["integrator"],
-                  plants.noisy)  # fmt: skip
-    base = cast_floats(cfg.start_gains, jnp.float32)
-    u = cfg.space.from_gains(cfg.start_gains, jnp.float32)
-    gains = cfg.space.to_gains(u, base)
-    u_r, base_r = replicate((u, base))
-    sc, keys = plants.scenarios, plants.keys
-    kw = dict(space=cfg.space, loss=cfg.loss, sim=sim, grad=cfg.grad)
+    prob = tuning_problem(args.batch, args.horizon)
+    u_r, base_r, gains, kw = prob.u_r, prob.base_r, prob.gains, prob.kw
+    sc, keys, transient = prob.plants.scenarios, prob.plants.keys, prob.transient
 
     grads, forwards, loops = {}, {}, {}
     for name, fn in steps.items():
@@ -88,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
                 transient=transient).metrics).lower(sc, gains, keys).compile()  # fmt: skip
         finally:
             anfc_mod.flat_step = steps["this"]
-        loops[name] = [r for r in census_mod.census(grads[name].as_text()) if r["innermost"]]
+        loops[name] = [r for r in census(grads[name].as_text()) if r["innermost"]]
 
     outs = {n: jax.block_until_ready(g(u_r, base_r, sc, keys)) for n, g in grads.items()}
     for f in forwards.values():

@@ -27,8 +27,6 @@ import re
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-CONFIG = ROOT / "sweeps" / "tune_rivals_anfc.toml"
 _COMP = re.compile(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$")
 _OP = re.compile(r"= \S+ ([\w\-]+)\(")
 _NOT_WORK = ("parameter", "broadcast", "bitcast", "constant")  # no arithmetic of their own
@@ -95,65 +93,53 @@ def main(argv: list[str] | None = None) -> int:
 
     import jax
     import jax.numpy as jnp
+    from tuning_problem import tuning_problem
 
     import anfc_jax as anfc
     from anfc_jax import loop
-    from anfc_jax._pytree import cast_floats
-    from anfc_jax.batching import replicate
     from anfc_jax.tune import loss as tl
-    from anfc_jax.tune.config import load_config
-    from anfc_jax.tune.loss import SimSpec
-    from anfc_jax.tune.plants import plant_batch
 
     n_dev = len(jax.local_devices())
 
     def setup(batch: int):
-        cfg = load_config(str(CONFIG), [f"batch.train={batch}"])
-        plants = plant_batch(cfg, "train", args.horizon)
-        n_steps = int(round(args.horizon / cfg["dt"]))
-        sim = SimSpec(cfg["controller"], cfg["dt"], n_steps, 0.2 * args.horizon,
-                      cfg["integrator"], plants.noisy)  # fmt: skip
-        base = cast_floats(cfg.start_gains, jnp.float32)
-        u = cfg.space.from_gains(cfg.start_gains, jnp.float32)
-        gains = cfg.space.to_gains(u, base)
-        kw = dict(space=cfg.space, loss=cfg.loss, sim=sim, grad=cfg.grad)
-        u_r, base_r = replicate((u, base))
-        grad = jax.jit(lambda a, b, c, d: tl._batch_value_and_grad(a, b, c, d, **kw))
-        compiled = grad.lower(u_r, base_r, plants.scenarios, plants.keys).compile()
+        prob = tuning_problem(batch, args.horizon)
+        sc, keys = prob.plants.scenarios, prob.plants.keys
+        grad = jax.jit(lambda a, b, c, d: tl._batch_value_and_grad(a, b, c, d, **prob.kw))
+        compiled = grad.lower(prob.u_r, prob.base_r, sc, keys).compile()
 
         def grad_call():
-            return jax.block_until_ready(compiled(u_r, base_r, plants.scenarios, plants.keys))
+            return jax.block_until_ready(compiled(prob.u_r, prob.base_r, sc, keys))
 
         def forward():
-            t = anfc.simulate_batch(plants.scenarios, "anfc", gains, duration=args.horizon,
-                                    key=plants.keys, record=False,
-                                    transient=0.2 * args.horizon)  # fmt: skip
+            t = anfc.simulate_batch(sc, "anfc", prob.gains, duration=args.horizon, key=keys,
+                                    record=False, transient=prob.transient)  # fmt: skip
             return jax.block_until_ready(t.metrics)
 
-        return cfg, compiled, grad_call, forward, (gains, plants)
+        return prob, compiled, grad_call, forward
 
-    cfg, compiled, _, _, (gains, plants) = setup(args.batch)
+    prob, compiled, _, _ = setup(args.batch)
     grad_loops = census(compiled.as_text())
     fwd_fn = jax.jit(
         lambda sc, g, k: loop.rollout(
             sc,
             g,
             k,
-            jnp.asarray(cfg["dt"], jnp.float32),
-            jnp.asarray(0.5, jnp.float32),
+            jnp.asarray(prob.sim.dt, jnp.float32),
+            jnp.asarray(prob.transient, jnp.float32),
             controller="anfc",
-            n_steps=int(round(args.horizon / cfg["dt"])),
-            integrator=cfg["integrator"],
+            n_steps=prob.sim.n_steps,
+            integrator=prob.sim.integrator,
             record=False,
-            noisy=plants.noisy,
+            noisy=prob.plants.noisy,
             tile=512,
         )[0]
     )
-    fwd_loops = census(fwd_fn.lower(plants.scenarios, gains, plants.keys).compile().as_text())
+    sc, keys = prob.plants.scenarios, prob.plants.keys
+    fwd_loops = census(fwd_fn.lower(sc, prob.gains, keys).compile().as_text())
 
     timing = []
     for per in args.per_device:
-        _, _, grad_call, forward, _ = setup(per * n_dev)
+        q, _, grad_call, forward = setup(per * n_dev)
         grad_call(), forward()
         g, f = [], []
         for _ in range(args.repeats):
@@ -163,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             grad_call()
             g.append(time.perf_counter() - t0)
-        steps = per * n_dev * int(round(args.horizon / cfg["dt"]))
+        steps = per * n_dev * q.sim.n_steps
         row = {"plants_per_device": per, "plants": per * n_dev, "grad_s": min(g),
                "forward_s": min(f), "ratio": min(g) / min(f),
                "grad_ns_per_plant_step": 1e9 * min(g) * n_dev / steps,

@@ -18,8 +18,8 @@ of the per-plant `vmap`; `native_per_plant_value_and_grad`); and, as a yardstick
 alone through the gradient's program layout (per plant, vmapped, sharded: `map_members`), which
 says how much of the ratio is the layout rather than reverse mode.
 
-The setup of the plants and the forward is that of benchmarks/grad_scale_bench.py (its worker
-is a string run in a subprocess, so it is repeated here, not imported).
+The plants, gains and parameters are `benchmarks/tuning_problem.py`'s, as in the other gradient
+benchmarks beside it.
 
     .venv/bin/python benchmarks/grad_levers.py            # benchmarks/grad_levers.json
 """
@@ -34,9 +34,6 @@ import platform
 import resource
 import time
 from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
-CONFIG = ROOT / "sweeps" / "tune_rivals_anfc.toml"
 
 
 def policy_scan_steps(policy, prevent_cse: bool):
@@ -124,27 +121,17 @@ def main(argv: list[str] | None = None) -> int:
     import jax
     import jax.numpy as jnp
     import numpy as np
+    from tuning_problem import tuning_problem
 
     import anfc_jax as anfc
     from anfc_jax import loop
-    from anfc_jax._pytree import cast_floats
-    from anfc_jax.batching import map_members, replicate
+    from anfc_jax.batching import map_members
     from anfc_jax.tune import loss as tl
-    from anfc_jax.tune.config import load_config
-    from anfc_jax.tune.loss import SimSpec
-    from anfc_jax.tune.plants import plant_batch
 
-    cfg = load_config(str(CONFIG), [f"batch.train={args.batch}"])
-    plants = plant_batch(cfg, "train", args.horizon)
-    n_steps = int(round(args.horizon / cfg["dt"]))
-    transient = 0.2 * args.horizon
-    sim = SimSpec(cfg["controller"], cfg["dt"], n_steps, transient, cfg["integrator"],
-                  plants.noisy)  # fmt: skip
-    base = cast_floats(cfg.start_gains, jnp.float32)
-    u = cfg.space.from_gains(cfg.start_gains, jnp.float32)
-    gains = cfg.space.to_gains(u, base)
-    u_r, base_r = replicate((u, base))
-    sc, keys = plants.scenarios, plants.keys
+    prob = tuning_problem(args.batch, args.horizon)
+    cfg, sim, gains, transient = prob.cfg, prob.sim, prob.gains, prob.transient
+    u_r, base_r, n_steps = prob.u_r, prob.base_r, sim.n_steps
+    sc, keys = prob.plants.scenarios, prob.plants.keys
 
     def forward():
         t = anfc.simulate_batch(sc, "anfc", gains, duration=args.horizon, key=keys,

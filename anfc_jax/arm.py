@@ -35,7 +35,8 @@ class ArmParams:
       joint_viscous: viscous joint friction coefficients (N m s/rad), eq. 7's D: 2 qd.
       joint_coulomb: Coulomb joint friction levels (N m), eq. 7's D: sgn(qd).
       coulomb_width: velocity scale (rad/s) of the smooth sign tanh(qd / width) used for the
-        Coulomb term; an explicit integrator at dt = 1 ms needs it (NOTES.md, point 5).
+        Coulomb term; an explicit integrator at dt = 1 ms needs it (docs/model.md, "Joint
+        friction").
     """
 
     l1: Array = 0.5
@@ -207,7 +208,7 @@ class MassEntries(NamedTuple):
 
 
 def mass_entries(arm: ArmParams, k: Kinematics) -> MassEntries:
-    """Eq. (7) mass matrix with the physically correct M11 (NOTES.md)."""
+    """Eq. (7) mass matrix with the physically correct M11 (docs/model.md, "Corrections")."""
     a = (arm.m3 + arm.m2 / 3.0) * arm.l2**2
     b = arm.m3 * arm.l2 * arm.l3
     d = arm.m3 * arm.l3**2 / 3.0
@@ -221,7 +222,7 @@ def mass_entries(arm: ArmParams, k: Kinematics) -> MassEntries:
 def coriolis_vector(
     arm: ArmParams, k: Kinematics, qd1: Array, qd2: Array, qd3: Array
 ) -> tuple[Array, Array, Array]:
-    """C(q, qd) qd (N m), Christoffel form derived from the Lagrangian (NOTES.md)."""
+    """C(q, qd) qd (N m), Christoffel form from the Lagrangian (docs/model.md, "Dynamics")."""
     a = (arm.m3 + arm.m2 / 3.0) * arm.l2**2
     b = arm.m3 * arm.l2 * arm.l3
     d = arm.m3 * arm.l3**2 / 3.0
@@ -264,7 +265,8 @@ def joint_friction_slopes(
     """dD_i/dqd_i (N m s/rad): viscous + coulomb (1 - tanh^2(qd / width)) / width.
 
     The semi-implicit integrator treats joint friction linearly implicitly with these slopes: at
-    dt = 1 ms the smoothed Coulomb term is a stiff damper on the light elbow (NOTES point 5).
+    dt = 1 ms the smoothed Coulomb term is a stiff damper on the light elbow (docs/model.md,
+    "Integration").
     """
     v, c, w = arm.joint_viscous, arm.joint_coulomb, arm.coulomb_width
     safe = jnp.where(w > 0, w, 1.0)

@@ -3,7 +3,7 @@
 Implements eqs (24)-(29). With singleton fuzzification, product inference and the centre-average
 defuzzifier, a rule base's output is `weights . firing`, where `firing` are the normalised firing
 strengths (eqs 25, 27, 29). Normalisation is done in log space (a softmax of log-memberships),
-so it stays finite when every Gaussian underflows (NOTES.md): far from all centres, the nearest
+so it stays finite when every Gaussian underflows (docs/model.md): far from all centres, the nearest
 set takes the whole weight instead of 0/0.
 
 On a full rule grid, product inference is separable: the normalised firing strength of rule

@@ -142,7 +142,7 @@ def integrate(
 
     if integrator == "semi_implicit_euler":
         # joint friction linearly implicit: the smoothed Coulomb term is a stiff damper on the
-        # light elbow that explicit Euler cannot hold at dt = 1 ms (NOTES point 5)
+        # light elbow that explicit Euler cannot hold at dt = 1 ms (docs/model.md, "Integration")
         qd_new = _axpy(dt, acc(q, qd, con, implicit_dt=dt), qd)
         return PlantState(q=_axpy(dt, qd_new, q), qd=qd_new)
     if integrator == "rk4":

@@ -2,8 +2,8 @@
 
 For Slotine-Li adaptive control (Slotine & Li 1987; Applied Nonlinear Control, 1991, sec. 9.2)
 the torque M(q) u + C(q, qd) v + G(q) + D(qd) of the model in `anfc_jax.arm` (eq. 7 with the
-NOTES.md corrections: the physical M11, the Christoffel C, G times g) is written as Y a, with
-u = qdd_r, v = qd_r (rad/s^2, rad/s) and C(q, qd) the Christoffel-form matrix (so that
+corrections of docs/model.md: the physical M11, the Christoffel C, G times g) is written as Y a,
+with u = qdd_r, v = qd_r (rad/s^2, rad/s) and C(q, qd) the Christoffel-form matrix (so that
 dM/dt - 2C is skew, the property the Lyapunov proof uses). The parameters (`PARAM_NAMES`):
 
   waist = (2/3) m1 l1^2 + waist_inertia,  a = (m3 + m2/3) l2^2,  b = m3 l2 l3,  d = m3 l3^2 / 3

@@ -54,7 +54,7 @@ class SurfaceParams:
         level g0 + g1, high-speed level g0 + g2.
       b1: decay rate of the stiction peak (s/m); b2: rise rate of the viscous-like part (s/m).
       velocity_width: speed scale (m/s) of the smooth direction v / sqrt(|v|^2 + w^2) that
-        stands in for sgn(v); an explicit integrator at dt = 1 ms needs it (NOTES.md point 5).
+        stands in for sgn(v); an explicit integrator at dt = 1 ms needs it (docs/model.md).
       kind: the shape (static), one of `SURFACE_KINDS` (see the module docstring). A "flat"
         surface given a non-zero `tilt` or `offset` is read as a "plane" (so that a sweep from
         the default Scenario can vary them); a "plane" with zero tilt and offset is the flat

@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "machine": platform.processor() or platform.machine(),
         "devices": len(jax.local_devices()),
-        "settings": vars(args) | {"json": str(args.json)},
+        "settings": vars(args) | {"json": args.json.name},
         "runs": run(args),
     }
     args.json.write_text(json.dumps(result, indent=1) + "\n")

@@ -1,6 +1,6 @@
 """An independent NumPy implementation of the closed loop, vectorised over the batch.
 
-Written from the paper (eqs 3-14, 24-30, 46, 58) and `../shared/paper/NOTES.md`, following the
+Written from the paper (eqs 3-14, 24-30, 46, 58) as `docs/model.md` states it, following the
 conventions that `anfc_jax` documents (signs, the guarded stiffness estimate, the smooth signs, the
 membership clipping, the circle reference, the divergence rule and the metrics), but calling none
 of its functions: it is the cross-check of `tests/test_numpy_reference.py` and the side-by-side
@@ -122,7 +122,7 @@ def _plant_after_change(p: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 def _constants(p: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """What the loop needs of one parameter set, computed once: the eq. (7) coefficients (with the
-    corrected M11 of NOTES.md), the joint friction (3, B) and the eqs (8)-(9) surface."""
+    corrected M11 of docs/model.md), the joint friction (3, B) and the eqs (8)-(9) surface."""
     m1, m2, m3 = p["arm_m1"], p["arm_m2"], p["arm_m3"]
     l1, l2, l3, g = p["arm_l1"], p["arm_l2"], p["arm_l3"], p["arm_g"]
     a = (m3 + m2 / 3.0) * l2**2
@@ -232,7 +232,7 @@ class _Kinematics:
 
 class _Dynamics:
     """Eq. (7): the mass matrix entries (m11, m22, m23, m33) (M12 = M13 = 0) and the bias
-    C qd + G + D (the Christoffel C of NOTES.md), into preallocated rows."""
+    C qd + G + D (the Christoffel C of docs/model.md), into preallocated rows."""
 
     def __init__(self, B: int, dtype: Any) -> None:
         def e(*shape: int) -> np.ndarray:

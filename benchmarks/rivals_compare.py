@@ -1,4 +1,4 @@
-"""The README's rivals table ("Against honest rivals", docs/results/rivals/) is one command:
+"""The rivals table of docs/rivals.md (docs/results/rivals/) is one command:
 
   anfc compare --out docs/results/rivals --mc-plants 20000 --budget 300 --trials 5 \\
       --controllers anfc,anfc:robust,anfc:tuned,ctm,ctm:tuned,pid_force,pid_force:tuned \\

@@ -131,7 +131,8 @@ def bench_tree(tree: Path, host_devices: int) -> dict:
                   flush=True)  # fmt: skip
         exports = sorted((cache / "exports").glob("*.jaxexport"))
         rows["export_cache_entries"] = len(exports)
-    return {"tree": str(tree), "commit": commit(tree), "host_devices": host_devices, **rows}
+    label = "." if tree == ROOT else str(tree)  # this repository, wherever it is checked out
+    return {"tree": label, "commit": commit(tree), "host_devices": host_devices, **rows}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -107,7 +107,8 @@ def fresh_search(label: str, gains_file: str, out: Path, budget: int, trials: in
 
 def margins_and_ctm(res: dict, out: Path, margins: list[str], budget: int, trials: int) -> None:
     """Margins (`--margin LABEL=GAINS`, the falsify_working box and [margin] settings) and a
-    fresh search of the same box with computed torque, for the README's per-preset table."""
+    fresh search of the same box with computed torque, for docs/worst-case.md's per-preset
+    table."""
     from anfc_jax.falsify import robustness_margin
 
     raw = tomllib.loads((ROOT / "sweeps/falsify_working.toml").read_text())

@@ -19,7 +19,12 @@ Exit status 1, with one line per problem, on any of:
    is the package, one of its modules, or a name of the referring module that comes from
    `anfc_jax`;
 4. in docs/ARCHITECTURE.md: a backticked ``anfc_jax.x.y`` that does not resolve, or a
-   backticked repository path (``anfc_jax/sim.py``, ``sweeps/``) that does not exist.
+   backticked repository path (``anfc_jax/sim.py``, ``sweeps/``) that does not exist;
+5. a public module without a docstring, or a function or class in the ``__all__`` of a
+   documented module (the package's, each subpackage's, each module's that has one) without a
+   docstring of its own (a dataclass's or NamedTuple's generated ``Name(field, ...)`` does not
+   count). Constants and type aliases in ``__all__`` are documented by their value and need an
+   entry on the page only (kind 2).
 
 Private modules (a name part starting with ``_``) are not documented. Members that a module
 merely imports from outside `anfc_jax` (such as ``Array = jax.Array``) are hidden unless the
@@ -215,6 +220,34 @@ def check_all_names(modules: list[str], out: Path) -> list[str]:
     return problems
 
 
+def _own_docstring(obj: Any) -> str:
+    """The docstring `obj` itself has: not one inherited, nor one `dataclasses` generates."""
+    if inspect.isclass(obj):
+        doc = obj.__dict__.get("__doc__") or ""
+        if doc.startswith(obj.__name__ + "("):  # dataclass / NamedTuple signature, generated
+            return ""
+        return doc.strip()
+    return (getattr(obj, "__doc__", None) or "").strip()
+
+
+def check_docstrings(modules: list[str]) -> list[str]:
+    """Problems of kind 5: a public module, or a function or class of an ``__all__``, with no
+    docstring of its own."""
+    problems = []
+    for name in modules:
+        mod = importlib.import_module(name)
+        if not (mod.__doc__ or "").strip():
+            problems.append(f"{name}: the module has no docstring")
+        for n in getattr(mod, "__all__", ()):
+            obj = getattr(mod, n, _MISSING)
+            function = inspect.isfunction(obj) or hasattr(obj, "__wrapped__")  # jit-wrapped too
+            if not (function or inspect.isclass(obj)):
+                continue  # unresolvable names are kind 2; constants are documented by value
+            if not _own_docstring(obj):
+                problems.append(f"{name}.__all__: {n!r} has no docstring")
+    return problems
+
+
 def check_architecture(path: Path = ROOT / "docs" / "ARCHITECTURE.md") -> list[str]:
     """Problems of kind 4: stale object references or file paths in ARCHITECTURE.md."""
     if not path.exists():
@@ -275,6 +308,7 @@ def build(out: Path = DEFAULT_OUT, *, check_docs: bool = True) -> list[str]:
         if not _tolerated(msg):
             problems.append(f"pdoc: {msg}")
     problems += check_all_names(modules, out)
+    problems += check_docstrings(modules)
     problems += check_references(modules)
     if check_docs:
         problems += check_architecture()

@@ -23,7 +23,7 @@
 #
 # * `anfc`: the ANFC with the **working preset** `anfc.Gains.working()` (the default);
 # * `anfc_paper`: the ANFC with the gains **printed in the paper**, `anfc.Gains.paper()`, read
-#   literally (they do not work: see ../shared/paper/NOTES.md and docs/DEVIATIONS.md);
+#   literally (they do not work: see docs/model.md and docs/DEVIATIONS.md);
 # * `ctm`: computed torque on the nominal model, `anfc.CtmGains()`.
 #
 # then shows the metrics table, the figures, and how to change a scenario and re-run it in

@@ -133,7 +133,8 @@ def test_gravity_is_gradient_of_potential_energy():
 
 
 def test_paper_printed_entries_match_and_m11_misprint_is_corrected():
-    """M22, M23, M33 and g*G as printed in eq. (7); M11 as corrected in NOTES.md, not as printed."""
+    """M22, M23, M33 and g*G as printed in eq. (7); M11 as corrected (docs/model.md), not as
+    printed."""
     p = anfc.ArmParams()
     l1, l2, l3, m1, m2, m3 = 0.5, 0.8, 0.3, 2.0, 1.0, 1.0
     worst_misprint = 0.0
@@ -166,7 +167,7 @@ def test_paper_printed_entries_match_and_m11_misprint_is_corrected():
         )
         np.testing.assert_allclose(M[0, 0], correct_m11, rtol=1e-5)
         worst_misprint = max(worst_misprint, abs(printed_m11 - M[0, 0]))
-    assert worst_misprint > 0.1  # the printed M11 is really different (NOTES: up to 0.47 kg m^2)
+    assert worst_misprint > 0.1  # the printed M11 is really different (up to 0.47 kg m^2)
 
 
 def test_inverse_kinematics_round_trip():

@@ -1,17 +1,26 @@
-"""The API reference builds without a broken reference, and the checks can catch one."""
+"""The docs: the API reference builds without a broken reference or an undocumented public
+name, README's example runs and its table matches the committed results, links resolve, and no
+tracked file points outside the repository; and each check can catch what it looks for."""
 
 from __future__ import annotations
 
+import contextlib
+import importlib
 import importlib.util
+import io
+import json
+import re
+import shutil
+import subprocess
 import sys
 import types
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-pytest.importorskip("pdoc")
-
 ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
 
 
 def _load_builder() -> types.ModuleType:
@@ -26,6 +35,7 @@ build_api = _load_builder()
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory) -> tuple[Path, list[str]]:
+    pytest.importorskip("pdoc")
     out = tmp_path_factory.mktemp("api")
     return out, build_api.build(out)
 
@@ -39,13 +49,54 @@ def test_api_reference_builds_without_broken_references(built):
         assert page.exists(), f"no page for {name}"
 
 
-def test_every_top_level_name_is_documented(built):
-    import anfc_jax
-
+def test_every_public_name_is_in_the_reference(built):
+    """Every name of `anfc_jax.__all__` and of each subpackage's or module's `__all__` has an
+    entry on its module's page."""
     out, _ = built
-    html = (out / "anfc_jax.html").read_text()
-    missing = [n for n in anfc_jax.__all__ if f'id="{n}"' not in html]
+    missing, checked = [], 0
+    for name in build_api.public_modules():
+        mod = importlib.import_module(name)
+        if getattr(mod, "__all__", None) is None:
+            continue
+        html = out.joinpath(*name.split(".")).with_suffix(".html").read_text()
+        checked += len(mod.__all__)
+        missing += [f"{name}.{n}" for n in mod.__all__ if f'id="{n}"' not in html]
     assert not missing, missing
+    import anfc_jax
+    import anfc_jax.controllers
+
+    assert checked > len(anfc_jax.__all__) + len(anfc_jax.controllers.__all__)
+
+
+def test_every_public_function_and_class_has_a_docstring():
+    assert build_api.check_docstrings(build_api.public_modules()) == []
+
+
+def test_a_missing_docstring_is_reported(monkeypatch):
+    fake = types.ModuleType("anfc_fake_documented")
+    fake.__doc__ = "A module."
+
+    def documented() -> None:
+        """Does nothing."""
+
+    def bare() -> None:
+        pass
+
+    @__import__("dataclasses").dataclass
+    class Generated:  # its __doc__ is the generated "Generated(x: int)"
+        x: int
+
+    fake.__all__ = ["documented", "bare", "Generated", "CONSTANT"]
+    fake.documented, fake.bare, fake.Generated, fake.CONSTANT = documented, bare, Generated, 3
+    bare_module = types.ModuleType("anfc_fake_bare")
+    monkeypatch.setitem(sys.modules, "anfc_fake_documented", fake)
+    monkeypatch.setitem(sys.modules, "anfc_fake_bare", bare_module)
+    problems = build_api.check_docstrings(["anfc_fake_documented", "anfc_fake_bare"])
+    assert problems == [
+        "anfc_fake_documented.__all__: 'bare' has no docstring",
+        "anfc_fake_documented.__all__: 'Generated' has no docstring",
+        "anfc_fake_bare: the module has no docstring",
+    ], problems
 
 
 def test_imported_aliases_are_hidden_but_own_objects_are_not(built):
@@ -86,3 +137,169 @@ def test_unresolvable_all_name_is_reported(monkeypatch):
     monkeypatch.setitem(sys.modules, "anfc_fake_module", fake)
     problems = build_api.materialise_all(["anfc_fake_module"])
     assert len(problems) == 1 and "'absent'" in problems[0], problems
+
+
+# ------------------------------------------------------------------ README and the docs pages
+
+
+def _python_blocks(text: str) -> list[str]:
+    return re.findall(r"^```python\n(.*?)^```", text, re.M | re.S)
+
+
+def test_readme_is_a_front_door():
+    """At most ~200 lines; the two set-up commands; every notebook listed."""
+    text = README.read_text()
+    assert len(text.splitlines()) <= 200
+    ci = (ROOT / ".ci" / "run").read_text()
+    test_cmd = next(line for line in ci.splitlines() if "pytest" in line and "venv" in line)
+    assert f"```bash\n{test_cmd}\n```" in text  # .ci/run runs README's test command
+    assert (
+        "```bash\npython3 -m venv .venv && .venv/bin/pip install -q -e . "
+        "&& .venv/bin/anfc paper --out anfc-paper\n```"
+    ) in text
+    notebooks = sorted(p.stem for p in (ROOT / "notebooks").glob("[0-9][0-9]_*.py"))
+    listed = re.findall(r"^- `(\d\d_\w+)`:", text, re.M)
+    assert listed == notebooks
+
+
+def test_readme_example_runs(paper_runs):
+    """README's Python example runs as printed; its batched loop is the suite's `paper_runs`
+    program (same batch, key and controller: the same results)."""
+    (block,) = _python_blocks(README.read_text())
+    assert len(block.splitlines()) <= 25
+    ns: dict = {}
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        exec(compile(block, "README.md", "exec"), ns)  # noqa: S102 (our own README)
+    assert not bool(ns["r"].metrics["diverged"])
+    for metric in ("rms_position_error", "rms_force_error", "peak_torque"):
+        np.testing.assert_array_equal(ns["rb"].metrics[metric], paper_runs["ctm"].metrics[metric])
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 4 and lines[2].startswith("anfc [") and lines[3].startswith("ctm [")
+
+
+V0 = json.loads((ROOT / "tests" / "data" / "paper_metrics_v0.json").read_text())
+
+
+def _cells(v0: dict, kind: str, i: int) -> dict[str, str]:
+    m = {k: v[i] for k, v in v0[kind].items()}
+    return {
+        "rms_pos_mm": f"{m['rms_position_error'] * 1e3:.2f}",
+        "rms_force": f"{m['rms_force_error']:.3f}",
+        "max_force": f"{m['max_force_error']:.2f}",
+        "contact_loss": f"{m['contact_loss_fraction']:.3f}",
+        "peak_torque": f"{m['peak_torque']:.1f}",
+        "diverged": "yes" if m["diverged"] else "no",
+    }
+
+
+def test_readme_table_is_the_committed_paper_metrics():
+    """README's headline table: RMS position (mm) / RMS force (N) / peak torque (N m) of the
+    ANFC and computed torque, as `tests/data/paper_metrics_v0.json` gives them."""
+    rows = re.findall(r"^\| (\w+) \| ([\d.]+ / [\d.]+ / [\d.]+) \| ([\d.]+ / [\d.]+ / [\d.]+) \|$",
+                      README.read_text(), re.M)  # fmt: skip
+    assert [r[0] for r in rows] == V0["cases"]
+    for i, (_, anfc_cell, ctm_cell) in enumerate(rows):
+        for kind, cell in (("anfc", anfc_cell), ("ctm", ctm_cell)):
+            c = _cells(V0, kind, i)
+            assert cell == f"{c['rms_pos_mm']} / {c['rms_force']} / {c['peak_torque']}", (kind, i)
+
+
+def test_results_table_is_the_committed_paper_metrics():
+    """docs/results.md's full table: its ANFC and computed-torque rows against the same JSON
+    (every column it holds; max position error is not in it)."""
+    text = (ROOT / "docs" / "results.md").read_text()
+    for kind in ("anfc", "ctm"):
+        for i, case in enumerate(V0["cases"]):
+            c = _cells(V0, kind, i)
+            row = re.search(rf"^\| {case} \| {kind} \| (.*) \|$", text, re.M)
+            assert row, (case, kind)
+            pos, _max_pos, force, max_force, loss, torque, div = row.group(1).split(" | ")
+            assert [pos, force, max_force, loss, torque, div] == [
+                c["rms_pos_mm"], c["rms_force"], c["max_force"], c["contact_loss"],
+                c["peak_torque"], c["diverged"],
+            ], (case, kind)  # fmt: skip
+
+
+DOC_PAGES = [README, *sorted((ROOT / "docs").glob("*.md")), ROOT / "notebooks" / "README.md"]
+
+
+def _broken_links(page: Path, root: Path = ROOT) -> list[str]:
+    """Relative Markdown links of `page` whose file does not exist (anchors are not checked)."""
+    broken = []
+    for target in re.findall(r"\]\(([^)\s]+)\)", page.read_text()):
+        if re.match(r"[a-z]+:", target) or target.startswith("#"):
+            continue
+        path = (page.parent / target.split("#")[0]).resolve()
+        if not path.exists():
+            broken.append(f"{page.relative_to(root)}: {target}")
+    return broken
+
+
+def test_doc_links_resolve(tmp_path):
+    assert [b for page in DOC_PAGES for b in _broken_links(page)] == []
+    planted = tmp_path / "page.md"
+    planted.write_text("[ok](page.md) [web](https://example.org) [gone](missing.md#x)\n")
+    assert _broken_links(planted, tmp_path) == ["page.md: missing.md#x"]
+
+
+def test_readme_links_every_docs_page():
+    text = README.read_text()
+    pages = sorted(p.name for p in (ROOT / "docs").glob("*.md"))
+    assert [p for p in pages if f"(docs/{p})" not in text] == []
+
+
+# ------------------------------------------------------------ nothing points outside the repo
+
+# written so that this file does not match itself
+_SHARED = re.compile(r"\.\./shared")
+_ABSOLUTE = re.compile(r"(?<![\w.~$])/(?:wor[k]|hom[e]|User[s])/[\w.-]")
+_UP = re.compile(r"(?:\.\./)+[\w.*-]*(?:/[\w.*-]+)*")
+
+
+def outside_pointers(root: Path, rel: str, text: str) -> list[str]:
+    """The paths in `text` (the file `rel` under `root`) that leave the repository: one into a
+    `shared` folder beside the checkout, an absolute /work, /home or /Users path, a `../` path
+    that resolves above `root`."""
+    found = [f"{rel}: {m.group(0)}" for m in _SHARED.finditer(text)]
+    found += [f"{rel}: {m.group(0)}" for m in _ABSOLUTE.finditer(text)]
+    base = (root / rel).parent
+    for m in _UP.finditer(text):
+        target = (base / m.group(0)).resolve()
+        if not target.is_relative_to(root.resolve()):
+            found.append(f"{rel}: {m.group(0)}")
+    return found
+
+
+def _tracked_text_files() -> list[str]:
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
+    names = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True,
+                           check=True).stdout.decode().split("\0")  # fmt: skip
+    return [n for n in names if n and (ROOT / n).is_file()]
+
+
+def test_no_tracked_file_points_outside_the_repository():
+    problems, read = [], 0
+    for rel in _tracked_text_files():
+        data = (ROOT / rel).read_bytes()
+        if b"\0" in data[:8192]:
+            continue  # binary (figures, Parquet)
+        read += 1
+        problems += outside_pointers(ROOT, rel, data.decode("utf-8", errors="replace"))
+    assert problems == []
+    assert read > 100
+
+
+def test_outside_pointers_are_caught(tmp_path):
+    (tmp_path / "docs").mkdir()
+    # (the literals are split so that this file does not point outside itself)
+    text = ("see ../" "shared/paper/paper.md, /" "work/main/x.json and ../" "../elsewhere.md;\n"
+            "fine: ../README.md, ~/.cache/anfc-jax, https://host/" "work/x, $HOME/x\n")  # fmt: skip
+    # fmt: off
+    assert outside_pointers(tmp_path, "docs/page.md", text) == [
+        "docs/page.md: ../" "shared",
+        "docs/page.md: /" "work/m",
+        "docs/page.md: ../" "../elsewhere.md",
+    ]
+    # fmt: on

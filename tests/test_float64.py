@@ -68,7 +68,7 @@ def test_energy_conserved_to_integrator_order(results):
 def test_float64_runs_and_agrees_with_float32(results):
     assert results["dtype64"] == "float64"
     # float32's resolution of the state at ~1 m (6e-8 m a step) shifts the position errors by
-    # up to 0.5% over 10 s (measured, README "Reproducibility"): 2e-3 relative over 1 s, 1 um
+    # up to 0.5% over 10 s (measured, docs/reproducibility.md): 2e-3 relative over 1 s, 1 um
     assert abs(results["rms64"] - results["rms32"]) < 2e-3 * results["rms64"] + 1e-6
     # and the contact force by k_e times that: 1% relative, 1 mN the floor
     assert abs(results["f64"] - results["f32"]) < 1e-2 * results["f64"] + 1e-3

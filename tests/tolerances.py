@@ -9,7 +9,7 @@ part where the value is large; both are far below any change in the physics (a 1
 large error, or of a gain, fails).
 
 Bitwise equality is for the same program on the same machine only (chunk size, device count of
-a sweep, process count, resume): see the README's "Reproducibility".
+a sweep, process count, resume): see docs/reproducibility.md.
 """
 
 from __future__ import annotations

@@ -224,14 +224,22 @@ def test_results_table_is_the_committed_paper_metrics():
 DOC_PAGES = [README, *sorted((ROOT / "docs").glob("*.md")), ROOT / "notebooks" / "README.md"]
 
 
+def _anchors(page: Path) -> set[str]:
+    """The heading anchors of a Markdown page, as GitHub makes them."""
+    headings = re.findall(r"^#+ (.+)$", page.read_text(), re.M)
+    return {re.sub(r"[^\w\- ]", "", h.lower()).replace(" ", "-") for h in headings}
+
+
 def _broken_links(page: Path, root: Path = ROOT) -> list[str]:
-    """Relative Markdown links of `page` whose file does not exist (anchors are not checked)."""
+    """Relative Markdown links of `page` whose file, or heading anchor on a Markdown page, does
+    not exist."""
     broken = []
     for target in re.findall(r"\]\(([^)\s]+)\)", page.read_text()):
-        if re.match(r"[a-z]+:", target) or target.startswith("#"):
+        if re.match(r"[a-z]+:", target):
             continue
-        path = (page.parent / target.split("#")[0]).resolve()
-        if not path.exists():
+        file, _, anchor = target.partition("#")
+        path = (page.parent / file).resolve() if file else page
+        if not path.exists() or (anchor and path.suffix == ".md" and anchor not in _anchors(path)):
             broken.append(f"{page.relative_to(root)}: {target}")
     return broken
 
@@ -239,8 +247,20 @@ def _broken_links(page: Path, root: Path = ROOT) -> list[str]:
 def test_doc_links_resolve(tmp_path):
     assert [b for page in DOC_PAGES for b in _broken_links(page)] == []
     planted = tmp_path / "page.md"
-    planted.write_text("[ok](page.md) [web](https://example.org) [gone](missing.md#x)\n")
-    assert _broken_links(planted, tmp_path) == ["page.md: missing.md#x"]
+    planted.write_text(
+        "# A page\n[ok](page.md#a-page) [web](https://example.org) [gone](missing.md)"
+        " [no anchor](#nowhere)\n"
+    )
+    assert _broken_links(planted, tmp_path) == ["page.md: missing.md", "page.md: #nowhere"]
+
+
+def test_names_in_the_docs_resolve():
+    """Every backticked `anfc_jax.…` name of README and the docs pages resolves (the check
+    docs/ARCHITECTURE.md gets, names only: the pages also name output paths such as
+    `anfc-paper/`)."""
+    stale = [p for page in DOC_PAGES for p in build_api.check_architecture(page)
+             if "does not resolve" in p]  # fmt: skip
+    assert stale == []
 
 
 def test_readme_links_every_docs_page():

@@ -178,6 +178,25 @@ def test_readme_example_runs(paper_runs):
     assert len(lines) == 4 and lines[2].startswith("anfc [") and lines[3].startswith("ctm [")
 
 
+def test_controller_example_runs(monkeypatch):
+    """docs/controllers.md's plug-in example runs as printed, on a short horizon.
+
+    White-box: the example registers "my_pd" in the process-wide registry, so the test gives
+    it a copy of the registry (`registry._KINDS`) and the name is free again afterwards; and
+    `simulate` runs 50 steps instead of the example's 10 s, to keep the test cheap."""
+    import anfc_jax as anfc
+    from anfc_jax.controllers import registry
+
+    monkeypatch.setattr(registry, "_KINDS", dict(registry._KINDS))
+    simulate = anfc.simulate
+    monkeypatch.setattr(anfc, "simulate", lambda *a, **k: simulate(*a, **{"duration": 0.05, **k}))
+    block = _python_blocks((ROOT / "docs" / "controllers.md").read_text())[0]
+    ns: dict = {}
+    exec(compile(block, "docs/controllers.md", "exec"), ns)  # noqa: S102 (our own docs)
+    assert registry.get("my_pd") is ns["MY_PD"]
+    assert ns["traj"].tau.shape == (50, 3) and not bool(ns["traj"].metrics["diverged"])
+
+
 V0 = json.loads((ROOT / "tests" / "data" / "paper_metrics_v0.json").read_text())
 
 

@@ -240,6 +240,22 @@ def test_results_table_is_the_committed_paper_metrics():
             ], (case, kind)  # fmt: skip
 
 
+@pytest.mark.parametrize(
+    "page, table",
+    [("docs/rivals.md", "docs/results/rivals/table.md"),
+     ("docs/world.md", "docs/results/world/table.md")],
+)  # fmt: skip
+def test_docs_tables_are_the_committed_tables(page, table):
+    """Each row of a committed study table (`anfc compare`, `benchmarks/world_table.py`) is a
+    row of the page that shows it; the page names presets NAME_tuned where the tool writes
+    NAME:tuned."""
+    text = (ROOT / page).read_text()
+    rows = [line for line in (ROOT / table).read_text().splitlines() if line.startswith("| ")]
+    body = [r.replace(":robust", "_robust").replace(":tuned", "_tuned") for r in rows[1:]]
+    assert len(body) > 10
+    assert [r for r in body if r not in text.splitlines()] == []
+
+
 DOC_PAGES = [README, *sorted((ROOT / "docs").glob("*.md")), ROOT / "notebooks" / "README.md"]
 
 

@@ -2,12 +2,13 @@
 position/force controller for a 3-DoF arm on a surface of unknown stiffness and friction.
 
 The flat public API; see README.md and docs/ARCHITECTURE.md. Importing it turns on XLA:CPU
-multi-output fusion for the process unless `ANFC_XLA_FUSION=0` (see `anfc_jax.xla_flags`).
+multi-output fusion for the process unless `ANFC_XLA_FUSION=0` (see `anfc_jax.xla_flags`);
+a malformed environment switch is an error here (`anfc_jax.switches`).
 """
 
 from anfc_jax import xla_flags
 
-xla_flags.configure()
+xla_flags.configure_at_import()
 
 # ruff: noqa: E402 (the flag goes into XLA_FLAGS before anything can start a JAX backend)
 

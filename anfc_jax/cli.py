@@ -10,7 +10,7 @@ import os
 import sys
 from pathlib import Path
 
-from anfc_jax import export_cache, xla_flags
+from anfc_jax import export_cache, switches, xla_flags
 
 # Modules that provide subcommands, in the order `anfc --help` lists them.
 SUBCOMMAND_MODULES = (
@@ -152,6 +152,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `anfc` console script."""
+    try:  # every environment switch, before anything acts on one (`anfc_jax.switches`)
+        switches.check_all()
+    except switches.SwitchError as e:
+        print(f"anfc: error: {e}", file=sys.stderr)
+        return 2
+    debug = switches.flag("ANFC_DEBUG", False)
     args = build_parser().parse_args(argv)
     if args.host_devices is not None and args.host_devices < 1:
         raise SystemExit(f"anfc: error: --host-devices = {args.host_devices}: allowed >= 1")
@@ -174,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError, ImportError) as e:
         # a user error (a bad value, file or directory, a missing optional dependency): one
         # line naming it; ANFC_DEBUG=1 shows the traceback
-        if os.environ.get("ANFC_DEBUG"):
+        if debug:
             raise
         print(f"anfc {args.command}: error: {e}", file=sys.stderr)
         return 2

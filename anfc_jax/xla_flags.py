@@ -13,10 +13,12 @@ cannot set (it accepts scalar fields only: "not a valid message value"), so it g
 `XLA_FLAGS`, which XLA reads once, when JAX first initialises its backends. Hence:
 
 - `import anfc_jax` appends `FUSION_FLAG` to `XLA_FLAGS` (`configure`) unless the
-  environment variable `ANFC_XLA_FUSION=0` is set, or `XLA_FLAGS` already sets
-  `xla_backend_extra_options` (the user's own choice wins), or JAX's backends are already
-  initialised (the flags were read; changing the variable then would only mislead). It affects
-  every CPU program of the process, ours and the user's; GPU and TPU backends ignore it.
+  environment variable `ANFC_XLA_FUSION` is off (``0``, ``false``, ``no``, ``off``, ...: the
+  spellings of `anfc_jax.switches`; a value that is neither on nor off is an error), or
+  `XLA_FLAGS` already sets `xla_backend_extra_options` (the user's own choice wins), or JAX's
+  backends are already initialised (the flags were read; changing the variable then would
+  only mislead). It affects every CPU program of the process, ours and the user's; GPU and
+  TPU backends ignore it.
 - The `anfc` command does the same before it imports JAX; `anfc --no-fusion` turns it off.
 - `fusion_enabled()` says whether the option is in force in this process; the export cache
   (`anfc_jax.export_cache`) keys its programs on it.
@@ -41,14 +43,21 @@ For a user's own JAX code in the same process this means: ``jax.devices("cpu")``
 devices; unsharded arrays and jitted functions still live on the first one, as before, and get
 the same results, but a single big CPU kernel (a large matmul) no longer splits over threads.
 Not done when the environment variable `ANFC_HOST_DEVICES` is "0" (leave XLA alone) or "1" (one
-device), when it is N >= 2 (N devices instead), when `XLA_FLAGS` already sets a device count
+device), when it is N >= 2 (N devices instead; anything but a whole number from 0 to 4096, or
+empty, is an error), when `XLA_FLAGS` already sets a device count
 (the user's wins), or when JAX's backends already started. GPU and TPU devices are unaffected;
 the `anfc` command takes the flags out again and decides the count itself (``--host-devices``).
+
+A malformed switch raises `anfc_jax.switches.SwitchError` (a ValueError, its message one line)
+from `import anfc_jax` (`configure_at_import`); in the `anfc` command the import lets it pass
+and the command, which checks every switch before it acts, ends with it as its one-line error.
 """
 
 from __future__ import annotations
 
 import os
+
+from anfc_jax import switches
 
 FUSION_OPTION = "xla_cpu_use_multi_output_fusion"
 FUSION_FLAG = f"--xla_backend_extra_options={FUSION_OPTION}"
@@ -89,17 +98,10 @@ _HOST_DONE = False
 
 def default_host_devices() -> int:
     """How many host devices `configure` asks for: `ANFC_HOST_DEVICES` if set (0 and 1: none
-    added), else `cores()`. A value that is not a whole number counts as 0, with a warning."""
-    env = os.environ.get(HOST_DEVICES_ENV, "").strip()
-    if not env:
-        return cores()
-    try:
-        return max(0, int(env))
-    except ValueError:
-        import warnings
-
-        warnings.warn(f"{HOST_DEVICES_ENV}={env!r} is not a whole number: ignored", stacklevel=2)
-        return 0
+    added), else `cores()`. A value that is not a whole number in its range
+    (`anfc_jax.switches.INTEGERS`) is a `anfc_jax.switches.SwitchError`."""
+    n = switches.integer(HOST_DEVICES_ENV, None, *switches.INTEGERS[HOST_DEVICES_ENV])
+    return cores() if n is None else n
 
 
 def configure_host_devices(n: int | None = None) -> bool:
@@ -135,18 +137,30 @@ def without_added_host_devices(flags: str) -> str:
     return " ".join(flags.replace(_HOST_ADDED, " ").split())
 
 
+def configure_at_import() -> None:
+    """`configure()` for `import anfc_jax`: a malformed switch raises its SwitchError, except
+    in the `anfc` command (`anfc_jax.switches.in_anfc_command`), which checks every switch
+    itself (`anfc_jax.switches.check_all`) and reports a bad one as its one-line error."""
+    try:
+        configure()
+    except switches.SwitchError as e:
+        if not switches.in_anfc_command():
+            raise e.with_traceback(None) from None
+
+
 def configure(enable: bool | None = None) -> bool:
     """Put `FUSION_FLAG` and `VECTOR_FLAG` into `XLA_FLAGS` (enable True) or take them out
-    (False) while that can still take effect; `enable` None reads `ANFC_XLA_FUSION` ("0" is
-    off). A user's own `xla_backend_extra_options` or vector width is left alone. The first
-    call also asks for one host device per core (`configure_host_devices`). Returns whether
-    the fusion option will be in force."""
+    (False) while that can still take effect; `enable` None reads `ANFC_XLA_FUSION` (on by
+    default; `anfc_jax.switches.flag`). A user's own `xla_backend_extra_options` or vector
+    width is left alone. The first call also asks for one host device per core
+    (`configure_host_devices`). Returns whether the fusion option will be in force. A
+    malformed switch is a `anfc_jax.switches.SwitchError`."""
     global _HOST_DONE
     if not _HOST_DONE:
         _HOST_DONE = True
         configure_host_devices()
     if enable is None:
-        enable = os.environ.get(ENV_SWITCH, "1").strip() != "0"
+        enable = switches.flag(ENV_SWITCH, True)
     if _backends_initialised():
         return fusion_enabled()
     flags = without_fusion_flags(os.environ.get("XLA_FLAGS", "")).split()

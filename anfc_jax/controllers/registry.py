@@ -38,13 +38,13 @@ import importlib
 import importlib.metadata
 import inspect
 import json
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from anfc_jax import switches
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
 
 KNOWLEDGE = ("none", "nominal model", "model structure")
@@ -260,10 +260,11 @@ def get(name: str) -> ControllerKind:
 
 def plugins_allowed(allow_plugins: bool | None = None) -> bool:
     """Whether import strings and entry points may be resolved: `allow_plugins` if given, else
-    not when the environment sets ANFC_BUILTIN_CONTROLLERS_ONLY=1 (or true, yes)."""
+    not when the environment switch ANFC_BUILTIN_CONTROLLERS_ONLY is on (1, true, yes, on,
+    enable, enabled; a value neither on nor off is a ValueError: `anfc_jax.switches`)."""
     if allow_plugins is not None:
         return bool(allow_plugins)
-    return os.environ.get(BUILTIN_ONLY_ENV, "").strip().lower() not in ("1", "true", "yes")
+    return not switches.flag(BUILTIN_ONLY_ENV, False)
 
 
 def plugin_names(allow_plugins: bool | None = None) -> tuple[str, ...]:

@@ -38,8 +38,7 @@ from pathlib import Path
 ON = ("1", "true", "yes", "on", "enable", "enabled")
 OFF = ("0", "false", "no", "off", "disable", "disabled")
 SPELLINGS = (
-    f"allowed on: {', '.join(ON)}; off: {', '.join(OFF)}; empty or unset: the default "
-    "(any case)"
+    f"allowed on: {', '.join(ON)}; off: {', '.join(OFF)}; empty or unset: the default (any case)"
 )
 
 # on/off switches: name -> default

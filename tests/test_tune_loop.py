@@ -10,15 +10,23 @@ import csv
 import json
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from anfc_jax.cli import main
 from anfc_jax.controllers import Gains
 from anfc_jax.gains_io import load_gains
 from anfc_jax.tune.config import load_config
-from anfc_jax.tune.loop import tune
+from anfc_jax.tune.loop import (
+    apply_update,
+    clip_by_safe_global_norm,
+    make_optimizer,
+    safe_global_norm,
+    tune,
+)
 from anfc_jax.tune.loss import batch_value_and_grad
 
 SMOKE = Path(__file__).resolve().parents[1] / "sweeps" / "tune_smoke.toml"
@@ -117,3 +125,103 @@ def test_nan_step_is_skipped_and_reported(cfg, tmp_path):
     values = [r["values"] for r in state.history]
     assert values[1] == values[0] and values[2] != values[1]
     assert np.all(np.isfinite(state.u))
+
+
+# ------------------------------------------------------- steps that cannot move are counted
+
+HUGE = {"a": jnp.full(4, 3e19, jnp.float32), "b": jnp.float32(-4e19)}  # |g|^2 > float32 max
+
+
+def _flat(tree) -> np.ndarray:
+    return np.concatenate([np.ravel(np.asarray(tree["a"])), np.ravel(np.asarray(tree["b"]))])
+
+
+def test_the_norm_of_a_gradient_whose_square_overflows_is_finite():
+    exact = np.linalg.norm(_flat(HUGE).astype(np.float64))  # 6.7e19
+    assert not np.isfinite(float(optax.global_norm(HUGE)))  # optax squares first: inf
+    np.testing.assert_allclose(float(safe_global_norm(HUGE)), exact, rtol=1e-6)
+    assert float(safe_global_norm({"a": jnp.zeros(3)})) == 0.0
+    assert np.isnan(float(safe_global_norm({"a": jnp.array([1.0, jnp.nan])})))
+    assert float(safe_global_norm({"a": jnp.array([1.0, -jnp.inf])})) == np.inf
+
+
+def test_clipping_keeps_the_direction_of_a_gradient_whose_square_overflows():
+    exact = _flat(HUGE).astype(np.float64)
+    theirs, _ = optax.clip_by_global_norm(1.0).update(HUGE, optax.EmptyState())
+    assert not np.any(_flat(theirs))  # scaled by 1 / inf: the step cannot move
+    clip = clip_by_safe_global_norm(1.0)
+    ours, _ = clip.update(HUGE, clip.init(HUGE))
+    np.testing.assert_allclose(_flat(ours), exact / np.linalg.norm(exact), rtol=1e-6)
+    small = {"a": jnp.array([0.3, -0.4]), "b": jnp.float32(0.0)}  # norm 0.5: left alone
+    kept, _ = clip.update(small, clip.init(small))
+    np.testing.assert_array_equal(_flat(kept), _flat(small))
+
+
+def test_a_huge_finite_gradient_moves_the_gains_and_a_nan_one_never_does(cfg):
+    opt = make_optimizer(cfg, cfg.stages[0])
+    project = jax.jit(cfg.space.project)
+    u0 = jnp.asarray(cfg.space.from_gains(cfg.start_gains, jnp.float32))
+    u, state, skipped = apply_update(opt, project, u0, opt.init(u0), jnp.full_like(u0, 1e20))
+    assert not skipped and np.all(np.isfinite(np.asarray(u)))
+    # Adam's first step moves each entry by the learning rate (those on the box edge stay)
+    step = np.abs(np.asarray(u) - np.asarray(u0))
+    lr = cfg["optimizer"]["learning_rate"]
+    np.testing.assert_allclose(step[:3], lr, rtol=1e-4)  # K, log-scaled, inside its box
+    # more non-finite steps in a row than optax's limit: still none applied
+    for _ in range(cfg["optimizer"]["max_consecutive_errors"] + 2):
+        u_next, state, skipped = apply_update(opt, project, u, state, jnp.full_like(u0, jnp.nan))
+        assert skipped
+        np.testing.assert_array_equal(np.asarray(u_next), np.asarray(u))
+
+
+def _non_finite(u, base, sc, keys, **kwargs):
+    """A stand-in for the gradient: NaN at every step (nothing compiled)."""
+    n = keys.shape[0]
+    info = {"losses": jnp.full(n, jnp.nan), "diverged": np.zeros(n, bool),
+            "masked": np.zeros(n, bool), "grad_norm": jnp.nan}  # fmt: skip
+    return jnp.nan, jnp.full_like(u, jnp.nan), info
+
+
+def test_a_run_whose_steps_all_skip_ends_with_an_error(monkeypatch, capsys, tmp_path):
+    import anfc_jax.tune.loop as loop
+
+    monkeypatch.setattr(loop, "batch_value_and_grad", _non_finite)
+    rc = main(["--no-cache", "tune", str(SMOKE), "--out", str(tmp_path), "--quiet"])
+    assert rc == 2
+    assert capsys.readouterr().err == (
+        "anfc tune: error: all 4 steps were skipped: the gradient was not finite (NaN or inf) "
+        "at every step, so the gains never moved (last step: loss nan, gradient norm nan, "
+        "0 plants masked, 0 diverged)\n"
+    )
+    with open(tmp_path / "history.csv") as f:
+        hist = list(csv.DictReader(f))
+    assert [r["skipped"] for r in hist] == ["1", "1", "1", "1"]
+    assert len({r["K[0]"] for r in hist}) == 1
+    assert not (tmp_path / "tuned_gains.json").exists()
+
+
+def test_too_many_skipped_steps_in_a_row_stop_the_run(monkeypatch, tmp_path):
+    import anfc_jax.tune.loop as loop
+
+    postfix = []
+
+    class Bar:  # records the progress line's skipped count, shows nothing
+        def __getattr__(self, name):
+            return lambda *args, **kwargs: None
+
+        def set_postfix(self, **kwargs):
+            postfix.append(kwargs["skipped"])
+
+    monkeypatch.setattr(loop, "progress", lambda *a, **k: Bar())
+    two = load_config(SMOKE, ["optimizer.max_consecutive_errors=2"])
+    with pytest.raises(loop.SkippedStepsError) as e:
+        tune(two, tmp_path, value_and_grad=_non_finite)
+    assert str(e.value) == (
+        "3 steps in a row were skipped (steps 1 to 3, stage 1): the gradient was not finite "
+        "(NaN or inf), so the gains did not move, and optimizer.max_consecutive_errors = 2 "
+        "allows 2 in a row (last step: loss nan, gradient norm nan, 0 plants masked, "
+        f"0 diverged); the run so far is in {tmp_path / 'checkpoint.npz'}"
+    )
+    assert postfix == [1, 2, 3]  # the progress line counts them
+    meta = json.loads(str(np.load(tmp_path / "checkpoint.npz")["meta"]))
+    assert meta["step"] == 3 and [r["skipped"] for r in meta["history"]] == [1, 1, 1]

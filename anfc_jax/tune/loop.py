@@ -2,7 +2,14 @@
 
 Each stage of ``[[stages]]`` trains at its own horizon with a fresh optimiser: clipping by
 global norm, Adam (or SGD) on a schedule, all wrapped in `optax.apply_if_finite`, so a step whose
-gradient is NaN or inf is skipped (the parameters stay) and counted in the history. After every
+gradient is NaN or inf is skipped (the parameters stay), counted in the history (``skipped``)
+and in the progress line. The norm is taken on the gradient divided by its largest magnitude
+(`safe_global_norm`, `clip_by_safe_global_norm`): a finite gradient whose squared norm
+overflows (beyond 1.8e19 in float32, common where a plant runs away) is clipped to
+``clip_norm`` like any other, not scaled to zero. A skipped step is never applied: more than
+``optimizer.max_consecutive_errors`` skipped steps in a row in a stage, or a run whose steps
+were all skipped, end the run with a `SkippedStepsError` error (a ValueError) that says so, after
+the checkpoint is written. After every
 step the parameters are projected back into their box (`ParamSpace.project`). Every
 ``validate_every`` steps the validation plants are run with the exact model (`sim.rollout`); a
 stage ends early after ``patience`` validations without improvement and hands its best
@@ -98,13 +105,73 @@ def _schedule(cfg: TuneConfig, stage: Stage) -> Any:
     return optax.warmup_cosine_decay_schedule(0.0, lr, warm, max(stage.steps, warm + 1), lr * 0.1)
 
 
+class SkippedStepsError(ValueError):
+    """The tuning run cannot move: its steps were skipped (non-finite gradients). `state` is
+    the tuner state when it stopped (its history included), as the checkpoint holds it."""
+
+    def __init__(self, message: str, state: TunerState) -> None:
+        super().__init__(message)
+        self.state = state
+
+
+def _scaled_leaves(tree: Any) -> tuple[list[jax.Array], jax.Array, jax.Array]:
+    """(leaves, s, r): s the largest magnitude of any leaf (1 where that is 0 or not finite)
+    and r the norm of the leaves divided by s, in [1, sqrt(size)] for a finite nonzero tree;
+    the tree's norm is s * r, with nothing squared beyond 1."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    if not leaves:
+        zero = jnp.zeros((), jnp.float32)
+        return leaves, zero + 1, zero
+    dt = jnp.result_type(*leaves)
+    m = jnp.max(jnp.stack([jnp.max(jnp.abs(x)).astype(dt) for x in leaves]))
+    s = jnp.where((m > 0) & jnp.isfinite(m), m, jnp.ones_like(m))
+    r = jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(dt) / s)) for x in leaves))
+    return leaves, s, r
+
+
+def safe_global_norm(tree: Any) -> jax.Array:
+    """The Euclidean norm of all of `tree`'s leaves together, computed on the leaves divided by
+    their largest magnitude: finite for any finite tree whose norm the dtype can hold (where
+    `optax.global_norm` squares first and gives inf past 1.8e19 in float32); inf or NaN when a
+    leaf is."""
+    _, s, r = _scaled_leaves(tree)
+    return s * r
+
+
+def clip_by_safe_global_norm(max_norm: float) -> optax.GradientTransformation:
+    """`optax.clip_by_global_norm` on `safe_global_norm`: updates whose norm exceeds
+    `max_norm` are scaled to it, the scale computed without squaring the updates, so a
+    finite gradient of any size keeps its direction (optax's own scales one whose squared
+    norm overflows by max_norm / inf, to zero)."""
+
+    def update(updates: Any, state: Any, params: Any = None) -> tuple[Any, Any]:
+        del params
+        leaves, s, r = _scaled_leaves(updates)
+        if not leaves:
+            return updates, state
+        keep = r <= max_norm / s
+        factor = max_norm / jnp.where(r > 0, r, 1.0)
+        clipped = [jnp.where(keep, x, (x / s.astype(x.dtype)) * factor.astype(x.dtype))
+                   for x in leaves]  # fmt: skip
+        treedef = jax.tree_util.tree_structure(updates)
+        return jax.tree_util.tree_unflatten(treedef, clipped), state
+
+    return optax.GradientTransformation(optax.init_empty_state, update)
+
+
+# `optax.apply_if_finite` applies a non-finite step after this many in a row; the loop stops
+# the run at `optimizer.max_consecutive_errors` instead, so a skipped step is never applied
+_NEVER_APPLY = 2**31 - 1
+
+
 def make_optimizer(cfg: TuneConfig, stage: Stage) -> optax.GradientTransformation:
-    """clip -> Adam/SGD on the schedule, skipping non-finite steps (optax.apply_if_finite)."""
+    """clip (`clip_by_safe_global_norm`) -> Adam/SGD on the schedule, skipping non-finite
+    steps (`optax.apply_if_finite`, which here never gives up and applies one)."""
     o = cfg["optimizer"]
     sched = _schedule(cfg, stage)
     step = optax.adam(sched) if o["name"] == "adam" else optax.sgd(sched, momentum=0.9)
-    inner = optax.chain(optax.clip_by_global_norm(o["clip_norm"]), step)
-    return optax.apply_if_finite(inner, o["max_consecutive_errors"])
+    inner = optax.chain(clip_by_safe_global_norm(o["clip_norm"]), step)
+    return optax.apply_if_finite(inner, _NEVER_APPLY)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
@@ -360,16 +427,23 @@ def tune(
                     loss=f"{row['loss']:.4g}",
                     gnorm=f"{row['grad_norm']:.3g}",
                     best=f"{state.best_val:.4g}",
+                    skipped=sum(r["skipped"] for r in state.history),
                 )
+                in_a_row = _skipped_in_a_row(state.history, state.stage)
+                if in_a_row > cfg["optimizer"]["max_consecutive_errors"]:
+                    save_checkpoint(out, state, cfg.hash)
+                    raise SkippedStepsError(_too_many_skipped(cfg, state, in_a_row, out), state)
                 if early:
                     break
                 if state.step % loop["checkpoint_every"] == 0:
                     save_checkpoint(out, state, cfg.hash)
+            n_skipped = sum(r["skipped"] for r in state.history if r["stage"] == state.stage)
             state.stages.append(
                 {
                     "stage": state.stage,
                     "duration": stage.duration,
                     "steps": state.stage_step,
+                    "skipped": n_skipped,
                     "early_stop": early,
                     "best_validation": state.best_val,
                 }
@@ -378,6 +452,7 @@ def tune(
                 bar.write(
                     f"stage {state.stage + 1}/{len(cfg.stages)} ({stage.duration:g} s): best "
                     f"validation {state.best_val:.4g} after {state.stage_step} steps"
+                    + (f", {n_skipped} skipped" if n_skipped else "")
                     + (" (early stop)" if early else "")
                 )
             bar.update(stage.steps - state.stage_step)
@@ -389,7 +464,40 @@ def tune(
             save_checkpoint(out, state, cfg.hash)
     finally:
         bar.close()
+    if state.history and all(r["skipped"] for r in state.history):
+        raise SkippedStepsError(
+            f"all {len(state.history)} steps were skipped: the gradient was not finite (NaN or "
+            f"inf) at every step, so the gains never moved ({_last_step(state.history[-1])})",
+            state,
+        )
     return state
+
+
+def _skipped_in_a_row(history: list[dict[str, Any]], stage: int) -> int:
+    """How many of the last rows of `history`, all of stage `stage`, were skipped."""
+    n = 0
+    for r in reversed(history):
+        if r["stage"] != stage or not r["skipped"]:
+            break
+        n += 1
+    return n
+
+
+def _last_step(row: dict[str, Any]) -> str:
+    return (
+        f"last step: loss {row['loss']:.4g}, gradient norm {row['grad_norm']:.3g}, "
+        f"{row['masked']} plants masked, {row['diverged']} diverged"
+    )
+
+
+def _too_many_skipped(cfg: TuneConfig, state: TunerState, n: int, out: Path) -> str:
+    m = cfg["optimizer"]["max_consecutive_errors"]
+    return (
+        f"{n} steps in a row were skipped (steps {state.step - n + 1} to {state.step}, stage "
+        f"{state.stage + 1}): the gradient was not finite (NaN or inf), so the gains did not "
+        f"move, and optimizer.max_consecutive_errors = {m} allows {m} in a row "
+        f"({_last_step(state.history[-1])}); the run so far is in {out / CHECKPOINT}"
+    )
 
 
 def _values(space: Any, u: Any) -> list[float]:

@@ -382,7 +382,7 @@ def _batch_value_and_grad(
         "losses": values,
         "diverged": diverged,
         "masked": masked,
-        "grad_norm": jnp.sqrt(jnp.sum(g * g)),
+        "grad_norm": _norms(g[None])[0],  # scaled first: |g| > 1.8e19 is common
     }
     return total, g, info
 

@@ -4,7 +4,8 @@ Output directory: ``manifest.json`` (resolved config, its hash, overrides, packa
 ``checkpoint.npz`` (tuner state, for ``resume``), ``history.csv`` (one row per step),
 ``tuned_gains.json`` (`anfc_jax.gains_io` format: `anfc paper --gains FILE` reads it),
 ``evaluation.csv`` / ``evaluation.md`` / ``paper_cases.csv`` and ``loss_curve.png`` /
-``gains_history.png``.
+``gains_history.png``. A run stopped by its skipped steps (`anfc_jax.tune.loop.SkippedStepsError`)
+writes its checkpoint and history.csv, then raises.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from anfc_jax.gains_io import save_gains
 from anfc_jax.jsonio import dump_json
 from anfc_jax.tune.config import TuneConfig, load_config
 from anfc_jax.tune.evaluate import evaluate_run, plot_history
-from anfc_jax.tune.loop import CHECKPOINT, HISTORY_KEYS, tune
+from anfc_jax.tune.loop import CHECKPOINT, HISTORY_KEYS, SkippedStepsError, tune
 
 
 def write_history(path: Path, history: list[dict[str, Any]], labels: list[str]) -> None:
@@ -63,10 +64,14 @@ def run_tuning(
         "version": anfc_jax.__version__,
     }
     dump_json(out / "manifest.json", manifest, default=str)
-    state = tune(cfg, out, resume=resume, quiet=quiet)
+    labels = cfg.space.labels()
+    try:
+        state = tune(cfg, out, resume=resume, quiet=quiet)
+    except SkippedStepsError as e:  # the steps it took, skipped ones included, then the error
+        write_history(out / "history.csv", e.state.history, labels)
+        raise
     tuned = cfg.space.to_gains(np.asarray(state.u), cfg.start_gains)
     save_gains(tuned, out / "tuned_gains.json")
-    labels = cfg.space.labels()
     write_history(out / "history.csv", state.history, labels)
     result: dict[str, Any] = {"gains": tuned, "state": state, "evaluation": [], "paper_cases": []}
     if state.history:

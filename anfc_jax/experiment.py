@@ -9,7 +9,8 @@ all three:
   (``space.surface.stiffness.high`` reaches ``[space] "surface.stiffness" = {...}``), and a
   number segment indexes an array of tables (``stages.0.steps``); VALUE is a TOML value, or a
   bare string when it does not parse as one;
-- the validators (`check_int`, `check_float`, `check_choice`, `check_bool`, `check_table`),
+- the validators (`check_int`, `check_float`, `check_transient`, `check_choice`, `check_bool`,
+  `check_table`),
   whose ValueError names the key and the allowed values;
 - the controller name and its gains, given as a preset name or a gains file
   (`resolve_controller`, `resolve_gains`). A relative gains path is looked up in the config
@@ -84,6 +85,18 @@ def check_float(
     ok = ok and (lo is None or (v > lo if lo_open else v >= lo))
     ok = ok and (hi is None or (v < hi if hi_open else v <= hi))
     if not ok:
+        raise ValueError(f"{key} = {v!r} is out of range: {allowed}")
+    return float(v)
+
+
+def check_transient(key: str, v: Any, duration: float, of: str = "duration") -> float:
+    """`v` as a float if it is a valid start of the metrics window, 0 <= v < `duration` (s),
+    else a ValueError naming `key` and that range (`of` names the duration: "duration",
+    "stages[0].duration", ...)."""
+    allowed = f"allowed 0 <= transient < {of} = {_num(duration)} s (the metrics start there)"
+    if not isinstance(v, int | float) or isinstance(v, bool):
+        raise ValueError(f"{key} = {v!r} is not a number: {allowed}")
+    if not (math.isfinite(v) and 0 <= v < duration):
         raise ValueError(f"{key} = {v!r} is out of range: {allowed}")
     return float(v)
 

@@ -157,7 +157,10 @@ def _check_inputs(
         transient = default_transient(float(dur_c))
     tr_c = concrete(transient)
     if tr_c is None or tr_c.ndim or not (0 <= tr_c < dur_c):
-        raise ValueError(f"transient = {transient} is out of range: allowed [0, duration) s")
+        raise ValueError(
+            f"transient = {transient} is out of range: allowed 0 <= transient < duration = "
+            f"{float(dur_c):g} s (the metrics start there)"
+        )
     gains = kind.check_gains(gains)
     return kind, gains, int(math.floor(float(dur_c) / float(dt_c) + 1e-9)), float(tr_c)
 

@@ -347,3 +347,79 @@ def test_paper_checks_its_controllers_before_printing(tmp_path, capsys):
     assert rc == 2 and not captured.out.strip()
     err = captured.err.strip()
     assert len(err.splitlines()) == 1 and "controller 'nope' is unknown: allowed anfc" in err
+
+
+# ------------------------------------------ messages that say what is missing or allowed
+
+SMOKE_TUNE = str(ROOT / "sweeps" / "tune_smoke.toml")
+SMOKE_SWEEP = str(ROOT / "sweeps" / "smoke.toml")
+ONE_LINE = [
+    (
+        [SMOKE_TUNE, "--set", f"{STIFFNESS}.high=30000"],
+        "anfc tune: error: space['surface.stiffness'] = {high = 30000} names no dist: the "
+        "space has no entry 'surface.stiffness' to change (its entries: stiffness_factor, "
+        "mass_factor, noise, change_time); a new entry needs a whole spec, e.g. "
+        '{dist = "uniform", low = ..., high = ...}',
+    ),
+    (
+        [SMOKE_SWEEP, "--set", "space.surface.damping.high=3"],
+        "anfc sweep: error: config.space['surface.damping'] = {high = 3} names no dist: the "
+        "space has no entry 'surface.damping' to change (its entries: surface.stiffness, "
+        "mass_factor, noise, change_time); a new entry needs a whole spec, e.g. "
+        '{dist = "uniform", low = ..., high = ...}',
+    ),
+    (
+        [SMOKE_TUNE, "--set", "stages.0.transient=0.2"],
+        "anfc tune: error: stages[0].transient = 0.2 is out of range: allowed 0 <= transient "
+        "< stages[0].duration = 0.2 s (the metrics start there)",
+    ),
+    (
+        [SMOKE_TUNE, "--set", "evaluate.transient=0.25"],
+        "anfc tune: error: evaluate.transient = 0.25 is out of range: allowed 0 <= transient "
+        "< min(evaluate.durations) = 0.2 s (the metrics start there)",
+    ),
+    (
+        [SMOKE_SWEEP, "--set", "transient=1.0"],
+        "anfc sweep: error: config.transient = 1.0 is out of range: allowed 0 <= transient "
+        "< config.duration = 1 s (the metrics start there)",
+    ),
+    (
+        [SMOKE_SWEEP, "--set", "transient=-0.1"],
+        "anfc sweep: error: config.transient = -0.1 is out of range: allowed 0 <= transient "
+        "< config.duration = 1 s (the metrics start there)",
+    ),
+]
+
+
+@pytest.mark.parametrize(("args", "line"), ONE_LINE, ids=[a[-1] for a, _ in ONE_LINE])
+def test_a_config_error_says_what_is_missing_or_allowed(tmp_path, capsys, args, line):
+    tool = "tune" if args[0] == SMOKE_TUNE else "sweep"
+    rc = cli.main(["--no-cache", tool, *args, "--out", str(tmp_path / "out")])
+    assert rc == 2
+    assert capsys.readouterr().err == line + "\n"
+    assert not (tmp_path / "out").exists()
+
+
+def test_transient_equal_to_the_duration_is_refused_by_simulate(tmp_path, capsys):
+    rc = cli.main(["--no-cache", "paper", "--duration", "0.2", "--transient", "0.2",
+                   "--out", str(tmp_path / "o")])  # fmt: skip
+    assert rc == 2
+    assert capsys.readouterr().err == (
+        "anfc paper: error: transient = 0.2 is out of range: allowed 0 <= transient < "
+        "duration = 0.2 s (the metrics start there)\n"
+    )
+
+
+@pytest.mark.parametrize("rows", ["-3", "0"])
+def test_a_row_count_below_one_is_refused(tmp_path, capsys, rows):
+    rc = cli.main(["--no-cache", "report", str(tmp_path), "--gradient-rows", rows])
+    assert rc == 2
+    assert capsys.readouterr().err == (
+        f"anfc report: error: --gradient-rows = {rows} is out of range: allowed an integer >= 1\n"
+    )
+    from anfc_jax.sweep.report import write_dgsm, write_report
+
+    with pytest.raises(ValueError, match=f"^gradient_rows = {rows} is out of range"):
+        write_report(tmp_path, gradient_rows=int(rows))
+    with pytest.raises(ValueError, match="^rows = 2.5 is not an integer: allowed an integer >= 1"):
+        write_dgsm(tmp_path, 2.5)

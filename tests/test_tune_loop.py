@@ -138,7 +138,7 @@ def _flat(tree) -> np.ndarray:
 
 def test_the_norm_of_a_gradient_whose_square_overflows_is_finite():
     exact = np.linalg.norm(_flat(HUGE).astype(np.float64))  # 6.7e19
-    assert not np.isfinite(float(optax.global_norm(HUGE)))  # optax squares first: inf
+    assert not np.isfinite(float(optax.tree.norm(HUGE)))  # optax squares first: inf
     np.testing.assert_allclose(float(safe_global_norm(HUGE)), exact, rtol=1e-6)
     assert float(safe_global_norm({"a": jnp.zeros(3)})) == 0.0
     assert np.isnan(float(safe_global_norm({"a": jnp.array([1.0, jnp.nan])})))

@@ -39,8 +39,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=int,
         default=None,
         metavar="K",
-        help="also the derivative-based sensitivity (DGSM) of K rows per controller, through "
-        "jax.grad of the closed loop (about a minute per controller for K = 256 at 10 s)",
+        help="also the derivative-based sensitivity (DGSM) of K >= 1 rows per controller, "
+        "through jax.grad of the closed loop (about a minute per controller for K = 256 at "
+        "10 s)",
     )
     r.set_defaults(run=_run_report)
 
@@ -98,9 +99,12 @@ def _print_summary(out: Path, table: object) -> None:
 
 
 def _run_report(args: argparse.Namespace) -> int:
-    from anfc_jax.sweep.report import write_report  # loaded when the subcommand runs, as above
+    from anfc_jax.experiment import check_int  # loaded when the subcommand runs, as above
+    from anfc_jax.sweep.report import write_report
 
     try:
+        if args.gradient_rows is not None:
+            check_int("--gradient-rows", args.gradient_rows, 1)
         path = write_report(args.dir, gradient_rows=args.gradient_rows)
     except ValueError as e:
         print(f"anfc report: error: {e}", file=sys.stderr)

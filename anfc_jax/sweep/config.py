@@ -59,6 +59,7 @@ from anfc_jax.experiment import (
     check_float,
     check_int,
     check_table,
+    check_transient,
     read_source,
     resolve_controller,
     resolve_gains,
@@ -212,7 +213,7 @@ def load_config(
     tile = check_int("config.tile", c["tile"], 1)
     dt = check_float("config.dt", c["dt"], 0.0, 0.1, lo_open=True)
     duration = check_float("config.duration", c["duration"], dt, 1e5)
-    transient = check_float("config.transient", c["transient"], 0.0, duration, hi_open=True)
+    transient = check_transient("config.transient", c["transient"], duration, "config.duration")
     integrator = check_choice("config.integrator", c["integrator"], INTEGRATORS)
     dtype = check_choice("config.dtype", c["dtype"], DTYPES)
     fmt = check_choice("config.format", c["format"], FORMATS)

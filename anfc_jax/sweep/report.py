@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from anfc_jax.atomic import atomic_file
+from anfc_jax.experiment import check_int
 from anfc_jax.gains_io import gains_from_dict
 from anfc_jax.jsonio import nan_for_null
 from anfc_jax.plots import file_subplots
@@ -221,11 +222,14 @@ def write_report(
 
     Args:
       out_dir: a finished sweep directory.
-      gradient_rows: if > 0, first compute the DGSM of that many rows per controller (re-run
-        through `jax.vjp`, see `anfc_jax.sweep.stats.metric_gradients`) into DIR/dgsm.json;
-        by default an existing DIR/dgsm.json of the same config is reported.
+      gradient_rows: an integer >= 1 (anything else is a ValueError): first compute the DGSM
+        of that many rows per controller (re-run through `jax.vjp`, see
+        `anfc_jax.sweep.stats.metric_gradients`) into DIR/dgsm.json; None (default) reports
+        an existing DIR/dgsm.json of the same config.
       n_boot: bootstrap replicates of the Sobol' intervals.
     """
+    if gradient_rows is not None:
+        check_int("gradient_rows", gradient_rows, 1)
     root = Path(out_dir)
     manifest, table = load_results(root)
     cfg = manifest["config"]
@@ -235,7 +239,7 @@ def write_report(
     ok = success_mask(table, success)
     stats = controller_stats(table, controllers, success)
     infl = influence(table, factors, controllers, ok) if factors else {}
-    if gradient_rows:
+    if gradient_rows is not None:
         write_dgsm(root, gradient_rows)
     extra = analyse(root, manifest, table, n_boot=n_boot)
     out = root / "report"
@@ -372,7 +376,9 @@ def gradient_indices(space: Any, rows: int, n: int) -> np.ndarray:
 
 
 def write_dgsm(out_dir: str | Path, rows: int) -> Path:
-    """Compute the DGSM of `rows` rows per controller of a finished sweep into DIR/dgsm.json."""
+    """Compute the DGSM of `rows` rows (an integer >= 1) per controller of a finished sweep
+    into DIR/dgsm.json."""
+    check_int("rows", rows, 1)
     root = Path(out_dir)
     manifest, table = load_results(root)
     cfg = config_from_manifest(manifest)

@@ -122,6 +122,25 @@ def _flatten(d: Mapping[str, Any], allowed: tuple[str, ...]) -> dict[str, Any]:
     return out
 
 
+def _is_partial(spec: Any) -> bool:
+    return isinstance(spec, Mapping) and "dist" not in spec and "grid" not in spec
+
+
+def _refuse_partial_entries(flat: Mapping[str, Any]) -> None:
+    """A table without ``dist`` or ``grid`` is what ``--set space.NAME.KEY=...`` leaves where the
+    space has no entry NAME: a ValueError naming it and the entries there are."""
+    for name, spec in flat.items():
+        if not _is_partial(spec):
+            continue
+        given = ", ".join(f"{k} = {v!r}" for k, v in spec.items())
+        others = [n for n, s in flat.items() if n != name and not _is_partial(s)]
+        raise ValueError(
+            f"space[{name!r}] = {{{given}}} names no dist: the space has no entry {name!r} to "
+            f"change (its entries: {', '.join(others) or 'none'}); a new entry needs a whole "
+            'spec, e.g. {dist = "uniform", low = ..., high = ...}'
+        )
+
+
 @functools.partial(jax.jit, static_argnames=("tags",))
 def _derive(seed_key: jax.Array, idx: jax.Array, tags: tuple[int, ...]) -> jax.Array:
     """(B, n_tags + 1, 2) uint32: per scenario, two random words per tag, then its noise key."""
@@ -188,6 +207,7 @@ class ParameterSpace:
         base = Scenario() if base is None else base
         design_spec = d.pop("design", None)
         flat = _flatten(d, allowed_names(base))
+        _refuse_partial_entries(flat)
         dists = {n: parse_spec(n, s) for n, s in flat.items()}
         if "case" in dists:
             clash = [n for n in _CASE_FIELDS if n in dists]

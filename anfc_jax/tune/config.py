@@ -8,6 +8,10 @@ variations, `anfc_jax.sweep.space.ParameterSpace`), ``[batch]``, ``[loss]`` (`Lo
 ``[evaluate]`` and, with ``loss.objective = "worst_case"``, ``[minmax]``
 (`anfc_jax.tune.minmax.MinmaxSpec`). Every key is checked before anything runs; an unknown key or a
 value out of range raises ValueError naming it.
+In ``[optimizer]``, ``clip_norm`` bounds the norm of each step's gradient
+(`anfc_jax.tune.loop.clip_by_safe_global_norm`) and ``max_consecutive_errors`` is how many
+steps in a row of one stage may be skipped (a non-finite gradient: the gains stay) before the
+run stops with `anfc_jax.tune.loop.SkippedStepsError`.
 ``--set KEY=VALUE`` overrides work as for sweeps (`anfc_jax.experiment.apply_overrides`):
 ``stages.0.steps=5``, ``space.surface.stiffness.high=5000``.
 """
@@ -29,6 +33,7 @@ from anfc_jax.experiment import (
     check_float,
     check_int,
     check_table,
+    check_transient,
     read_source,
     resolve_controller,
     resolve_gains,
@@ -177,7 +182,7 @@ def build_config(d: Mapping[str, Any], base_dir: Path = Path(".")) -> TuneConfig
         s = check_table(where, s, _STAGE_KEYS)
         dur = _num(f"{where}.duration", s["duration"], dt, 1e5)
         _num(f"{where}.steps", s["steps"], 1, 1e7, integer=True)
-        _num(f"{where}.transient", s["transient"], 0.0, dur * (1 - 1e-9))
+        check_transient(f"{where}.transient", s["transient"], dur, f"{where}.duration")
         if s["learning_rate"] is not None:
             _num(f"{where}.learning_rate", s["learning_rate"], 0.0, 1e3, lo_open=True)
         raw["stages"][i] = s
@@ -189,7 +194,7 @@ def build_config(d: Mapping[str, Any], base_dir: Path = Path(".")) -> TuneConfig
         raise ValueError("evaluate.durations must be a non-empty list of horizons (s)")
     for j, v in enumerate(durs):
         _num(f"evaluate.durations[{j}]", v, dt, 1e5)
-    _num("evaluate.transient", e["transient"], 0.0, min(durs) * (1 - 1e-9))
+    check_transient("evaluate.transient", e["transient"], min(durs), "min(evaluate.durations)")
     _num("evaluate.seed", e["seed"], 0, 2**31, integer=True)
     check_bool("evaluate.paper_cases", e["paper_cases"])
     minmax = None

@@ -132,7 +132,7 @@ def _scaled_leaves(tree: Any) -> tuple[list[jax.Array], jax.Array, jax.Array]:
 def safe_global_norm(tree: Any) -> jax.Array:
     """The Euclidean norm of all of `tree`'s leaves together, computed on the leaves divided by
     their largest magnitude: finite for any finite tree whose norm the dtype can hold (where
-    `optax.global_norm` squares first and gives inf past 1.8e19 in float32); inf or NaN when a
+    `optax.tree.norm` squares first and gives inf past 1.8e19 in float32); inf or NaN when a
     leaf is."""
     _, s, r = _scaled_leaves(tree)
     return s * r

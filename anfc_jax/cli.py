@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from anfc_jax import export_cache, xla_flags
+from anfc_jax.controllers.errors import explain
 
 # Modules that provide subcommands, in the order `anfc --help` lists them.
 SUBCOMMAND_MODULES = (
@@ -137,6 +138,11 @@ def build_parser() -> argparse.ArgumentParser:
         "anfc_jax.xla_flags)",
     )
     parser.add_argument(
+        "--traceback",
+        action="store_true",
+        help="on an error, show the traceback instead of one line (as ANFC_DEBUG=1 does)",
+    )
+    parser.add_argument(
         "--host-devices",
         type=int,
         default=None,
@@ -171,13 +177,33 @@ def main(argv: list[str] | None = None) -> int:
         enable_compilation_cache(args.cache_dir or default_cache_dir())
     try:
         return int(args.run(args) or 0)
-    except (ValueError, OSError, ImportError) as e:
-        # a user error (a bad value, file or directory, a missing optional dependency): one
-        # line naming it; ANFC_DEBUG=1 shows the traceback
+    except Exception as e:
+        # a user error (a bad value, file or directory, a missing optional dependency, an
+        # error of a plug-in controller's own code): one line naming it; ANFC_DEBUG=1 shows
+        # the traceback
+        message = user_error(e)
+        if message is None:  # a bug of this package: its traceback
+            raise
         if os.environ.get("ANFC_DEBUG"):
             raise
-        print(f"anfc {args.command}: error: {e}", file=sys.stderr)
+        if args.traceback:
+            raise
+        print(f"anfc {args.command}: error: {message}", file=sys.stderr)
         return 2
+
+
+def user_error(e: Exception) -> str | None:
+    """The one line the command ends with for `e`, or None when `e` is no user error (a bug).
+
+    A user error is a ValueError, an OSError or an ImportError, or any exception raised in
+    the code of a controller from outside the package (`anfc_jax.controllers.errors.explain`:
+    then the line names the controller, its route and the cause)."""
+    err = explain(e)
+    if err is not None:
+        return str(err)
+    if isinstance(e, ValueError | OSError | ImportError):
+        return str(e)
+    return None
 
 
 if __name__ == "__main__":

@@ -7,8 +7,10 @@ modules: `anfc_jax.plant` (the arm on the surface, contact, integration), `anfc_
 (sensors, actuators and the control period), `anfc_jax.frame` (how a controller is driven, its
 surface frame), `anfc_jax.loop` (the scan, its rematerialisation and the loss terms, beside
 `anfc_jax.metrics`). This module checks the inputs, resolves the controller to its
-`ControllerKind` and runs the compiled loop (through `anfc_jax.export_cache`); its names
-re-export those modules' public ones. Both entry points are differentiable in the gains.
+`ControllerKind` and runs the compiled loop (through `anfc_jax.export_cache`; an exception
+that the controller's own code raises while it is checked or traced is re-raised as an
+`anfc_jax.controllers.errors.ControllerError` naming it); its names re-export those modules'
+public ones. Both entry points are differentiable in the gains.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from anfc_jax import export_cache
 from anfc_jax._pytree import cast_floats, concrete, pytree_dataclass
 from anfc_jax.batching import default_tile, shard_batch
 from anfc_jax.chain import sense
+from anfc_jax.controllers.errors import blame
 from anfc_jax.controllers.registry import ControllerKind, resolve
 from anfc_jax.frame import desired_point, surface_frame
 from anfc_jax.keys import prepare_run
@@ -158,7 +161,8 @@ def _check_inputs(
     tr_c = concrete(transient)
     if tr_c is None or tr_c.ndim or not (0 <= tr_c < dur_c):
         raise ValueError(f"transient = {transient} is out of range: allowed [0, duration) s")
-    gains = kind.check_gains(gains)
+    with blame(kind):  # a plug-in's presets run its code
+        gains = kind.check_gains(gains)
     return kind, gains, int(math.floor(float(dur_c) / float(dt_c) + 1e-9)), float(tr_c)
 
 
@@ -178,6 +182,14 @@ def _run(sc, gains, key, dt, transient, *, controller, n_steps, integrator, reco
     if records is None:
         return metrics, None, None
     return metrics, records, _derived(records, dt, n_steps)
+
+
+def _cached_run(args: tuple, statics: dict[str, Any]) -> Any:
+    """`_run` through the export cache; an exception raised in the controller's own code while
+    it is traced (a plug-in's step) is re-raised as a `ControllerError` naming the controller,
+    its route and the cause (`anfc_jax.controllers.errors.blame`)."""
+    with blame(statics["controller"]):
+        return export_cache.cached_call(_run, args, statics)
 
 
 def _derived(records: dict[str, Array], dt: Array, n_steps: int) -> dict[str, Array]:
@@ -238,8 +250,8 @@ def simulate(
         raise ValueError("simulate takes one scenario; use simulate_batch for a stack")
     kind, gains, n_steps, transient = _check_inputs(controller, gains, dt, duration, integrator,
                                                     dtype, transient)  # fmt: skip
-    metrics, records, derived = export_cache.cached_call(
-        _run, (sc, gains, _prepare(key, sc, n_steps), dt, transient),
+    metrics, records, derived = _cached_run(
+        (sc, gains, _prepare(key, sc, n_steps), dt, transient),
         dict(controller=kind, n_steps=n_steps, integrator=integrator, record=record,
              noisy=_is_noisy(sc), dtype=dtype),
     )  # fmt: skip
@@ -281,8 +293,8 @@ def simulate_batch(
         batch, key = shard_batch((batch, key))
     else:
         batch = shard_batch(batch)
-    metrics, records, derived = export_cache.cached_call(
-        _run, (batch, gains, key, dt, transient),
+    metrics, records, derived = _cached_run(
+        (batch, gains, key, dt, transient),
         dict(controller=kind, n_steps=n_steps, integrator=integrator, record=record,
              noisy=_is_noisy(batch), dtype=dtype),
     )  # fmt: skip

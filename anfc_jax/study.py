@@ -6,6 +6,13 @@ the four rivals of `anfc_jax.controllers` (computed torque with integral action,
 impedance, Slotine-Li), one compiled batch per controller,
 writes the metrics table (CSV and JSON) and the figures, and returns the table rows.
 `register` adds the `anfc paper` subcommand.
+
+A controller label is "anfc_paper" (the ANFC with the gains the paper prints) or anything
+`anfc compare` takes (`anfc_jax.compare.entries.parse_entry`): a registered name, an installed
+entry point's name or a "package.module:ATTRIBUTE" import string, each alone (its default
+preset, or the `--gains` file for the kind that file names) or as NAME:PRESET or
+NAME:GAINS_FILE. The label names the controller in the table and, made safe for a file name
+(`anfc_jax.compare.run.file_label`), in the figures' names.
 """
 
 from __future__ import annotations
@@ -19,7 +26,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from anfc_jax.controllers import Gains, registry
+from anfc_jax.compare.entries import parse_entry
+from anfc_jax.controllers import ControllerKind, registry
 from anfc_jax.gains_io import load_gains
 from anfc_jax.jsonio import dump_json
 from anfc_jax.metrics import METRIC_NAMES
@@ -27,43 +35,46 @@ from anfc_jax.plots import comparison_figure, member, scenario_figure
 from anfc_jax.scenario import PAPER_CASES, paper_scenario, stack_scenarios
 from anfc_jax.sim import INTEGRATORS, Trajectory, simulate_batch
 
-# (label, controller kind, gains); gains None means the default for that kind
 # the paper's three, then the four rivals (each its default preset): every comparison
 # figure shows them all
 DEFAULT_CONTROLLERS = ("anfc", "anfc_paper", "ctm", "ctm_i", "pid_force", "impedance", "slotine_li")
-
-
-def _controllers(gains: Any) -> dict[str, tuple[str, Any]]:
-    """{label: (kind, gains)}: every registered kind with its default preset (or `gains`, for
-    the kind they belong to), "anfc_paper" (the printed gains), and "KIND:PRESET" for every
-    other preset of a kind (e.g. "pid_force:tuned")."""
-    own = None if gains is None else registry.kind_of(gains)
-    table: dict[str, tuple[str, Any]] = {}
-    for name in registry.names():
-        kind = registry.get(name)
-        table[name] = (name, gains if own == name else kind.default_gains)
-        if name == "anfc":
-            table["anfc_paper"] = ("anfc", Gains.paper)
-        for preset in list(kind.presets)[1:]:
-            if not (name == "anfc" and preset == "paper"):
-                table[f"{name}:{preset}"] = (name, kind.presets[preset])
-    return table
+# labels of the study's own, and the entries they stand for
+ALIASES = {"anfc_paper": "anfc:paper"}
 
 
 def controller_labels() -> tuple[str, ...]:
-    """Every label `anfc paper --controllers` accepts."""
-    return tuple(_controllers(None))
+    """The labels of the registered controllers `anfc paper --controllers` accepts: each
+    registered name, "anfc_paper" (the printed ANFC gains) and "KIND:PRESET" for every other
+    preset of a kind (e.g. "pid_force:tuned"). Entry points, import strings and gains files
+    are accepted too (module docstring)."""
+    labels: list[str] = []
+    for name in registry.names():
+        kind = registry.get(name)
+        labels.append(name)
+        if name == "anfc":
+            labels += list(ALIASES)
+        labels += [f"{name}:{p}" for p in list(kind.presets)[1:]
+                   if f"{name}:{p}" not in ALIASES.values()]  # fmt: skip
+    return tuple(labels)
 
 
 def resolve_controllers(controllers: tuple[str, ...], gains: Any = None
-                        ) -> dict[str, tuple[str, Any]]:  # fmt: skip
-    """{label: (kind, gains)} of the labels asked for; ValueError listing the allowed labels
-    for an unknown one."""
-    table = _controllers(gains)
-    for c in controllers:
-        if c not in table:
-            raise ValueError(f"controller {c!r} is unknown: allowed {', '.join(table)}")
-    return {c: (k, g() if callable(g) else g) for c, (k, g) in table.items() if c in controllers}
+                        ) -> dict[str, tuple[ControllerKind, Any]]:  # fmt: skip
+    """{label: (kind, gains)} of the labels asked for (module docstring); `gains` replaces the
+    default preset of the labels that name its kind alone. ValueError listing the allowed
+    labels for an unknown one, `anfc_jax.controllers.errors.ControllerError` for a plug-in
+    that fails."""
+    allowed = (f"{', '.join(controller_labels())}, an installed entry point or "
+               "package.module:ATTRIBUTE (each also as NAME:PRESET or NAME:GAINS_FILE)")  # fmt: skip
+    table: dict[str, tuple[ControllerKind, Any]] = {}
+    for label in controllers:
+        entry = parse_entry(ALIASES.get(label, label), allowed=allowed)
+        bare = label not in ALIASES and entry.label == entry.controller
+        if bare and gains is not None and type(gains) is entry.kind.gains_cls:
+            table[label] = (entry.kind, gains)
+        else:
+            table[label] = (entry.kind, entry.gains())
+    return table
 
 
 def run_paper_study(
@@ -138,13 +149,17 @@ def write_table(rows: list[dict[str, Any]], out: Path) -> None:
 
 
 def write_figures(trajs: dict[str, Trajectory], cases: tuple[str, ...], out: Path) -> None:
-    """One 3x3 PNG per case and controller, and one comparison PNG per case."""
+    """One 3x3 PNG per case and controller (named CASE_LABEL.png, the label made safe for a
+    file name), and one comparison PNG per case."""
+    from anfc_jax.compare.run import file_label
+
     fig_dir = out / "figures"
     fig_dir.mkdir(exist_ok=True)
     for i, case in enumerate(cases):
         members = {label: member(tr, i) for label, tr in trajs.items()}
         for label, tr in members.items():
-            scenario_figure(tr, f"{case} - {label}", fig_dir / f"{case}_{label}.png")
+            name = f"{case}_{file_label(label)}.png"
+            scenario_figure(tr, f"{case} - {label}", fig_dir / name)
         comparison_figure(members, case, fig_dir / f"{case}_comparison.png")
 
 
@@ -228,7 +243,8 @@ def register(sub: Any) -> None:
         metavar="CTRL",
         help="controllers to compare, space- or comma-separated: anfc (working preset or "
         "--gains), anfc_paper (printed gains), ctm, any other registered kind (its default "
-        "preset) or KIND:PRESET (e.g. ctm_i:tuned). Default: "
+        "preset) or KIND:PRESET (e.g. ctm_i:tuned), an installed entry point's name or "
+        "package.module:ATTRIBUTE, each also as NAME:PRESET or NAME:GAINS_FILE. Default: "
         + ",".join(DEFAULT_CONTROLLERS)
         + "; all: "
         + ",".join(controller_labels()),

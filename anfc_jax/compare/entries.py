@@ -14,13 +14,15 @@ from pathlib import Path
 from typing import Any
 
 from anfc_jax.controllers import registry
+from anfc_jax.controllers.errors import ControllerError
 from anfc_jax.controllers.registry import ControllerKind
 from anfc_jax.gains_io import gains_to_dict, load_gains
 
 
 def resolve_controller(name: str) -> ControllerKind:
-    """The controller a name, an import string or an entry point stands for; ValueError (or
-    ImportError) for an unknown one (see `anfc_jax.controllers.resolve`)."""
+    """The controller a name, an import string or an entry point stands for; ValueError for an
+    unknown one, `anfc_jax.controllers.errors.ControllerError` for a plug-in that fails (see
+    `anfc_jax.controllers.resolve`)."""
     return registry.resolve(name)
 
 
@@ -86,18 +88,28 @@ def _with_gains(label: str, controller: str, kind: ControllerKind, ref: str) -> 
     return entry
 
 
-def parse_entry(spec: str | ControllerKind) -> Entry:
+def parse_entry(spec: str | ControllerKind, allowed: str | None = None) -> Entry:
     """The entry of "CONTROLLER" or "CONTROLLER:PRESET" (PRESET may be a gains file), or of a
     `ControllerKind` object with its default preset (registered under its name, so that the
     sweep and search configs, which name controllers, find it; a name taken by another kind
-    is a ValueError)."""
+    is a ValueError).
+
+    A spec that names no controller is a ValueError listing `allowed` (default
+    `known_controllers()`); one that reaches a plug-in which fails (a module that is missing
+    or raises, an attribute that is not there, a taken name) is that plug-in's
+    `anfc_jax.controllers.errors.ControllerError`: the spec's head when it reaches one (so
+    "my_entry_point:soft" reports the entry point), else the spec as a whole.
+    """
     if isinstance(spec, ControllerKind):
         kind = registry.register(spec)
         return Entry(kind.name, kind.name, kind, kind.default_preset)
     spec = spec.strip()
+    whole: ControllerError | None = None
     try:
         kind = resolve_controller(spec)
-    except (ValueError, ImportError):
+    except ControllerError as e:
+        whole = e
+    except ValueError:
         pass
     else:
         return Entry(spec, spec, kind, kind.default_preset)
@@ -105,11 +117,15 @@ def parse_entry(spec: str | ControllerKind) -> Entry:
     if sep and head:
         try:
             kind = resolve_controller(head)
-        except (ValueError, ImportError):
+        except ControllerError:
+            raise
+        except ValueError:
             pass
         else:
             return _with_gains(spec, head, kind, ref)
-    raise ValueError(f"controller {spec!r} is unknown: allowed {known_controllers()}")
+    if whole is not None:
+        raise whole
+    raise ValueError(f"controller {spec!r} is unknown: allowed {allowed or known_controllers()}")
 
 
 def parse_entries(specs: str | ControllerKind | list[str | ControllerKind]) -> list[Entry]:

@@ -28,6 +28,13 @@ Names resolve to the object once, where a command line or a config is read (`res
 An import string or an entry point runs that package's code. `resolve(..., allow_plugins=False)`
 or the environment variable ``ANFC_BUILTIN_CONTROLLERS_ONLY=1`` refuses both, so that a config
 from elsewhere can name only the registered (built-in) controllers.
+
+Whatever fails on the way (a module that is missing or raises on import, an entry point whose
+value is malformed or whose module lacks the attribute, an object that is no `ControllerKind`, a
+name taken by another kind, two installed entry points of one name) is a
+`anfc_jax.controllers.errors.ControllerError`: one line naming the controller, its route and
+the cause. A name is one kind's: a second kind of a taken name is refused with "name X is
+taken, by <kind> of module M from <where it came from>".
 """
 
 from __future__ import annotations
@@ -39,6 +46,8 @@ import importlib.metadata
 import inspect
 import json
 import os
+import re
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -46,6 +55,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+from anfc_jax.controllers.errors import ControllerError, describe, module_of, note_route, route_of
 
 KNOWLEDGE = ("none", "nominal model", "model structure")
 ENTRY_POINT_GROUP = "anfc_jax.controllers"
@@ -230,20 +240,38 @@ PRESET_DIR = Path(__file__).resolve().parent.parent / "presets"
 
 
 def register(kind: ControllerKind) -> ControllerKind:
-    """Add a kind under its name; ValueError if the name or the gains class is taken (by any
-    other kind)."""
+    """Add a kind under its name; a `ControllerError` (a ValueError) if the name or the gains
+    class is taken by another kind, naming that kind and where it came from."""
     if not isinstance(kind, ControllerKind):
         raise ValueError(f"register takes a ControllerKind, got {type(kind).__name__}")
-    if _KINDS.get(kind.name, kind) is not kind:
-        raise ValueError(f"controller kind {kind.name!r} is registered already")
+    return _register(kind, _default_route(kind))
+
+
+def _default_route(kind: ControllerKind) -> str:
+    module = module_of(kind)
+    if module.startswith("anfc_jax."):
+        return "anfc-jax (built in)"
+    return f"register() of module {module}"
+
+
+def _register(kind: ControllerKind, route: str) -> ControllerKind:
+    taken = _KINDS.get(kind.name, kind)
+    if taken is not kind:
+        raise ControllerError(kind.name, route, f"name {kind.name!r} is {_taken_by(taken)}")
     for other in _KINDS.values():  # a gains file names its kind through the gains class
         if other is not kind and other.gains_cls is kind.gains_cls:
-            raise ValueError(
-                f"controller kind {kind.name!r}: gains class {kind.gains_cls.__name__} belongs "
-                f"to {other.name!r} already; give the kind a gains class of its own (a subclass)"
-            )
+            raise ControllerError(
+                kind.name, route,
+                f"gains class {kind.gains_cls.__name__} is {_taken_by(other)}; give the kind a "
+                "gains class of its own (a subclass)",
+            )  # fmt: skip
     _KINDS[kind.name] = kind
+    note_route(kind, route)
     return kind
+
+
+def _taken_by(kind: ControllerKind) -> str:
+    return f"taken, by {kind!r} of module {module_of(kind)} from {route_of(kind)}"
 
 
 def names() -> tuple[str, ...]:
@@ -276,7 +304,7 @@ def plugin_names(allow_plugins: bool | None = None) -> tuple[str, ...]:
 
 def available(allow_plugins: bool | None = None) -> tuple[str, ...]:
     """Every name `resolve` accepts without an import string: registered, then installed."""
-    return names() + tuple(n for n in plugin_names(allow_plugins) if n not in _KINDS)
+    return tuple(dict.fromkeys(names() + plugin_names(allow_plugins)))
 
 
 def resolve(controller: str | ControllerKind, allow_plugins: bool | None = None
@@ -293,6 +321,11 @@ def resolve(controller: str | ControllerKind, allow_plugins: bool | None = None
 
     A kind found by an import string or an entry point is registered under its name (a name
     taken by another kind is a ValueError), so gains files and labels find it by name later.
+
+    Raises:
+      ControllerError: (a ValueError) for an import string or an entry point that cannot give
+        a kind (module docstring), naming the controller, its route and the cause.
+      ValueError: for an unknown name, or a plug-in refused.
     """
     if isinstance(controller, ControllerKind):
         return controller
@@ -310,11 +343,13 @@ def resolve(controller: str | ControllerKind, allow_plugins: bool | None = None
                 f"only: {BUILTIN_ONLY_ENV} or allow_plugins=False): allowed "
                 f"{', '.join(_allowed_names())}"
             )
-        return _adopt(_import_string(controller), controller)
+        obj = _import_string(controller, "import string")
+        return _adopt(obj, controller, f"import string {controller!r}")
     if allowed:
-        for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
-            if ep.name == controller:
-                return _adopt(ep.load(), f"entry point {ep.value!r}")
+        found = [ep for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)
+                 if ep.name == controller]  # fmt: skip
+        if found:
+            return _load_entry_point(controller, found)
     if controller in _ADOPTED:
         raise ValueError(
             f"controller {controller!r} is a plug-in, refused (built-in controllers only: "
@@ -326,26 +361,80 @@ def resolve(controller: str | ControllerKind, allow_plugins: bool | None = None
     )
 
 
-def _import_string(text: str) -> Any:
-    module_name, _, attr = text.partition(":")
-    if not module_name or not attr:
-        raise ValueError(f"controller = {text!r}: allowed 'package.module:attribute'")
+# what an import string or an entry point's value must look like: module path, ':', attribute
+# path (an entry point may add extras in brackets, which play no part here)
+_TARGET = re.compile(r"\s*(?P<module>[A-Za-z_]\w*(\.[A-Za-z_]\w*)*)\s*:\s*"
+                     r"(?P<attr>[A-Za-z_]\w*(\.[A-Za-z_]\w*)*)\s*(\[[^\]]*\])?\s*")  # fmt: skip
+
+
+def _import_string(text: str, route: str, name: str | None = None) -> Any:
+    """The object "module:attribute" names; ControllerError naming `name` (default `text`)
+    and `route` for a malformed text, a module that is missing or raises on import, or a
+    missing attribute."""
+    name = text if name is None else name
+    match = _TARGET.fullmatch(text)
+    if match is None:
+        raise ControllerError(name, route, f"{text!r} is malformed: allowed "
+                              "'package.module:ATTRIBUTE'")  # fmt: skip
+    module_name, attr = match["module"], match["attr"]
     try:
         obj: Any = importlib.import_module(module_name)
-    except ImportError as e:
-        raise ValueError(f"controller = {text!r}: cannot import {module_name!r}: {e}") from e
+    except ModuleNotFoundError as e:
+        missing = e.name or module_name
+        if module_name == missing or module_name.startswith(missing + "."):  # it, or a parent
+            hint = "" if name != text else f"; nor is it a name: allowed {', '.join(available())}"
+            raise ControllerError(name, route, f"no module named {missing!r}{hint}") from e
+        raise ControllerError(name, route, f"importing module {module_name!r} raised "
+                              f"{describe(e)}{_where(e)}") from e  # fmt: skip
+    except Exception as e:  # the plug-in's own code raised while its module ran
+        raise ControllerError(name, route, f"importing module {module_name!r} raised "
+                              f"{describe(e)}{_where(e)}") from e  # fmt: skip
     for part in attr.split("."):
         if not hasattr(obj, part):
-            raise ValueError(f"controller = {text!r}: {module_name!r} has no attribute {attr!r}")
+            raise ControllerError(name, route, f"module {module_name!r} has no attribute "
+                                  f"{attr!r}")  # fmt: skip
         obj = getattr(obj, part)
     return obj
 
 
-def _adopt(obj: Any, source: str) -> ControllerKind:
+def _where(e: BaseException) -> str:
+    """' (FILE:LINE in FUNCTION)' of the innermost frame of e's traceback ('' without one)."""
+    frames = list(traceback.walk_tb(e.__traceback__))
+    if not frames:
+        return ""
+    frame, line = frames[-1]
+    return f" ({frame.f_code.co_filename}:{line} in {frame.f_code.co_name})"
+
+
+def _load_entry_point(name: str, found: list[Any]) -> ControllerKind:
+    """The kind of the one entry point of that name; ControllerError when two installed
+    distributions declare it with different values, or when it cannot give a kind."""
+    first, *others = {ep.value.strip(): ep for ep in found}.values()
+    if others:
+        raise ControllerError(
+            name, "entry point",
+            f"name {name!r} is taken, by entry point {first.value.strip()!r} from "
+            f"{_dist_of(first) or 'one distribution'}; {_dist_of(others[0]) or 'another'} "
+            f"declares it as {others[0].value.strip()!r} too: uninstall one of them",
+        )  # fmt: skip
+    dist = _dist_of(first)
+    route = f"entry point {first.value.strip()!r}" + (f" of {dist}" if dist else "")
+    return _adopt(_import_string(first.value.strip(), route, name), name, route)
+
+
+def _dist_of(ep: Any) -> str:
+    """'NAME VERSION' of an entry point's distribution ('' when not known)."""
+    try:
+        return f"{ep.dist.name} {ep.dist.version}"
+    except Exception:  # no distribution, or one without readable metadata
+        return ""
+
+
+def _adopt(obj: Any, name: str, route: str) -> ControllerKind:
     if not isinstance(obj, ControllerKind):
-        raise ValueError(f"controller {source}: {type(obj).__name__} is not a ControllerKind")
+        raise ControllerError(name, route, f"{type(obj).__name__} is not a ControllerKind")
     known = _KINDS.get(obj.name) is obj  # a built-in reached through an entry point stays one
-    kind = register(obj)
+    kind = _register(obj, route)
     if not known:
         _ADOPTED.add(kind.name)
     return kind

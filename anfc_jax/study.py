@@ -64,8 +64,10 @@ def resolve_controllers(controllers: tuple[str, ...], gains: Any = None
     default preset of the labels that name its kind alone. ValueError listing the allowed
     labels for an unknown one, `anfc_jax.controllers.errors.ControllerError` for a plug-in
     that fails."""
-    allowed = (f"{', '.join(controller_labels())}, an installed entry point or "
-               "package.module:ATTRIBUTE (each also as NAME:PRESET or NAME:GAINS_FILE)")  # fmt: skip
+    allowed = (
+        f"{', '.join(controller_labels())}, an installed entry point or "
+        "package.module:ATTRIBUTE (each also as NAME:PRESET or NAME:GAINS_FILE)"
+    )
     table: dict[str, tuple[ControllerKind, Any]] = {}
     for label in controllers:
         entry = parse_entry(ALIASES.get(label, label), allowed=allowed)

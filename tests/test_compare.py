@@ -107,7 +107,7 @@ def test_entry_specs():
     (obj,) = parse_entries([ctm])  # a controller object is an entry like its name
     assert obj.kind is ctm and obj.label == "ctm"
     clash = dataclasses.replace(ctm)  # another object under a taken name
-    with pytest.raises(ValueError, match="registered already"):
+    with pytest.raises(ValueError, match="is taken, by"):
         parse_entry(clash)
 
 

@@ -92,11 +92,11 @@ def test_a_built_in_controller_without_its_fast_path_gives_the_same_torques():
 
 
 def test_a_taken_name_is_refused_and_the_registry_is_one():
-    with pytest.raises(ValueError, match="registered already"):
+    with pytest.raises(ValueError, match="is taken, by"):
         register(pd_kind("anfc"))
     kind = register(pd_kind("test_pd_registered"))
     assert register(kind) is kind  # the same object again is no redefinition
-    with pytest.raises(ValueError, match="registered already"):
+    with pytest.raises(ValueError, match="is taken, by"):
         register(pd_kind("test_pd_registered"))
     assert resolve("test_pd_registered") is kind and "test_pd_registered" in registry.names()
     assert not hasattr(anfc.controllers, "CONTROLLERS")

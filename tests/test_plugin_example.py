@@ -5,6 +5,8 @@ source folder on sys.path / PYTHONPATH) and the entry point "pd_force_example", 
 hand-written ``anfc_pd_force-0.1.0.dist-info/entry_points.txt`` in a temporary folder on the
 path, which `importlib.metadata` reads exactly as it reads an installed package's. The
 built-in-only switch refuses both, in a fresh process (a kind once loaded is registered).
+Each tool runs it: simulate and tune by the entry point, sweep (one and two processes) and
+falsify by the import string, compare and paper by both.
 
 Sizes are tiny (0.2 s horizons, 4 plants, budgets of 4): compilation dominates.
 """
@@ -24,6 +26,7 @@ import pytest
 
 import anfc_jax as anfc
 from anfc_jax import cli
+from anfc_jax.compare.run import file_label
 from anfc_jax.controllers import registry
 from anfc_jax.sweep.store import read_table
 
@@ -118,6 +121,7 @@ batch_trials = 1
 REFUSE = f"""
 import sys
 from anfc_jax import cli
+from anfc_jax.compare.run import file_label
 from anfc_jax.controllers import resolve
 for spec in ({IMPORT_STRING!r}, {ENTRY_POINT!r}):
     try:
@@ -277,6 +281,25 @@ def test_anfc_compare_ranks_the_plugin_beside_a_built_in(plugin):
     assert doc["monte_carlo"]["controllers"][ENTRY_POINT]["success"]["n"] == 4
     table = (out / "table.md").read_text()
     assert f"| {ENTRY_POINT} | nominal model |" in table
+
+
+def test_anfc_paper_by_both_routes(plugin, capsys):
+    """The entry point (its default gains) and the import string with a preset, in one study;
+    the labels as written name the rows and, made safe for a file, the figures."""
+    root, _, _ = plugin
+    out = root / "paper"
+    labels = [ENTRY_POINT, f"{IMPORT_STRING}:soft"]
+    args = ["--no-cache", "paper", "--out", str(out), "--controllers", ",".join(labels),
+            "--cases", "nominal", "--duration", str(DUR), "--transient", "0.05"]  # fmt: skip
+    assert cli.main(args) == 0
+    rows = json.loads((out / "metrics.json").read_text())
+    assert [(r["case"], r["controller"]) for r in rows] == [("nominal", c) for c in labels]
+    assert all(np.isfinite(r["rms_position_error"]) for r in rows)
+    assert rows[0]["rms_position_error"] != rows[1]["rms_position_error"]  # default vs soft
+    figs = sorted(p.name for p in (out / "figures").iterdir())
+    assert figs == sorted(["nominal_comparison.png", f"nominal_{ENTRY_POINT}.png",
+                           f"nominal_{file_label(labels[1])}.png"])  # fmt: skip
+    assert f"| nominal | {IMPORT_STRING}:soft |" in capsys.readouterr().out
 
 
 def test_the_built_in_only_switch_refuses_both_routes(plugin, capsys):

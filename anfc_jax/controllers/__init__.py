@@ -1,6 +1,7 @@
 """Controllers: each a `ControllerKind` value (gains, presets, `Controller(init, step)`, an
 optional fast path), registered by name; `resolve` turns a name, an import string or an entry
-point into the kind (see `anfc_jax.controllers.registry`). A gains class is a
+point into the kind (see `anfc_jax.controllers.registry`); a plug-in that fails is a
+`ControllerError` naming it (`anfc_jax.controllers.errors`). A gains class is a
 `pytree_dataclass` (a frozen dataclass whose fields are array leaves)."""
 
 from anfc_jax._pytree import pytree_dataclass
@@ -15,6 +16,7 @@ from anfc_jax.controllers.anfc import ANFC, AnfcState, Gains, Memberships, Stiff
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, SurfaceFrame
 from anfc_jax.controllers.ctm import CTM, CtmGains
 from anfc_jax.controllers.ctm_i import CTM_I, CtmIGains
+from anfc_jax.controllers.errors import ControllerError
 from anfc_jax.controllers.impedance import IMPEDANCE, ImpedanceGains
 from anfc_jax.controllers.pid_force import PID_FORCE, PidForceGains
 from anfc_jax.controllers.registry import ControllerKind, FastPath, Recorder, register, resolve
@@ -31,6 +33,7 @@ __all__ = [
     "AnfcState",
     "Command",
     "Controller",
+    "ControllerError",
     "ControllerKind",
     "CtmGains",
     "CtmIGains",

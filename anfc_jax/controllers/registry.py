@@ -254,14 +254,16 @@ def _default_route(kind: ControllerKind) -> str:
     return f"register() of module {module}"
 
 
-def _register(kind: ControllerKind, route: str) -> ControllerKind:
+def _register(kind: ControllerKind, route: str, spec: str | None = None) -> ControllerKind:
+    """Register `kind`, reached by `route` (`spec`: as the user wrote it, for messages)."""
+    spec = kind.name if spec is None else spec
     taken = _KINDS.get(kind.name, kind)
     if taken is not kind:
-        raise ControllerError(kind.name, route, f"name {kind.name!r} is {_taken_by(taken)}")
+        raise ControllerError(spec, route, f"name {kind.name!r} is {_taken_by(taken)}")
     for other in _KINDS.values():  # a gains file names its kind through the gains class
         if other is not kind and other.gains_cls is kind.gains_cls:
             raise ControllerError(
-                kind.name, route,
+                spec, route,
                 f"gains class {kind.gains_cls.__name__} is {_taken_by(other)}; give the kind a "
                 "gains class of its own (a subclass)",
             )  # fmt: skip
@@ -434,7 +436,7 @@ def _adopt(obj: Any, name: str, route: str) -> ControllerKind:
     if not isinstance(obj, ControllerKind):
         raise ControllerError(name, route, f"{type(obj).__name__} is not a ControllerKind")
     known = _KINDS.get(obj.name) is obj  # a built-in reached through an entry point stays one
-    kind = _register(obj, route)
+    kind = _register(obj, route, name)
     if not known:
         _ADOPTED.add(kind.name)
     return kind

@@ -31,6 +31,7 @@ ENTRY_POINTS = {
     "pe_taken": "anfc_pe_ok:TAKEN",
     "pe_twice": "anfc_pe_ok:KIND",
     "pe_bad_step": "anfc_pe_badstep:KIND",
+    "pe_invalid": "anfc_pe_invalid:KIND",
 }
 MODULES = {
     "anfc_pe_ok": """
@@ -58,6 +59,11 @@ MODULES = {
     """,
     "anfc_pe_needs_dep": """
         import anfc_pe_no_such_dependency
+    """,
+    "anfc_pe_invalid": """
+        from anfc_jax.controllers import CTM, ControllerKind, CtmGains
+
+        KIND = ControllerKind(name="pe_invalid", gains_cls=CtmGains, presets={}, controller=CTM)
     """,
     "anfc_pe_badstep": """
         from anfc_jax.controllers import CTM, Controller, ControllerKind, CtmGains
@@ -182,6 +188,16 @@ def test_a_plugin_module_that_raises_on_import(plugins, capsys):
     with pytest.raises(ControllerError) as info:
         registry.resolve("pe_raises")
     assert isinstance(info.value.__cause__, RuntimeError)  # the original, for --traceback
+
+
+def test_a_kind_that_fails_its_checks_names_the_plugin_line(plugins, capsys):
+    rc, _, err = _paper(plugins, "pe_invalid", capsys)
+    where = f"{plugins / 'anfc_pe_invalid' / '__init__.py'}:3 in <module>"
+    assert _one_line(rc, err) == (
+        f"anfc paper: error: controller 'pe_invalid' ({_route('pe_invalid')}): importing module "
+        "'anfc_pe_invalid' raised ValueError: controller kind 'pe_invalid' needs at least one "
+        f"preset ({where})"
+    )
 
 
 def test_a_missing_dependency_of_the_plugin_names_that_module(plugins, capsys):

@@ -387,10 +387,10 @@ def _import_string(text: str, route: str, name: str | None = None) -> Any:
             hint = "" if name != text else f"; nor is it a name: allowed {', '.join(available())}"
             raise ControllerError(name, route, f"no module named {missing!r}{hint}") from e
         raise ControllerError(name, route, f"importing module {module_name!r} raised "
-                              f"{describe(e)}{_where(e)}") from e  # fmt: skip
+                              f"{describe(e)}{_where(e, module_name)}") from e  # fmt: skip
     except Exception as e:  # the plug-in's own code raised while its module ran
         raise ControllerError(name, route, f"importing module {module_name!r} raised "
-                              f"{describe(e)}{_where(e)}") from e  # fmt: skip
+                              f"{describe(e)}{_where(e, module_name)}") from e  # fmt: skip
     for part in attr.split("."):
         if not hasattr(obj, part):
             raise ControllerError(name, route, f"module {module_name!r} has no attribute "
@@ -399,12 +399,17 @@ def _import_string(text: str, route: str, name: str | None = None) -> Any:
     return obj
 
 
-def _where(e: BaseException) -> str:
-    """' (FILE:LINE in FUNCTION)' of the innermost frame of e's traceback ('' without one)."""
+def _where(e: BaseException, module_name: str) -> str:
+    """' (FILE:LINE in FUNCTION)' of the innermost frame of e's traceback in the package of
+    `module_name` (the plug-in's own line, not the check it called), else of the innermost
+    frame ('' without a traceback)."""
     frames = list(traceback.walk_tb(e.__traceback__))
-    if not frames:
+    top = module_name.partition(".")[0]
+    own = [(f, n) for f, n in frames
+           if str(f.f_globals.get("__name__", "")).partition(".")[0] == top]  # fmt: skip
+    if not (own or frames):
         return ""
-    frame, line = frames[-1]
+    frame, line = (own or frames)[-1]
     return f" ({frame.f_code.co_filename}:{line} in {frame.f_code.co_name})"
 
 

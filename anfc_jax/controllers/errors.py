@@ -6,15 +6,16 @@ name), when its presets build gains (checking them), and when its `init` and `st
 path) are traced into the closed loop. Whatever goes wrong there is a `ControllerError`, a
 `ValueError` whose one-line message names the controller, the route it came by and the cause::
 
-    controller 'my_pd' (entry point my_pd = 'my_pkg:KIND' of my-pkg 0.1): importing module
-    'my_pkg' raised RuntimeError: no licence (/.../my_pkg/__init__.py:3 in <module>)
+    controller 'my_pd' (entry point 'my_pkg:KIND' of my-pkg 0.1): importing module 'my_pkg'
+    raised RuntimeError: no licence (/.../my_pkg/__init__.py:3 in <module>)
 
-(one line in the terminal). `anfc_jax.controllers.resolve` raises it for the import and the
-lookup; `blame(kind)` turns an exception raised inside the kind's own code while tracing or
-checking into one (`anfc_jax.sim.simulate` and `anfc_jax.sim.simulate_batch` run under it);
-`explain(exc)` does the same for whichever registered kind's code an exception passed through
-(the `anfc` command: one line for any command, the traceback with ``--traceback`` or
-``ANFC_DEBUG=1``).
+(one line in the terminal; the route is "import string 'my_pkg:KIND'" for an import string,
+"register() of module M" for a kind the user's code registered).
+`anfc_jax.controllers.resolve` raises it for the import and the lookup; `blame(kind)` turns
+an exception raised inside the kind's own code while tracing or checking into one
+(`anfc_jax.sim.simulate` and `anfc_jax.sim.simulate_batch` run under it); `explain(exc)` does
+the same for whichever registered kind's code an exception passed through (the `anfc`
+command: one line for any command, the traceback with ``--traceback`` or ``ANFC_DEBUG=1``).
 
 A kind's own code is the source files of its functions (init, step, the fast path, record, its
 presets, its gains class) and, when they belong to a package, every file of that package; the
@@ -49,7 +50,8 @@ class ControllerError(ValueError):
 
     Attributes:
       controller: the controller as written (a name, an import string) or the kind's name.
-      route: how it was reached: "import string 'm:A'", "entry point N = 'm:A' of DIST", ...
+      route: how it was reached: "import string 'm:A'", "entry point 'm:A' of DIST VERSION",
+        "register() of module M", "anfc-jax (built in)".
       cause: what went wrong, one line.
     """
 

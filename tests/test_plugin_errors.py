@@ -256,9 +256,15 @@ def test_traceback_flag_and_anfc_debug_show_the_traceback(plugins, capsys, monke
     with pytest.raises(ControllerError, match="no licence") as info:
         _paper(plugins, "pe_raises", capsys, "--traceback")
     assert isinstance(info.value.__cause__, RuntimeError)
+    compare = ["compare", "--controllers", "pe_raises", "--parts", "paper", "--out",
+               str(plugins / "compare")]  # fmt: skip
+    with pytest.raises(ControllerError, match="no licence"):  # compare prints its own errors
+        cli.main(["--no-cache", "--traceback", *compare])
     monkeypatch.setenv("ANFC_DEBUG", "1")
     with pytest.raises(ControllerError, match="no licence"):
         _paper(plugins, "pe_raises", capsys)
+    with pytest.raises(ControllerError, match="no licence"):
+        cli.main(["--no-cache", *compare])
     assert not capsys.readouterr().err
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -172,6 +173,8 @@ def _run(args: argparse.Namespace) -> int:
         run_compare(entries, parts, args.out, work=args.work, resume=args.resume,
                     quiet=args.quiet, settings=settings)  # fmt: skip
     except (ValueError, ImportError) as e:
+        if os.environ.get("ANFC_DEBUG") or getattr(args, "traceback", False):
+            raise  # asked for the traceback (`anfc --traceback`)
         print(f"anfc compare: error: {e}", file=sys.stderr)
         return 2
     if not args.quiet:

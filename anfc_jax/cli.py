@@ -178,15 +178,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.run(args) or 0)
     except Exception as e:
-        # a user error (a bad value, file or directory, a missing optional dependency, an
-        # error of a plug-in controller's own code): one line naming it; ANFC_DEBUG=1 shows
-        # the traceback
-        message = user_error(e)
-        if message is None:  # a bug of this package: its traceback
-            raise
+        # a user error (a bad value, file or directory, a missing optional dependency): one
+        # line naming it; ANFC_DEBUG=1 shows the traceback
         if os.environ.get("ANFC_DEBUG"):
             raise
         if args.traceback:
+            raise
+        message = user_error(e)  # also a plug-in controller's error, in one line
+        if message is None:  # a bug of this package: its traceback
             raise
         print(f"anfc {args.command}: error: {message}", file=sys.stderr)
         return 2

@@ -16,6 +16,7 @@ import pytest
 
 import anfc_jax as anfc
 from anfc_jax import cli
+from anfc_jax.compare.entries import parse_entry
 from anfc_jax.controllers import ControllerError, registry
 
 DIST = "anfc-pe-plugins 0.1.0"
@@ -53,6 +54,9 @@ MODULES = {
         TAKEN = ControllerKind(name="ctm", gains_cls=OtherGains,
                                presets={"default": OtherGains}, controller=CTM)
         NOT_A_KIND = 42
+    """,
+    "pe_ok": """
+        '''A module named like the entry point pe_ok: "pe_ok:PRESET" must not import it.'''
     """,
     "anfc_pe_raises": """
         raise RuntimeError("no licence for this controller")
@@ -290,6 +294,13 @@ def test_a_second_kind_of_a_taken_name_says_who_holds_it(plugins, capsys):
         f"ControllerKind('pe_ok') of module anfc_pe_ok from {_route('pe_ok')}"
     )
     assert registry.resolve("pe_ok") is kind  # the first stays
+
+
+def test_name_preset_never_imports_a_module_of_that_name(plugins):
+    """The spec "pe_ok:default" is the entry point's preset, not an import string to pe_ok."""
+    entry = parse_entry("pe_ok:default")
+    assert (entry.kind, entry.gains_ref) == (registry.resolve("pe_ok"), "default")
+    assert "pe_ok" not in sys.modules
 
 
 def test_two_entry_points_of_one_name(plugins, capsys):

@@ -98,12 +98,17 @@ def parse_entry(spec: str | ControllerKind, allowed: str | None = None) -> Entry
     `known_controllers()`); one that reaches a plug-in which fails (a module that is missing
     or raises, an attribute that is not there, a taken name) is that plug-in's
     `anfc_jax.controllers.errors.ControllerError`: the spec's head when it reaches one (so
-    "my_entry_point:soft" reports the entry point), else the spec as a whole.
+    "my_entry_point:soft" reports the entry point), else the spec as a whole. A head that is a
+    controller name (registered or an installed entry point's) makes the spec NAME:PRESET or
+    NAME:GAINS_FILE at once: "anfc:robust" never imports a module called "anfc".
     """
     if isinstance(spec, ControllerKind):
         kind = registry.register(spec)
         return Entry(kind.name, kind.name, kind, kind.default_preset)
     spec = spec.strip()
+    head, sep, ref = spec.rpartition(":")
+    if sep and head in registry.available():  # NAME:PRESET of a name: never tried as an import
+        return _with_gains(spec, head, resolve_controller(head), ref)
     whole: ControllerError | None = None
     try:
         kind = resolve_controller(spec)
@@ -113,7 +118,6 @@ def parse_entry(spec: str | ControllerKind, allowed: str | None = None) -> Entry
         pass
     else:
         return Entry(spec, spec, kind, kind.default_preset)
-    head, sep, ref = spec.rpartition(":")
     if sep and head:
         try:
             kind = resolve_controller(head)

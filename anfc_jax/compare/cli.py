@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from anfc_jax import switches
 from anfc_jax.compare.entries import default_specs, known_controllers, parse_entries
 from anfc_jax.scenario import PAPER_CASES
 
@@ -172,6 +173,8 @@ def _run(args: argparse.Namespace) -> int:
         run_compare(entries, parts, args.out, work=args.work, resume=args.resume,
                     quiet=args.quiet, settings=settings)  # fmt: skip
     except (ValueError, ImportError) as e:
+        if switches.flag("ANFC_DEBUG", False) or getattr(args, "traceback", False):
+            raise  # asked for the traceback (`anfc --traceback`)
         print(f"anfc compare: error: {e}", file=sys.stderr)
         return 2
     if not args.quiet:

@@ -55,6 +55,7 @@ def _batch(n: int, dtype: str, cases: tuple[str, ...] = CASES) -> Any:
     import jax
     import jax.numpy as jnp
 
+    # the package loads when a measurement runs, not when `anfc_jax.bench` imports this module
     import anfc_jax as anfc
     from anfc_jax._pytree import cast_floats
 
@@ -66,6 +67,7 @@ def _batch(n: int, dtype: str, cases: tuple[str, ...] = CASES) -> Any:
 def _gains(controller: str, dtype: str) -> Any:
     import jax.numpy as jnp
 
+    # the package loads when a measurement runs, not when `anfc_jax.bench` imports this module
     import anfc_jax as anfc
     from anfc_jax._pytree import cast_floats
 
@@ -90,6 +92,7 @@ def _timed(fn: Any, repeats: int) -> tuple[float, float, list[float]]:
 def _rollout_fn(controller: str, integrator: str, steps: int, noisy: bool = False, **kw: Any):
     """The closed loop on a stacked batch as `simulate_batch` runs it: natively batched, in
     tiles (`batching.default_tile`), spread over every device."""
+    # the package loads when a measurement runs, not when `anfc_jax.bench` imports this module
     from anfc_jax import sim
     from anfc_jax.batching import default_tile
 
@@ -103,6 +106,7 @@ def throughput(spec: dict[str, Any]) -> list[dict[str, Any]]:
     import jax.numpy as jnp
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+    # the package loads when a measurement runs, not when `anfc_jax.bench` imports this module
     from anfc_jax.batching import default_tile
 
     jax.config.update("jax_enable_compilation_cache", False)
@@ -146,6 +150,7 @@ def throughput(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def numpy_rows(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    # the package loads when a measurement runs, not when `anfc_jax.bench` imports this module
     import anfc_jax as anfc
 
     if not REFERENCE.exists():
@@ -267,6 +272,7 @@ def memory(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def cache(spec: dict[str, Any]) -> list[dict[str, Any]]:
+    # the package loads when a measurement runs, not when `anfc_jax.bench` imports this module
     from anfc_jax.cli import enable_compilation_cache
     from anfc_jax.study import run_paper_study
 
@@ -294,6 +300,7 @@ def main(argv: list[str]) -> int:
     fn = {"throughput": throughput, "numpy": numpy_rows, "grad": grad, "memory": memory,
           "cache": cache}[spec["kind"]]  # fmt: skip
     rows = fn(spec)
+    # the package loads when a measurement runs, not when `anfc_jax.bench` imports this module
     from anfc_jax import xla_flags
 
     rows = [{**r, "fusion": xla_flags.fusion_enabled()} for r in rows]  # as the worker saw it

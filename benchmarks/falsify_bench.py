@@ -150,7 +150,7 @@ def monte_carlo(name: str, path: Path, out: Path, n: int | None = None) -> dict:
 def subset_check(name: str, path: Path, runs: int, n: int) -> dict:
     """Subset simulation's estimate of the problem's failure probability (rho < 0)."""
     from anfc_jax.falsify import load_config, make_evaluator
-    from anfc_jax.falsify.rare import subset_simulation
+    from anfc_jax.falsify.methods.subset import subset_simulation
 
     ev = make_evaluator(load_config(path))
     t0 = time.perf_counter()
@@ -453,7 +453,7 @@ def main() -> None:
         "budgets": args.budgets,
         "problems": {},
     }
-    from anfc_jax.falsify.config import ALL_METHODS
+    from anfc_jax.falsify.methods import ALL_METHODS
 
     methods = list(ALL_METHODS) if args.methods == ["all"] else args.methods
     if args.json.is_file():  # add to what an earlier run of this json measured

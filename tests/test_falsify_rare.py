@@ -15,9 +15,9 @@ import pytest
 from scipy.stats import norm
 
 from anfc_jax.falsify import find_worst, load_config
-from anfc_jax.falsify.config import DEFAULT_METHODS, RARE_METHODS
-from anfc_jax.falsify.methods import run_trials
-from anfc_jax.falsify.rare import subset_simulation, vertex_sequence
+from anfc_jax.falsify.methods import DEFAULT_METHODS, RARE_METHODS, run_trials
+from anfc_jax.falsify.methods.subset import subset_simulation
+from anfc_jax.falsify.methods.vertex import vertex_sequence
 from anfc_jax.sweep.store import read_table
 
 
@@ -111,7 +111,7 @@ def test_deterministic_and_independent_of_its_group(method):
         np.testing.assert_array_equal(np.concatenate(x.u), np.concatenate(y.u))
         np.testing.assert_array_equal(np.concatenate(x.rho), np.concatenate(y.rho))
     assert all(lg.used <= 120 + 1e-9 for lg in a)
-    assert a[0].used >= 120 - 2 * s.grad_cost * s.starts
+    assert a[0].used >= 120 - 2 * s.grad_cost * s.of("multistart").starts
     other = run_trials(ev, method, [1], _settings(seed=1, subset_n=50), 120)
     assert not np.array_equal(np.concatenate(other[0].u), np.concatenate(alone[0].u))
     # anytime: a smaller budget is a prefix of a larger one

@@ -4,12 +4,16 @@ can grow around the nominal plant before the first violation.
 A config (`anfc_jax.falsify.config`, ``sweeps/falsify_*.toml``) names a controller and its
 gains, a horizon, the spec (``[success]``, as in sweeps) and the box (a sweep's ``[space]``,
 each entry's low/high). `find_worst` runs seeded trials of several search methods
-(`anfc_jax.falsify.methods`: uniform random, Sobol', CMA-ES, multi-start projected gradient
-descent with optax, and a screen + CMA-ES hybrid) on equal budgets of simulation-equivalents,
+(plug-ins of `anfc_jax.falsify.registry`; the package's are the modules of
+`anfc_jax.falsify.methods`: uniform random, Sobol', CMA-ES, projected gradient descent with
+optax, a screen + CMA-ES hybrid, and those for rare failures, the default ``portfolio`` among
+them) on equal budgets of simulation-equivalents,
 minimising the spec margin rho (`anfc_jax.falsify.objective`: > 0 meets the spec, < 0 violates
 it), and writes every evaluated plant, a summary, the witnesses and a report
 (`anfc_jax.falsify.store`). `robustness_margin` bisects on the box scale
 (`anfc_jax.falsify.margin`); its result is a bound found by search, not a proof.
+`failure_probability` estimates the probability that a plant of the box fails
+(`anfc_jax.falsify.probability`, subset simulation).
 
 Gradients: every box field is searched by gradient except `BLACK_BOX_FIELDS` (the change time:
 the step change makes the loss jump, so its gradient is zero almost everywhere); of the spec
@@ -28,10 +32,9 @@ CLI: ``anfc falsify CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...] 
 
 from anfc_jax._lazy import lazy_getattr
 from anfc_jax.falsify.box import BLACK_BOX_FIELDS, Box, box_from_space
-from anfc_jax.falsify.config import METHODS, FalsifyConfig, load_config
 from anfc_jax.falsify.evaluate import Evaluator
 from anfc_jax.falsify.objective import GRADIENT_METRICS, OBJECTIVES, Spec, spec_margin
-from anfc_jax.falsify.report import resimulate
+from anfc_jax.falsify.registry import Method, register, setting
 
 __all__ = [
     "BLACK_BOX_FIELDS",
@@ -44,21 +47,30 @@ __all__ = [
     "Evaluator",
     "FalsifyConfig",
     "Spec",
+    "Method",
     "box_from_space",
+    "failure_probability",
     "find_worst",
     "load_config",
     "make_evaluator",
+    "register",
+    "setting",
     "spec_margin",
     "resimulate",
     "robustness_margin",
     "summarise",
 ]
 
-# The search methods (and every module built on them) load on first use, so that `anfc`
-# (which imports every subcommand's module to build its parser, this package's `cli` among
-# them) does not load scipy at start-up.
+# The search methods (and every module built on them: the config reads their settings) load on
+# first use, so that `anfc` (which imports every subcommand's module to build its parser, this
+# package's `cli` among them) does not load scipy or optax at start-up.
 _LAZY = {
     "CMAES": "methods",
+    "METHODS": "methods",
+    "FalsifyConfig": "config",
+    "load_config": "config",
+    "resimulate": "report",
+    "failure_probability": "probability",
     "NOT_A_PROOF": "margin",
     "robustness_margin": "margin",
     "find_worst": "run",

@@ -56,7 +56,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "on loguniform entries) violates the spec, by subset simulation on the margin: "
         "falsify.trials independent runs of falsify.subset_n plants per level at conditional "
         "probability falsify.subset_p0, seeded by falsify.seed; writes DIR/probability.json "
-        "(the estimate, its coefficient of variation and a 95%% log-normal interval)",
+        "(the estimate, its coefficient of variation and a 95%% log-normal interval; where no "
+        "failure is found, the one-sided 95%% Clopper-Pearson bound)",
     )
     add_distributed_arguments(p)
     p.set_defaults(run=_run)
@@ -79,6 +80,7 @@ def _run(args: argparse.Namespace) -> int:
         if args.probability:
             return _probability(args, cfg)
         if args.margin:
+            # loaded when the subcommand runs, as above
             from anfc_jax.falsify.margin import robustness_margin
 
             if jax.process_count() > 1:
@@ -93,6 +95,7 @@ def _run(args: argparse.Namespace) -> int:
                 )
             res = robustness_margin(cfg, args.out, quiet=args.quiet)
         else:
+            # loaded when the subcommand runs, as above
             from anfc_jax.falsify.run import find_worst
 
             summary = find_worst(cfg, args.out, resume=args.resume, quiet=args.quiet)
@@ -126,7 +129,8 @@ def _probability(args: argparse.Namespace, cfg: object) -> int:
     """`--probability`: subset simulation on the config's box, written to DIR/probability.json."""
     import jax
 
-    from anfc_jax.falsify.rare import failure_probability
+    # loaded when the option is used, as above
+    from anfc_jax.falsify.probability import describe, failure_probability
     from anfc_jax.jsonio import dump_json
 
     if jax.process_count() > 1:
@@ -139,19 +143,17 @@ def _probability(args: argparse.Namespace, cfg: object) -> int:
             f"{args.out} already holds a probability: pass --resume to compute it again, "
             "or choose a new --out"
         )
-    s = cfg.search
-    res = failure_probability(cfg, n=s.subset_n, p0=s.subset_p0, runs=s.trials, seed=s.seed)
+    s, sub = cfg.search, cfg.search.of("subset")
+    res = failure_probability(cfg, n=sub.n, p0=sub.p0, runs=s.trials, seed=s.seed)
     args.out.mkdir(parents=True, exist_ok=True)
     dump_json(path, {
         "method": "subset simulation on the spec margin rho (failure: rho < 0)",
-        "samples_per_level": s.subset_n, "level_probability": s.subset_p0, "runs": s.trials,
-        "seed": s.seed, "interval_level": 0.95, "config": cfg.canonical,
-        **{k: res[k] for k in ("p", "cov", "low", "high", "evaluations")},
+        "samples_per_level": sub.n, "level_probability": sub.p0, "runs": s.trials,
+        "seed": s.seed, "interval_level": 0.95, "config": cfg.canonical, "summary": describe(res),
+        **{k: res[k] for k in ("p", "cov", "low", "high", "interval", "first_level",
+                               "first_level_failed", "evaluations")},
         "per_run": res["per_run"],
     })  # fmt: skip
-    p, lo, hi = res["p"], res["low"], res["high"]
-    fmt = lambda v: "-" if v is None else f"{100 * v:.4g}%"  # noqa: E731
-    print(f"P(failure) = {fmt(p)} [{fmt(lo)}, {fmt(hi)}] (95%, subset simulation, "
-          f"{res['evaluations']} simulations)")  # fmt: skip
+    print(describe(res))
     print(f"results: {path}")
     return 0

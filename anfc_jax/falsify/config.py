@@ -20,11 +20,12 @@ the same and fail the same way); ``[space]`` is read as a box (`anfc_jax.falsify
     rms_position_error = 0.01      #   m
     [space]                        # the box: each entry's low/high (see anfc_jax.sweep.space)
     [falsify]
-    methods = ["portfolio"]        # or one name; any of ALL_METHODS (anfc_jax.falsify.methods,
-                                   #   anfc_jax.falsify.rare) [["portfolio"]]
+    methods = ["portfolio"]        # or one name; any registered method (the package's are in
+                                   #   anfc_jax.falsify.methods) [["portfolio"]]
     budget = 300                   # simulation-equivalents per trial (forward rollout = 1)
     trials = 10                    # seeded trials per method
-    seed = 0                       # trial t of method m draws from SeedSequence([seed, t, m])
+    seed = 0                       # trial t of method m draws from
+                                   #   SeedSequence([seed, t, seed id of m])
     noise_seed = 0                 # the sensor-noise key PRNGKey(noise_seed), shared by all
     objective = "log_margin"       # or "margin" (see anfc_jax.falsify.objective)
     cap = 1000.0                   # clip of the normalised metrics
@@ -45,17 +46,24 @@ the same and fail the same way); ``[space]`` is read as a box (`anfc_jax.falsify
     subset_p0 = 0.1                # subset: conditional probability of each level
     pool = 1024                    # surrogate, portfolio: candidate points per acquisition
     kappa = 2.0                    # surrogate, portfolio: exploration weight of the acquisition
-    cma = "numpy"                  # ipop, bipop, portfolio: CMA-ES of anfc_jax.falsify.methods,
-                                   #   or "pycma" (the optional cma package)
+    cma = "numpy"                  # ipop, bipop, portfolio: CMA-ES of anfc_jax.falsify.methods
+                                   #   .cmaes, or "pycma" (the optional cma package)
     nominal = { mass_factor = 1.0 }  # the nominal plant (margin; default: Scenario()'s values)
+    [falsify.cmaes]                # one method's own settings, over the keys above for it alone
+    sigma = 0.2                    #   (the fields of its settings class, anfc_jax.falsify.methods)
     [margin]                       # `anfc falsify --margin` / robustness_margin
     method = "cmaes"               # the search run at each alpha
     budget = 200                   # per alpha
     alpha_max = 2.0                # the largest scale tried
     iterations = 6                 # bisection steps
 
+The keys from ``screen`` to ``cma`` are those several methods read
+(`anfc_jax.falsify.registry.SHARED`); each method's settings are checked whether it is listed or
+not, as is an estimate of its memory when it is (``pool`` of surrogate and portfolio: refused
+above `anfc_jax.falsify.registry.memory_limit`, half the machine's memory).
+
 `--set KEY=VALUE` overrides work as for sweeps (`anfc_jax.experiment.apply_overrides`):
-``falsify.budget=100``, ``space.surface.stiffness.high=5000``.
+``falsify.budget=100``, ``space.surface.stiffness.high=5000``, ``falsify.cmaes.sigma=0.2``.
 """
 
 from __future__ import annotations
@@ -81,25 +89,22 @@ from anfc_jax.experiment import (
     resolve_controller,
     resolve_gains,
 )
+from anfc_jax.falsify import registry
 from anfc_jax.falsify.box import Box, box_from_space
+from anfc_jax.falsify.methods import DEFAULT_METHODS
 from anfc_jax.falsify.objective import OBJECTIVES, Spec
+from anfc_jax.falsify.search import SearchSettings
 from anfc_jax.gains_io import gains_to_dict
 from anfc_jax.scenario import Scenario
 from anfc_jax.sim import REMATS
 from anfc_jax.sweep.config import SweepConfig
 from anfc_jax.sweep.config import load_config as load_sweep_config
 
-# The first methods, in their seed order (a method's index in ALL_METHODS is part of its seed,
-# so new methods go at the end).
-METHODS = ("random", "sobol", "cmaes", "gradient", "hybrid")
-# The methods for rare and deceptive failures (anfc_jax.falsify.rare).
-RARE_METHODS = ("vertex", "ipop", "bipop", "multistart", "cem", "subset", "surrogate", "portfolio")
-ALL_METHODS = METHODS + RARE_METHODS
-DEFAULT_METHODS = ("portfolio",)
 GRAD_MODES = ("forward", "reverse")
 _COMMON = ("name", "description", "duration", "dt", "integrator", "dtype", "transient", "tile")
 _TOP = (*_COMMON, "controller", "gains", "success", "space", "falsify", "margin")
-FALSIFY_DEFAULTS: dict[str, Any] = {
+# The [falsify] keys of the search as a whole; the methods' keys are registry.SHARED.
+SEARCH_DEFAULTS: dict[str, Any] = {
     "methods": list(DEFAULT_METHODS),
     "budget": 300,
     "trials": 10,
@@ -111,20 +116,10 @@ FALSIFY_DEFAULTS: dict[str, Any] = {
     "grad_mode": "forward",
     "remat": "none",
     "batch_trials": 10,
-    "screen": 32,
-    "starts": 4,
-    "learning_rate": 0.05,
-    "popsize": 16,
-    "sigma": 0.3,
-    "hybrid_sigma": 0.1,
-    "vertices": 64,
-    "restart_steps": 10,
-    "elite": 0.2,
-    "subset_n": 100,
-    "subset_p0": 0.1,
-    "pool": 1024,
-    "kappa": 2.0,
-    "cma": "numpy",
+}
+FALSIFY_DEFAULTS: dict[str, Any] = {
+    **SEARCH_DEFAULTS,
+    **{k: v.default for k, v in registry.SHARED.items()},
     "nominal": {},
 }
 MARGIN_DEFAULTS: dict[str, Any] = {
@@ -133,37 +128,6 @@ MARGIN_DEFAULTS: dict[str, Any] = {
     "alpha_max": 2.0,
     "iterations": 6,
 }
-
-
-@dataclasses.dataclass(frozen=True)
-class SearchSettings:
-    """The ``[falsify]`` table, validated (see module docstring for units and meaning)."""
-
-    methods: tuple[str, ...]
-    budget: int
-    trials: int
-    seed: int
-    noise_seed: int
-    objective: str
-    cap: float
-    grad_cost: float
-    grad_mode: str
-    remat: str
-    batch_trials: int
-    screen: int
-    starts: int
-    learning_rate: float
-    popsize: int
-    sigma: float
-    hybrid_sigma: float
-    vertices: int = 64
-    restart_steps: int = 10
-    elite: float = 0.2
-    subset_n: int = 100
-    subset_p0: float = 0.1
-    pool: int = 1024
-    kappa: float = 2.0
-    cma: str = "numpy"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,61 +179,98 @@ class FalsifyConfig:
         return np.asarray(jax.random.PRNGKey(self.search.noise_seed), np.uint32)
 
 
-def _search(f: dict[str, Any]) -> SearchSettings:
+def _method_tables(f: Mapping[str, Any], where: str) -> dict[str, Mapping[str, Any]]:
+    """The methods' own tables in a [falsify] table (keys naming a registered method)."""
+    names = registry.names()
+    tables = {}
+    for k, v in f.items():
+        if k in FALSIFY_DEFAULTS:
+            continue
+        if k not in names:
+            raise ValueError(
+                f"{where}.{k} is unknown: allowed {', '.join(FALSIFY_DEFAULTS)}, or a method's "
+                f"own table ({', '.join(names)})"
+            )
+        if not isinstance(v, Mapping):
+            raise ValueError(f"{where}.{k} = {v!r} must be a table of the method's settings")
+        tables[k] = v
+    return tables
+
+
+def search_settings(f: Mapping[str, Any], where: str = "config.falsify") -> SearchSettings:
+    """Validate a ``[falsify]`` table (defaults filled in; ``nominal`` is not read here): the
+    search's keys, the shared method keys and every registered method's settings.
+
+    Raises:
+      ValueError: naming the key, for an unknown key or method, or a value out of range.
+    """
+    if not isinstance(f, Mapping):
+        raise ValueError(f"{where} = {f!r} must be a table: allowed keys "
+                         f"{', '.join(FALSIFY_DEFAULTS)}")  # fmt: skip
+    tables = _method_tables(f, where)
+    f = {**FALSIFY_DEFAULTS, **{k: v for k, v in f.items() if k not in tables}}
     methods = f["methods"]
     if isinstance(methods, str):
         methods = [methods]
     if not isinstance(methods, list) or not methods:
-        raise ValueError("config.falsify.methods must be a method name or a non-empty list")
+        raise ValueError(f"{where}.methods must be a method name or a non-empty list")
     for m in methods:
-        check_choice("config.falsify.methods", m, ALL_METHODS)
+        check_choice(f"{where}.methods", m, registry.names())
     if len(set(methods)) != len(methods):
-        raise ValueError("config.falsify.methods: a method is listed twice")
-    s = SearchSettings(
-        methods=tuple(methods),
-        budget=check_int("config.falsify.budget", f["budget"], 1, 10**8),
-        trials=check_int("config.falsify.trials", f["trials"], 1, 10**6),
-        seed=check_int("config.falsify.seed", f["seed"], 0, 2**31),
-        noise_seed=check_int("config.falsify.noise_seed", f["noise_seed"], 0, 2**31),
-        objective=check_choice("config.falsify.objective", f["objective"], OBJECTIVES),
-        cap=check_float("config.falsify.cap", f["cap"], 1.0, 1e12, lo_open=True),
-        grad_cost=check_float("config.falsify.grad_cost", f["grad_cost"], 0.0, 1e6, lo_open=True),
-        grad_mode=check_choice("config.falsify.grad_mode", f["grad_mode"], GRAD_MODES),
-        remat=check_choice("config.falsify.remat", f["remat"], REMATS),
-        batch_trials=check_int("config.falsify.batch_trials", f["batch_trials"], 1, 10**6),
-        screen=check_int("config.falsify.screen", f["screen"], 1, 10**8),
-        starts=check_int("config.falsify.starts", f["starts"], 1, 10**6),
-        learning_rate=check_float(
-            "config.falsify.learning_rate", f["learning_rate"], 0.0, 1.0, lo_open=True
-        ),
-        popsize=check_int("config.falsify.popsize", f["popsize"], 2, 10**6),
-        sigma=check_float("config.falsify.sigma", f["sigma"], 0.0, 1.0, lo_open=True),
-        hybrid_sigma=check_float(
-            "config.falsify.hybrid_sigma", f["hybrid_sigma"], 0.0, 1.0, lo_open=True
-        ),
-        vertices=check_int("config.falsify.vertices", f["vertices"], 0, 10**6),
-        restart_steps=check_int("config.falsify.restart_steps", f["restart_steps"], 1, 10**6),
-        elite=check_float("config.falsify.elite", f["elite"], 0.0, 1.0, lo_open=True),
-        subset_n=check_int("config.falsify.subset_n", f["subset_n"], 10, 10**7),
-        subset_p0=check_float(
-            "config.falsify.subset_p0", f["subset_p0"], 0.0, 0.5, lo_open=True
-        ),  # fmt: skip
-        pool=check_int("config.falsify.pool", f["pool"], 1, 10**7),
-        kappa=check_float("config.falsify.kappa", f["kappa"], 0.0, 1e6),
-        cma=check_choice("config.falsify.cma", f["cma"], ("numpy", "pycma")),
+        raise ValueError(f"{where}.methods: a method is listed twice")
+    shared = {k: spec.check(f"{where}.{k}", f[k]) for k, spec in registry.SHARED.items()}
+    per_method = tuple(
+        (n, registry.parse_settings(registry.get(n), shared, tables.get(n), where))
+        for n in registry.names()
     )
-    chains, length = round(s.subset_n * s.subset_p0), round(1 / s.subset_p0)
-    if chains < 1 or chains * length != s.subset_n:
-        raise ValueError(
-            f"config.falsify.subset_p0 = {s.subset_p0} must be 1 / an integer k that divides "
-            f"falsify.subset_n = {s.subset_n} (subset_n / k chains of k states per level)"
-        )
-    if s.starts > s.screen:
-        raise ValueError(
-            f"config.falsify.starts = {s.starts} must not exceed falsify.screen = {s.screen} "
-            "(the chains start from the best screen points)"
-        )
-    return s
+    return SearchSettings(
+        methods=tuple(methods),
+        budget=check_int(f"{where}.budget", f["budget"], 1, 10**8),
+        trials=check_int(f"{where}.trials", f["trials"], 1, 10**6),
+        seed=check_int(f"{where}.seed", f["seed"], 0, 2**31),
+        noise_seed=check_int(f"{where}.noise_seed", f["noise_seed"], 0, 2**31),
+        objective=check_choice(f"{where}.objective", f["objective"], OBJECTIVES),
+        cap=check_float(f"{where}.cap", f["cap"], 1.0, 1e12, lo_open=True),
+        grad_cost=check_float(f"{where}.grad_cost", f["grad_cost"], 0.0, 1e6, lo_open=True),
+        grad_mode=check_choice(f"{where}.grad_mode", f["grad_mode"], GRAD_MODES),
+        remat=check_choice(f"{where}.remat", f["remat"], REMATS),
+        batch_trials=check_int(f"{where}.batch_trials", f["batch_trials"], 1, 10**6),
+        shared=tuple(shared.items()),
+        per_method=per_method,
+    )
+
+
+def canonical_search(s: SearchSettings, f: Mapping[str, Any], margin_method: str
+                     ) -> dict[str, Any]:  # fmt: skip
+    """What of the settings a config's hash covers: the search's keys, every shared key, and
+    the settings of each method it runs (listed, or the margin's) that were given its own table
+    or has settings beyond the shared keys."""
+    out: dict[str, Any] = {k: getattr(s, k) for k in SEARCH_DEFAULTS}
+    out["methods"] = list(s.methods)
+    out.update(dict(s.shared))
+    tables = _method_tables(f, "config.falsify")
+    for n in dict.fromkeys((*s.methods, margin_method)):
+        own = [sh is None for _, _, sh in registry.fields(registry.get(n).settings)]
+        if n in tables or any(own):
+            out[n] = dataclasses.asdict(s.of(n))
+    return out
+
+
+def check_memory(s: SearchSettings, runs: Iterable[tuple[str, int]], dim: int) -> None:
+    """Refuse a method whose memory estimate at its budget (`runs`: (method, budget) pairs)
+    exceeds `anfc_jax.falsify.registry.memory_limit`, with the figures."""
+    limit = registry.memory_limit()
+    for name, budget in runs:
+        m = registry.get(name)
+        if m.memory is None:
+            continue
+        need, what = m.memory(s.of(name), budget, dim)
+        if need > limit:
+            raise ValueError(
+                f"config.falsify: method {name} would need about {need / 1e9:.3g} GB for {what} "
+                f"in {dim} dimensions, over the limit of {limit / 1e9:.3g} GB (half this "
+                "machine's memory): lower falsify.pool or the budget"
+            )
 
 
 def load_config(
@@ -304,17 +305,23 @@ def load_config(
         sweep_raw["success"] = raw["success"]
     sweep = load_sweep_config(sweep_raw)
 
-    f = check_table("config.falsify", raw.get("falsify", {}), FALSIFY_DEFAULTS)
-    search = _search(f)
-    if not isinstance(f["nominal"], Mapping):
+    f_raw = raw.get("falsify", {})
+    search = search_settings(f_raw)
+    nominal = f_raw.get("nominal", {})
+    if not isinstance(nominal, Mapping):
         raise ValueError("config.falsify.nominal must be a table of field = value")
-    box, base = box_from_space(sweep.space, f["nominal"])
+    box, base = box_from_space(sweep.space, nominal)
     m = check_table("config.margin", raw.get("margin", {}), MARGIN_DEFAULTS)
     margin = MarginSettings(
-        method=check_choice("config.margin.method", m["method"], ALL_METHODS),
+        method=check_choice("config.margin.method", m["method"], registry.names()),
         budget=check_int("config.margin.budget", m["budget"], 1, 10**8),
         alpha_max=check_float("config.margin.alpha_max", m["alpha_max"], 0.0, 1e3, lo_open=True),
         iterations=check_int("config.margin.iterations", m["iterations"], 1, 60),
+    )
+    check_memory(
+        search,
+        [(n, search.budget) for n in search.methods] + [(margin.method, margin.budget)],
+        box.dim,
     )
     spec = Spec(
         bounds=tuple(sweep.success.items()),
@@ -329,7 +336,7 @@ def load_config(
         "gains": gains_to_dict(gains),
         "sweep": {k: sweep.canonical[k] for k in (*_COMMON, "success", "space")},
         "box": box.to_dict(),
-        "falsify": {**dataclasses.asdict(search), "methods": list(search.methods)},
+        "falsify": canonical_search(search, f_raw, margin.method),
         "margin": dataclasses.asdict(margin),
     }
     return FalsifyConfig(

@@ -25,9 +25,9 @@ import numpy as np
 
 from anfc_jax.falsify.box import Box, check_nominal_inside
 from anfc_jax.falsify.config import FalsifyConfig, load_config
-from anfc_jax.falsify.methods import run_trials
 from anfc_jax.falsify.report import resimulate, save_witness
 from anfc_jax.falsify.run import make_evaluator
+from anfc_jax.falsify.search import run_trials
 from anfc_jax.plots import member, scenario_figure
 from anfc_jax.sweep.store import write_json
 

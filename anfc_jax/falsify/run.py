@@ -1,6 +1,6 @@
 """`find_worst`: run every method's trials on a box, store, summarise, re-simulate witnesses.
 
-Trials run in groups of ``batch_trials`` (``[falsify]``) in lockstep (`anfc_jax.falsify.methods`); a
+Trials run in groups of ``batch_trials`` (``[falsify]``) in lockstep (`anfc_jax.falsify.search`); a
 group's evaluations are written atomically as soon as it ends, so `resume=True` continues an
 interrupted search without repeating a finished group, and the rows equal those of an
 uninterrupted run (each trial's randomness comes only from (seed, trial, method); each row's
@@ -34,9 +34,9 @@ from anfc_jax.experiment import progress
 from anfc_jax.falsify.box import Box
 from anfc_jax.falsify.config import FalsifyConfig, load_config
 from anfc_jax.falsify.evaluate import Evaluator
-from anfc_jax.falsify.methods import TrialLog, run_trials
 from anfc_jax.falsify.objective import normalised
 from anfc_jax.falsify.report import write_report, write_witnesses
+from anfc_jax.falsify.search import TrialLog, run_trials
 from anfc_jax.falsify.store import MANIFEST, FalsifyStore
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.sweep.store import concat_tables, wait_done, write_table

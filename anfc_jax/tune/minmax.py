@@ -14,7 +14,7 @@ search. The outer step is the batch loss (`anfc_jax.tune.loss`: mean, or CVaR at
 [loss] table's cvar_alpha) over the union of the training batch and the pool, in one compiled
 call of fixed size (train + pool slots; the empty slots masked out).
 
-Search round r uses trial index r of ``method`` with ``seed`` (`anfc_jax.falsify.methods.
+Search round r uses trial index r of ``method`` with ``seed`` (`anfc_jax.falsify.search.
 trial_rng`), and the pool is stored in the checkpoint in unit-cube coordinates (the stage's box
 maps it to plants), so a resumed run repeats the uninterrupted one. The sensor-noise key of
 every pool plant is PRNGKey(seed), the key its search used (common random numbers).
@@ -37,10 +37,11 @@ import numpy as np
 from anfc_jax._pytree import cast_floats
 from anfc_jax.experiment import check_float, check_int
 from anfc_jax.falsify.box import Box, box_from_space
-from anfc_jax.falsify.config import METHODS, SearchSettings
+from anfc_jax.falsify.config import search_settings
 from anfc_jax.falsify.evaluate import Evaluator
-from anfc_jax.falsify.methods import run_trials
+from anfc_jax.falsify.methods import METHODS
 from anfc_jax.falsify.objective import Spec
+from anfc_jax.falsify.search import SearchSettings, run_trials
 from anfc_jax.scenario import Scenario
 from anfc_jax.sweep.space import ParameterSpace
 
@@ -95,13 +96,12 @@ class MinmaxSpec:
 
     def search_settings(self) -> SearchSettings:
         """The falsify settings of one search (one trial)."""
-        return SearchSettings(
-            methods=(self.method,), budget=self.budget, trials=1, seed=self.seed,
-            noise_seed=self.seed, objective="log_margin", cap=1000.0, grad_cost=self.grad_cost,
-            grad_mode="forward", remat="segment", batch_trials=1, screen=self.screen,
-            starts=self.starts, learning_rate=0.05, popsize=self.popsize, sigma=0.3,
-            hybrid_sigma=0.1,
-        )  # fmt: skip
+        return search_settings({
+            "methods": [self.method], "budget": self.budget, "trials": 1, "seed": self.seed,
+            "noise_seed": self.seed, "grad_cost": self.grad_cost, "remat": "segment",
+            "batch_trials": 1, "screen": self.screen, "starts": self.starts,
+            "popsize": self.popsize,
+        }, where="minmax")  # fmt: skip
 
 
 def _int(key: str, v: Any, lo: int, hi: int) -> int:

@@ -235,3 +235,90 @@ def test_subset_simulation_agrees_with_openturns():
     assert 1e-4 < p_ot < 3e-3 and 1e-4 < ours["p"] < 3e-3  # the problem is rare, not empty
     spread = math.sqrt(ours["cov"] ** 2 + cov_ot**2)
     assert abs(math.log(ours["p"] / p_ot)) < 3 * spread, (ours["p"], p_ot, spread)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        # each of these used to hang (1.0, 0.7), return a probability (-0.5), divide by zero
+        # (p0 = 0, n = 0) or return None everywhere (runs = 0)
+        ({"n": 1, "p0": 1.0}, "p0 = 1.0 is out of range: allowed a number in (0, 1)"),
+        ({"n": 1, "p0": 0.7}, "n * p0 = 0.7 (n = 1, p0 = 0.7) must be at least 1: each level "
+                              "needs a seed (a usable estimate needs n * p0 >= 10)"),
+        ({"p0": -0.5}, "p0 = -0.5 is out of range: allowed a number in (0, 1)"),
+        ({"p0": 0}, "p0 = 0 is out of range: allowed a number in (0, 1)"),
+        ({"n": 0}, "n = 0 is out of range: allowed an integer >= 1"),
+        ({"runs": 0}, "runs = 0 is out of range: allowed an integer >= 1"),
+        ({"n": 100, "p0": 0.3}, "p0 = 0.3 must be 1 / k for an integer k >= 2 that divides "
+                                "n = 100 (n / k chains of k states per level)"),
+        ({"n": 10, "p0": 0.96}, "p0 = 0.96 must be 1 / k for an integer k >= 2 that divides "
+                                "n = 10 (n / k chains of k states per level)"),
+    ],
+)  # fmt: skip
+def test_subset_arguments_are_refused_before_anything_runs(kwargs, message):
+    """`failure_probability` (before the config is read or anything compiled) and
+    `subset_simulation` (before g is called) refuse what cannot give an estimate."""
+    from anfc_jax.falsify.probability import failure_probability
+    from tests.test_falsify import CONFIG
+
+    with pytest.raises(ValueError) as e:
+        failure_probability(CONFIG, **kwargs)
+    assert str(e.value) == message
+
+    def g(u):
+        raise AssertionError("g called")
+
+    with pytest.raises(ValueError) as e:
+        subset_simulation(g, 2, **kwargs)
+    assert str(e.value) == message
+
+
+def test_no_failure_gives_the_one_sided_clopper_pearson_bound():
+    """Where no run finds a failure the answer is "0 of N failed; failure rate < X% at 95%",
+    X the exact binomial bound on the first level's plants (scipy's two-sided 90% exact
+    interval has the one-sided 95% bound as its upper end), not "0% [0%, -]"."""
+    from scipy.stats import binomtest
+
+    from anfc_jax.falsify.probability import describe
+
+    res = subset_simulation(lambda u: np.ones(len(u)), 2, n=100, p0=0.1, runs=2, seed=0)
+    assert res["p"] == 0.0 and res["low"] == 0.0
+    assert res["interval"] == "one-sided Clopper-Pearson"
+    assert (res["first_level"], res["first_level_failed"]) == (200, 0)
+    oracle = binomtest(0, 200).proportion_ci(confidence_level=0.9, method="exact").high
+    assert res["high"] == pytest.approx(oracle, rel=1e-9)
+    assert describe(res) == (
+        f"0 of 200 failed; failure rate < {100 * oracle:.3g}% at 95% (one-sided "
+        "Clopper-Pearson on the plants drawn from the whole box; subset simulation found no "
+        f"failure in {res['evaluations']} simulations)"
+    )
+    # a failing problem keeps its log-normal interval
+    half = subset_simulation(lambda u: u[:, 0] - 0.5, 2, n=100, runs=3, seed=1)
+    assert half["interval"] == "log-normal" and half["low"] < half["p"] < half["high"]
+
+
+def test_probability_command_reports_the_bound_when_nothing_fails(tmp_path, capsys, monkeypatch):
+    """`anfc falsify --probability` prints and stores the one-sided bound when no plant fails
+    (the estimator here on a margin that never fails, so nothing is compiled)."""
+    from anfc_jax.cli import main
+    from anfc_jax.falsify import probability
+    from anfc_jax.jsonio import loads
+    from tests.test_falsify import CONFIG_TOML
+
+    def never_fails(cfg, *, n, p0, runs, seed):
+        return subset_simulation(lambda u: np.ones(len(u)), cfg.box.dim, n=n, p0=p0,
+                                 runs=runs, seed=seed)  # fmt: skip
+
+    monkeypatch.setattr(probability, "failure_probability", never_fails)
+    path = tmp_path / "planted.toml"
+    path.write_text(CONFIG_TOML)
+    out = tmp_path / "p"
+    args = ["--no-cache", "falsify", str(path), "--out", str(out), "--probability", "--quiet",
+            "--set", "falsify.subset_n=10", "--set", "falsify.trials=2"]  # fmt: skip
+    assert main(args) == 0
+    line = capsys.readouterr().out.splitlines()[0]
+    res = loads((out / "probability.json").read_text())
+    bound = 1 - 0.05 ** (1 / 20)
+    assert line.startswith(f"0 of 20 failed; failure rate < {100 * bound:.3g}% at 95% ")
+    assert res["summary"] == line and res["high"] == pytest.approx(bound)
+    assert res["interval"] == "one-sided Clopper-Pearson" and res["p"] == 0.0

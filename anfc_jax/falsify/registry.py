@@ -1,13 +1,14 @@
 """The search methods of the worst-case search: one registry, each method a plug-in.
 
-A method is a `Method`: its name (what ``falsify.methods`` and ``margin.method`` list), its
-seed id, its settings and its runner. Trial t of method m draws its random numbers from
-``numpy.random.SeedSequence([seed, t, seed id of m])``, so the seed id is part of every stored
-result: it is fixed per method, never reused, and independent of what else is registered (the
-package's methods hold 0-12, in the order they were added; ids below 100 are kept for the
-package, a method of your own takes one of 100 or more). The package's methods are the modules
-of `anfc_jax.falsify.methods`, each registering itself on import; one of your own registers the
-same way, from any module, before the config that names it is loaded::
+A method is a `Method`: its name (what a config's ``methods`` of ``[falsify]`` and ``method``
+of ``[margin]`` name), its seed id, its settings and its runner. Trial t of method m draws its
+random numbers from ``numpy.random.SeedSequence([seed, t, seed id of m])``, so the seed id is
+part of every stored result: it is fixed per method, never reused, and independent of what
+else is registered (the package's methods hold 0-12, in the order they were added; ids below
+100 are kept for the package, a method of your own takes one of 100 or more). The package's
+methods are the modules of `anfc_jax.falsify.methods`, each registering itself on import; one
+of your own registers the same way, from any module, before the config that names it is
+loaded (with the CLI: in a script that imports it and calls ``anfc_jax.cli.main``)::
 
     import dataclasses
     from anfc_jax.falsify.registry import Method, register, setting
@@ -136,11 +137,6 @@ class Method:
     run: Callable[..., None]
     settings: type = NoSettings
     memory: Callable[[Any, int, int], tuple[float, str]] | None = None
-
-    @property
-    def summary(self) -> str:
-        """The first line of the runner's docstring."""
-        return (self.run.__doc__ or "").strip().splitlines()[0] if self.run.__doc__ else ""
 
     @property
     def origin(self) -> str:

@@ -163,7 +163,7 @@ class Trials:
 
     Attributes:
       ev: the evaluator (`anfc_jax.falsify.evaluate.Evaluator`, or anything with its
-        ``box.dim``, ``box.gradient_mask``, ``forward(U)`` and ``value_and_grad(U)``).
+        box (its dim and gradient_mask), ``forward(U)`` and ``value_and_grad(U)``).
       logs: one `TrialLog` per trial, in the group's order. rngs: their random generators.
       budget: simulation-equivalents per trial. grad_cost: the cost of one value-and-grad.
     """

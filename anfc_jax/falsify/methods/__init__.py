@@ -28,7 +28,7 @@ defeats both sampling (a few hundred samples rarely land in it) and local search
 (it converges on the working plants' minimum).
 """
 
-from anfc_jax.falsify.methods import (
+from anfc_jax.falsify.methods import (  # noqa: F401 (importing a method registers it)
     cmaes,
     cross_entropy,
     gradient,
@@ -57,17 +57,5 @@ __all__ = [
     "METHODS",
     "RARE_METHODS",
     "TrialLog",
-    "cmaes",
-    "cross_entropy",
-    "gradient",
-    "hybrid",
-    "multistart",
-    "portfolio",
-    "random",
-    "restarts",
     "run_trials",
-    "sobol",
-    "subset",
-    "surrogate",
-    "vertex",
 ]

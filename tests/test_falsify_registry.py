@@ -111,6 +111,17 @@ def test_the_registry_refuses_taken_names_and_seed_ids(diagonal):
 
     with pytest.raises(ValueError, match="Plain.points is not a setting"):
         register(Method("plain", seed_id=1001, run=run_diagonal, settings=Plain))
+
+    @dataclasses.dataclass(frozen=True)
+    class Broken:
+        points: int = setting(5, lo=1, hi=3)
+
+    with pytest.raises(ValueError) as e:
+        register(Method("plain", seed_id=1001, run=run_diagonal, settings=Broken))
+    assert str(e.value) == (
+        "config.falsify.plain.points (its default) = 5 is out of range: allowed an integer in "
+        "[1, 3]"
+    )
     assert "other" not in names() and "plain" not in names()
     with pytest.raises(ValueError, match="search method 'nope' is unknown: allowed random, "):
         get("nope")

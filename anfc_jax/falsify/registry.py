@@ -188,9 +188,10 @@ def register(method: Method) -> Method:
             )
     if not (dataclasses.is_dataclass(method.settings) and isinstance(method.settings, type)):
         raise ValueError(f"search method {name!r}: settings must be a dataclass type")
-    fields(method.settings)
     if not callable(method.run):
         raise ValueError(f"search method {name!r}: run must be callable")
+    # its defaults must pass its own checks, or every config would be refused
+    parse_settings(method, {k: v.default for k, v in SHARED.items()}, None)
     _REGISTRY[name] = method
     return method
 
@@ -241,7 +242,7 @@ def parse_settings(method: Method, shared: Mapping[str, Any], table: Mapping[str
             values[n] = shared.get(sh, spec.default)
         else:
             keys[n] = f"{own}.{n}"
-            values[n] = spec.default
+            values[n] = spec.check(f"{keys[n]} (its default)", spec.default)
     out = method.settings(**values)
     check = getattr(out, "check", None)
     if check is not None:

@@ -14,6 +14,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "anfc_jax"
 
@@ -137,15 +139,20 @@ def _cycle_in(edges: dict[str, set[str]], comp: set[str]) -> list[str]:
     return [start, start]
 
 
-def test_the_package_has_no_import_cycle():
-    edges, _ = import_graph()
+@pytest.fixture(scope="module")
+def graph() -> tuple[dict[str, set[str]], list[tuple[str, int, str]]]:
+    return import_graph()
+
+
+def test_the_package_has_no_import_cycle(graph):
+    edges, _ = graph
     assert len(edges) > 50  # the whole package was read
     found = cycles(edges)
     assert not found, "import cycles: " + "; ".join(" -> ".join(c) for c in found)
 
 
-def test_every_function_level_import_of_the_package_says_why():
-    _, unexplained = import_graph()
+def test_every_function_level_import_of_the_package_says_why(graph):
+    _, unexplained = graph
     assert not unexplained, "function-level imports without a comment saying why: " + ", ".join(
         f"{m}:{line} ({t})" for m, line, t in unexplained
     )

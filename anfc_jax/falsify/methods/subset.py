@@ -45,7 +45,7 @@ def check_subset(n: Any, p0: Any, runs: Any = 1, *, corr: Any = 0.8, level: Any 
     if length < 2 or chains * length != n:
         raise ValueError(
             f"{kp0} = {p0:g} must be 1 / k for an integer k >= 2 that divides {kn} = {n} "
-            f"({kn} / k chains of k states per level)"
+            "(n / k chains of k states per level)"
         )
 
 

@@ -203,3 +203,26 @@ def test_a_pool_too_large_for_memory_is_refused_with_the_figure():
     )
     raw["falsify"]["pool"] = 1024
     assert load_config(raw).search.of("portfolio").pool == 1024
+
+
+def test_a_method_that_overspends_its_budget_is_stopped(diagonal):
+    """`Trials.forward` refuses more points than a trial's budget has room for, naming the
+    method and the trial (on the analytic needle: nothing is simulated)."""
+
+    def greedy(t: Trials, s: DiagonalSettings) -> None:
+        t.forward([np.full((t.budget + 1, t.dim), 0.5) for _ in t.logs], "greedy")
+
+    register(Method("greedy", seed_id=1001, run=greedy, settings=DiagonalSettings))
+    try:
+        s = load_config({"space": {"mass_factor": {"dist": "uniform", "low": 0.5,
+                                                   "high": 1.0}}}).search  # fmt: skip
+        with pytest.raises(ValueError) as e:
+            run_trials(Needle(), "greedy", [3], s, 10)
+        assert str(e.value) == (
+            "search method greedy: trial 3 asked for 11 evaluations with 10 left of its "
+            "budget of 10"
+        )
+        logs = run_trials(Needle(), "diagonal", [0, 1], s, 10)
+        assert [lg.used for lg in logs] == [10.0, 10.0]
+    finally:
+        unregister("greedy")

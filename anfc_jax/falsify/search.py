@@ -166,6 +166,7 @@ class Trials:
         box (its dim and gradient_mask), ``forward(U)`` and ``value_and_grad(U)``).
       logs: one `TrialLog` per trial, in the group's order. rngs: their random generators.
       budget: simulation-equivalents per trial. grad_cost: the cost of one value-and-grad.
+      method: the method's name (for messages).
     """
 
     ev: Any
@@ -173,6 +174,7 @@ class Trials:
     rngs: list[np.random.Generator]
     budget: int
     grad_cost: float
+    method: str = "?"
 
     @property
     def dim(self) -> int:
@@ -185,7 +187,23 @@ class Trials:
 
     def forward(self, asks: list[np.ndarray], phase: str) -> list[np.ndarray]:
         """Evaluate each trial's points (a list, one (n_i, d) array per trial, n_i within its
-        room) in one call; log them under `phase`; return each trial's rho."""
+        room) in one call; log them under `phase`; return each trial's rho.
+
+        Raises:
+          ValueError: if the list does not hold one array per trial, or a trial's points
+            exceed what is left of its budget.
+        """
+        if len(asks) != len(self.logs):
+            raise ValueError(
+                f"search method {self.method}: forward got {len(asks)} arrays of points for "
+                f"{len(self.logs)} trials (one per trial, possibly empty)"
+            )
+        for log, a in zip(self.logs, asks, strict=True):
+            if len(a) > self.room(log):
+                raise ValueError(
+                    f"search method {self.method}: trial {log.trial} asked for {len(a)} "
+                    f"evaluations with {self.room(log)} left of its budget of {self.budget}"
+                )
         return forward_round(self.ev, self.logs, asks, phase)
 
     def drive(self, agents: Sequence[Agent], phase: str) -> None:
@@ -199,7 +217,7 @@ def run_trials(ev: Any, method: str, trials: list[int], s: SearchSettings, budge
     m = registry.get(method)
     logs = [TrialLog(t) for t in trials]
     rngs = [trial_rng(s.seed, t, method) for t in trials]
-    m.run(Trials(ev, logs, rngs, budget, s.grad_cost), s.of(method))
+    m.run(Trials(ev, logs, rngs, budget, s.grad_cost, method), s.of(method))
     return logs
 
 

@@ -153,6 +153,7 @@ def write_table(rows: list[dict[str, Any]], out: Path) -> None:
 def write_figures(trajs: dict[str, Trajectory], cases: tuple[str, ...], out: Path) -> None:
     """One 3x3 PNG per case and controller (named CASE_LABEL.png, the label made safe for a
     file name), and one comparison PNG per case."""
+    # loaded here: the compare package is loaded by `anfc compare`, not by `anfc paper`'s import
     from anfc_jax.compare.run import file_label
 
     fig_dir = out / "figures"

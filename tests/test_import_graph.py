@@ -6,7 +6,8 @@ to each module of the package it imports, at module level or inside a function o
 relative imports resolved. ``from P import n`` is an edge to the module ``P.n`` where that is a
 module, else to ``P``; importing ``P.Q`` is not counted as an edge to its parent package ``P``
 (Python runs ``P/__init__.py`` first, but a package's ``__init__`` importing its own modules
-would otherwise make every package a cycle).
+would otherwise make every package a cycle). Imports under ``if TYPE_CHECKING:`` are for type
+checkers only (Python never runs them) and are not edges.
 """
 
 from __future__ import annotations
@@ -72,11 +73,14 @@ def import_graph(root: Path = ROOT, package: str = PACKAGE
         tree = ast.parse(source)
         lines = source.splitlines()
         local = set()
+        typing_only = set()
         for f in ast.walk(tree):
             if isinstance(f, ast.FunctionDef | ast.AsyncFunctionDef):
                 local.update(id(n) for n in ast.walk(f))
+            if isinstance(f, ast.If) and "TYPE_CHECKING" in ast.unparse(f.test):
+                typing_only.update(id(n) for stmt in f.body for n in ast.walk(stmt))
         for node in ast.walk(tree):
-            if not isinstance(node, ast.Import | ast.ImportFrom):
+            if not isinstance(node, ast.Import | ast.ImportFrom) or id(node) in typing_only:
                 continue
             targets = _targets(node, name, is_pkg, known)
             edges[name].update(targets)
@@ -176,3 +180,9 @@ def test_the_checks_catch_a_cycle_and_an_unexplained_import(tmp_path):
     assert unexplained == [("pkg.b", 2, "pkg.sub.c")]
     (pkg / "sub" / "c.py").write_text("x = 1\n")
     assert cycles(import_graph(tmp_path, "pkg")[0]) == []
+    # an import for type checkers only is no edge; the same import at run time is
+    typed = "from typing import TYPE_CHECKING\n\nif TYPE_CHECKING:\n    from pkg import a\n"
+    (pkg / "sub" / "c.py").write_text(typed)
+    assert cycles(import_graph(tmp_path, "pkg")[0]) == []
+    (pkg / "sub" / "c.py").write_text(typed.replace("if TYPE_CHECKING:\n    ", ""))
+    assert cycles(import_graph(tmp_path, "pkg")[0]) != []

@@ -99,7 +99,8 @@ def _print_summary(out: Path, table: object) -> None:
 
 
 def _run_report(args: argparse.Namespace) -> int:
-    from anfc_jax.experiment import check_int  # loaded when the subcommand runs, as above
+    # loaded when the subcommand runs, as above
+    from anfc_jax.experiment import check_int
     from anfc_jax.sweep.report import write_report
 
     try:

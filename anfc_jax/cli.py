@@ -10,7 +10,7 @@ import os
 import sys
 from pathlib import Path
 
-from anfc_jax import export_cache, xla_flags
+from anfc_jax import export_cache, run_dir, xla_flags
 
 # Modules that provide subcommands, in the order `anfc --help` lists them.
 SUBCOMMAND_MODULES = (
@@ -68,11 +68,12 @@ def configure_host_devices(n: int) -> bool:
 
 def add_run_arguments(p: argparse.ArgumentParser, *, config: str, resume: str, example: str
                       ) -> None:  # fmt: skip
-    """The arguments every config-driven subcommand shares: CONFIG, --out, --resume, --quiet
-    and repeatable --set KEY=VALUE overrides."""
+    """The arguments every config-driven subcommand shares: CONFIG, --out, --resume,
+    --overwrite, --quiet and repeatable --set KEY=VALUE overrides."""
     p.add_argument("config", type=Path, help=config)
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--resume", action="store_true", help=resume)
+    run_dir.add_overwrite_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--set",
@@ -153,6 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `anfc` console script."""
     args = build_parser().parse_args(argv)
+    run_dir.set_command_line(["anfc", *(sys.argv[1:] if argv is None else argv)])
     if args.host_devices is not None and args.host_devices < 1:
         raise SystemExit(f"anfc: error: --host-devices = {args.host_devices}: allowed >= 1")
     n_host = args.host_devices

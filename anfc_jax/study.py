@@ -19,6 +19,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from anfc_jax import run_dir
 from anfc_jax.controllers import Gains, registry
 from anfc_jax.gains_io import load_gains
 from anfc_jax.jsonio import dump_json
@@ -80,17 +81,19 @@ def run_paper_study(
     seed: int = 0,
     figures: bool = True,
     verbose: bool = True,
+    overwrite: bool = False,
 ) -> tuple[list[dict[str, Any]], dict[str, Trajectory]]:
-    """Run the study; returns (metrics rows, {controller label: batched Trajectory})."""
+    """Run the study; returns (metrics rows, {controller label: batched Trajectory}).
+
+    `out_dir` must be new, empty or hold a paper study, which is refused unless `overwrite`
+    (then deleted first); see `anfc_jax.run_dir.claim`.
+    """
     for c in cases:
         paper_scenario(c)  # validates the name
     table = resolve_controllers(controllers, gains)
     out = None if out_dir is None else Path(out_dir)
     if out is not None:  # before the simulations: a directory that cannot be made fails fast
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise OSError(f"--out {out}: cannot create the directory ({e.strerror or e})") from e
+        run_dir.claim(out, "paper", overwrite=overwrite)
     batch = stack_scenarios([paper_scenario(c) for c in cases])
     key = jax.random.PRNGKey(seed)
     rows: list[dict[str, Any]] = []
@@ -170,6 +173,7 @@ def _run(args: argparse.Namespace) -> int:
     gains = load_gains(args.gains) if args.gains else None
     args.controllers = [c for item in args.controllers for c in item.split(",") if c]
     resolve_controllers(tuple(args.controllers), gains)  # a bad label fails before any output
+    run_dir.check(args.out, "paper", overwrite=args.overwrite)  # and a taken --out
     print(
         f"anfc paper: {len(args.cases)} cases x {len(args.controllers)} controllers -> {args.out}"
     )
@@ -185,6 +189,7 @@ def _run(args: argparse.Namespace) -> int:
         dtype=args.dtype,
         seed=args.seed,
         figures=not args.no_figures,
+        overwrite=args.overwrite,
     )
     print(format_table(rows))
     print(f"wrote {args.out}/metrics.csv, metrics.json" + ("" if args.no_figures else ", figures/"))
@@ -255,4 +260,5 @@ def register(sub: Any) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the sensor noise")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    run_dir.add_overwrite_argument(p)
     p.set_defaults(run=_run)

@@ -1,4 +1,5 @@
-"""`anfc compare --out DIR [--controllers LIST] [--parts paper,mc,worst] ...`."""
+"""`anfc compare --out DIR [--resume | --overwrite] [--controllers LIST] [--parts paper,mc,worst]
+...`."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from anfc_jax import run_dir
 from anfc_jax.compare.entries import default_specs, known_controllers, parse_entries
 from anfc_jax.scenario import PAPER_CASES
 
@@ -88,6 +90,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="continue the comparison in DIR: finished results are not recomputed",
     )
+    run_dir.add_overwrite_argument(p)
     p.add_argument("--quiet", action="store_true", help="no progress lines or bars")
     p.add_argument(
         "--set",
@@ -166,11 +169,12 @@ def _run(args: argparse.Namespace) -> int:
             "trials": args.trials,
             "overrides": list(args.overrides),
         }
+        run_dir.check(args.out, "compare", resume=args.resume, overwrite=args.overwrite)
         if not args.quiet:
             print(f"compare: {', '.join(e.label for e in entries)}; parts "
                   f"{', '.join(p.name for p in parts)} -> {args.out}", file=sys.stderr)  # fmt: skip
         run_compare(entries, parts, args.out, work=args.work, resume=args.resume,
-                    quiet=args.quiet, settings=settings)  # fmt: skip
+                    quiet=args.quiet, settings=settings, overwrite=args.overwrite)  # fmt: skip
     except (ValueError, ImportError) as e:
         print(f"anfc compare: error: {e}", file=sys.stderr)
         return 2

@@ -2,6 +2,7 @@
 
 Layout of the output directory::
 
+    anfc-run.json            says that DIR holds a comparison (`anfc_jax.run_dir`)
     manifest.json            what was asked: entries, parts and their settings
     parts/PART/LABEL.json    one finished (entry, part): {"label", "key", "result"}
     work/PART/LABEL/         the sweep / falsify run behind it (resumable on its own)
@@ -23,6 +24,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from anfc_jax import run_dir
 from anfc_jax.compare.entries import Entry
 from anfc_jax.compare.report import write_outputs
 from anfc_jax.jsonio import to_strict
@@ -40,15 +42,10 @@ def file_label(label: str) -> str:
     return f"{safe}-{hashlib.sha256(label.encode()).hexdigest()[:6]}"
 
 
-def _prepare_dir(out: Path, resume: bool) -> None:
+def _prepare_dir(out: Path, resume: bool, overwrite: bool) -> None:
     if resume and not out.is_dir():
         raise ValueError(f"--resume: {out} does not exist (nothing to resume)")
-    if not resume and out.exists() and any(out.iterdir()):
-        raise ValueError(
-            f"{out} is not empty: pass --resume to continue the comparison there, or choose a "
-            "new --out"
-        )
-    out.mkdir(parents=True, exist_ok=True)
+    run_dir.claim(out, "compare", resume=resume, overwrite=overwrite)
 
 
 def _stored(path: Path, key: dict[str, Any]) -> dict[str, Any] | None:
@@ -77,25 +74,29 @@ def run_compare(
     quiet: bool = True,
     settings: dict[str, Any] | None = None,
     on_result: Callable[[str, str], None] | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Run every part for every entry into `out` and write results.json, table.md, figures.
 
     Args:
       entries: the controllers (see `anfc_jax.compare.entries.parse_entries`).
       parts: the parts to run, in order (see `anfc_jax.compare.parts`).
-      out: the output directory (new or empty, unless resuming).
+      out: the output directory (new or empty, unless resuming; a directory of another
+        command is refused: `anfc_jax.run_dir.claim`).
       work: where the sweeps and searches behind the parts run (default ``out/work``).
       resume: continue in `out`: stored results are read back, not computed again.
       quiet: no progress lines or bars.
       settings: recorded as they are in the manifest and results.json.
       on_result: called as on_result(part, label) after each result is computed (not when it
         is read back).
+      overwrite: replace the comparison in `out`, and the sweeps and searches of its parts in
+        `work` (each deleted before it runs again).
 
     Returns:
       The results, as written to results.json (non-finite numbers as None).
     """
     out = Path(out)
-    _prepare_dir(out, resume)
+    _prepare_dir(out, resume, overwrite)
     work = out / "work" if work is None else Path(work)
     labels = [e.label for e in entries]
     manifest = {"entries": labels, "parts": [p.name for p in parts], "settings": settings or {}}
@@ -108,7 +109,10 @@ def run_compare(
         path = out / "parts" / part.name / f"{file_label(entry.label)}.json"
         res = _stored(path, key) if resume else None
         if res is None:
-            res = part.run(entry, work / part.name / file_label(entry.label), resume, quiet)
+            part_work = work / part.name / file_label(entry.label)
+            if overwrite:
+                run_dir.discard(part_work)
+            res = part.run(entry, part_work, resume, quiet)
             write_json(path, {"label": entry.label, "key": key, "result": res})
             res = json.loads(path.read_text())["result"]
             computed += 1

@@ -1,5 +1,5 @@
-"""`anfc falsify CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...] [--margin |
---probability]`.
+"""`anfc falsify CONFIG --out DIR [--resume | --overwrite] [--quiet] [--set KEY=VALUE ...]
+[--margin | --probability]`.
 
 Multi-process: add ``--coordinator HOST:PORT --num-processes P --process-id p`` on each
 process (or ``--distributed``), as for `anfc sweep`; see `anfc_jax.falsify.run`.
@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from anfc_jax import run_dir
 from anfc_jax.cli import add_distributed_arguments, add_run_arguments, init_distributed
 
 EXAMPLE = """example:
@@ -85,17 +86,15 @@ def _run(args: argparse.Namespace) -> int:
                 raise ValueError(
                     "--margin runs in one process: drop --coordinator/--num-processes/--distributed"
                 )
-
-            if (args.out / "margin.json").exists() and not args.resume:
-                raise ValueError(
-                    f"{args.out} already holds a margin: pass --resume to compute it again, "
-                    "or choose a new --out"
-                )
+            # a margin is not resumable: --resume computes it again in place
+            run_dir.claim(args.out, "margin", resume=args.resume, overwrite=args.overwrite)
             res = robustness_margin(cfg, args.out, quiet=args.quiet)
         else:
             from anfc_jax.falsify.run import find_worst
 
-            summary = find_worst(cfg, args.out, resume=args.resume, quiet=args.quiet)
+            summary = find_worst(
+                cfg, args.out, resume=args.resume, quiet=args.quiet, overwrite=args.overwrite
+            )
     except (ValueError, ImportError) as e:
         print(f"anfc falsify: error: {e}", file=sys.stderr)
         return 2
@@ -134,14 +133,10 @@ def _probability(args: argparse.Namespace, cfg: object) -> int:
             "--probability runs in one process: drop --coordinator/--num-processes/--distributed"
         )
     path = args.out / "probability.json"
-    if path.exists() and not args.resume:
-        raise ValueError(
-            f"{args.out} already holds a probability: pass --resume to compute it again, "
-            "or choose a new --out"
-        )
+    # an estimate is not resumable: --resume computes it again in place
+    run_dir.claim(args.out, "probability", resume=args.resume, overwrite=args.overwrite)
     s = cfg.search
     res = failure_probability(cfg, n=s.subset_n, p0=s.subset_p0, runs=s.trials, seed=s.seed)
-    args.out.mkdir(parents=True, exist_ok=True)
     dump_json(path, {
         "method": "subset simulation on the spec margin rho (failure: rho < 0)",
         "samples_per_level": s.subset_n, "level_probability": s.subset_p0, "runs": s.trials,

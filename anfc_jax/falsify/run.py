@@ -30,6 +30,7 @@ import jax
 import numpy as np
 
 import anfc_jax
+from anfc_jax import run_dir
 from anfc_jax.experiment import progress
 from anfc_jax.falsify.box import Box
 from anfc_jax.falsify.config import FalsifyConfig, load_config
@@ -125,6 +126,7 @@ def find_worst(
     on_group: Callable[[str, int], None] | None = None,
     manifest_timeout_s: float = 600.0,
     wait_timeout_s: float | None = 3600.0,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Search the config's box for the plants that violate the spec worst, with every method.
 
@@ -132,7 +134,8 @@ def find_worst(
       config: a TOML path, a config dict (see `anfc_jax.falsify.config`) or a loaded config.
       out_dir: the output directory (new or empty, unless resuming; see
         `anfc_jax.falsify.store`).
-      resume: continue the search in `out_dir` (refused if its config differs).
+      resume: continue the search in `out_dir` (refused if its config differs); a group file
+        that cannot be read (torn from outside) is run again, with a warning.
       overrides: ``KEY=VALUE`` strings (ignored when `config` is already loaded).
       quiet: no progress bar (also off when stderr is not a terminal).
       witnesses: re-simulate each method's worst plant with its time series and plot it.
@@ -140,6 +143,8 @@ def find_worst(
       manifest_timeout_s: (processes > 0) how long to wait for process 0's manifest.
       wait_timeout_s: (process 0 of several) how long to wait without a new group from the
         other processes before giving up (None: wait on).
+      overwrite: replace the search already in `out_dir` (one process only); a directory of
+        another command is refused whatever the flags (`anfc_jax.run_dir.claim`).
 
     Returns:
       The summary (also in ``summary.json``): per method ``falsification_rate`` (fraction of
@@ -162,8 +167,12 @@ def find_worst(
             f"--resume: {store.root} holds no search to resume (no {MANIFEST}): drop --resume "
             "to start one"
         )
-    ev = make_evaluator(cfg)
     process, n_processes = jax.process_index(), jax.process_count()
+    if overwrite and n_processes > 1:
+        raise ValueError("--overwrite runs in one process: empty --out first, or choose another")
+    if process == 0:  # before anything compiles: another command's directory is refused
+        run_dir.claim(out_dir, "falsify", resume=resume, overwrite=overwrite)
+    ev = make_evaluator(cfg)
     if process == 0:
         resumed = store.create(
             cfg, resume, {"package_version": anfc_jax.__version__, "jax_version": jax.__version__}
@@ -171,9 +180,11 @@ def find_worst(
     else:
         store.wait_manifest(cfg, manifest_timeout_s)
         resumed = resume
-    done = store.done()
     groups = _groups(cfg)
     mine = [grp for i, grp in enumerate(groups) if i % n_processes == process]
+    if resumed:
+        store.drop_unreadable([(m, g) for m, g, _ in mine])
+    done = store.done()
     budget = cfg.search.budget
     total = sum(len(t) for _, _, t in mine) * budget
     finished = sum(len(t) for m, g, t in mine if (m, g) in done) * budget

@@ -2,6 +2,7 @@
 
 Layout of DIR::
 
+    anfc-run.json                 says that DIR holds a search (`anfc_jax.run_dir`)
     manifest.json                 config (canonical), its sha256, overrides, versions; first
     groups/<method>-<g>.parquet   the evaluations of one group of trials (the resume unit)
     evaluations.parquet           every evaluation, sorted by (method order, trial, index)
@@ -12,13 +13,16 @@ Layout of DIR::
     margin.json, margin/          (with --margin) the robustness margin and its witness
 
 Files are written atomically (`anfc_jax.atomic.atomic_file`): a group file that exists
-is complete, which is all `--resume` needs.
+is complete, which is all `--resume` needs; one torn from outside is named in a warning and
+run again (`FalsifyStore.drop_unreadable`). ``anfc-run.json`` says the directory holds a search
+(`anfc_jax.run_dir`).
 """
 
 from __future__ import annotations
 
 import json
 import re
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -26,9 +30,11 @@ from typing import Any
 import numpy as np
 
 from anfc_jax.falsify.config import FalsifyConfig
+from anfc_jax.run_dir import MARKER as RUN_MARKER
 from anfc_jax.sweep.store import (
     check_same_config,
     read_table,
+    unreadable,
     wait_manifest,
     write_json,
     write_table,
@@ -69,7 +75,9 @@ class FalsifyStore:
             **versions,
         }
         if not path.is_file():
-            if self.root.exists() and any(self.root.iterdir()):
+            if self.root.exists() and any(
+                p.name != RUN_MARKER and not p.name.startswith(".tmp") for p in self.root.iterdir()
+            ):
                 raise ValueError(
                     f"{self.root} is not empty and holds no search manifest: choose a new --out"
                 )
@@ -93,6 +101,21 @@ class FalsifyStore:
             if m:
                 out.add((m.group(1), int(m.group(2))))
         return out
+
+    def drop_unreadable(self, groups: list[tuple[str, int]]) -> list[tuple[str, int]]:
+        """Delete the files of these groups that exist but cannot be read (torn from outside),
+        each with a one-line warning on stderr, so that they run again; returns them."""
+        done = self.done()
+        dropped = []
+        for method, g in groups:
+            path = self.group_path(method, g)
+            why = unreadable(path) if (method, g) in done else None
+            if why is not None:
+                print(f"anfc falsify: warning: {path} cannot be read ({why}): running group {g} "
+                      f"of {method} again", file=sys.stderr)  # fmt: skip
+                path.unlink()
+                dropped.append((method, g))
+        return dropped
 
     def write_group(self, method: str, g: int, table: dict[str, np.ndarray]) -> None:
         write_table(self.group_path(method, g), table, "parquet")

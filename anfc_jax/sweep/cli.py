@@ -65,7 +65,12 @@ def _run_sweep(args: argparse.Namespace) -> int:
         if cfg.dtype == "float64":
             jax.config.update("jax_enable_x64", True)
         table = run_sweep(
-            args.config, args.out, resume=args.resume, overrides=args.overrides, quiet=args.quiet
+            args.config,
+            args.out,
+            resume=args.resume,
+            overrides=args.overrides,
+            quiet=args.quiet,
+            overwrite=args.overwrite,
         )
     except (ValueError, ImportError) as e:
         print(f"anfc sweep: error: {e}", file=sys.stderr)

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from anfc_jax import run_dir
 from anfc_jax.atomic import atomic_file
 from anfc_jax.gains_io import gains_from_dict
 from anfc_jax.jsonio import nan_for_null
@@ -43,8 +44,14 @@ N_BINS = 10
 
 
 def load_results(out_dir: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """(manifest, results table) of a finished sweep directory."""
+    """(manifest, results table) of a finished sweep directory.
+
+    Raises:
+      ValueError: if the directory holds no sweep (another command's run: naming the command
+        that reads it, `anfc_jax.run_dir.require`), or its sweep has not finished.
+    """
     root = Path(out_dir)
+    run_dir.require(root, "sweep", "anfc report")
     mpath = root / "manifest.json"
     if not mpath.is_file():
         raise ValueError(f"{root} holds no sweep (no manifest.json)")

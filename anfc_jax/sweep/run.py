@@ -32,7 +32,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from anfc_jax import __version__
+from anfc_jax import __version__, run_dir
 from anfc_jax._pytree import cast_floats
 from anfc_jax.experiment import progress
 from anfc_jax.metrics import METRIC_NAMES
@@ -165,16 +165,21 @@ def run_sweep(
     overrides: Iterable[str] = (),
     quiet: bool = True,
     manifest_timeout_s: float = 600.0,
+    overwrite: bool = False,
 ) -> Any:
     """Run (or resume) a sweep into `out_dir` and return its results table.
 
     Args:
       config: a TOML path or a config dict (see `anfc_jax.sweep.config`).
       out_dir: the output directory (created; must be new or empty unless resuming).
-      resume: continue the sweep already in `out_dir` (refused if its config differs).
+      resume: continue the sweep already in `out_dir` (refused if its config differs); a chunk
+        file that cannot be read (torn from outside) is computed again, with a warning.
       overrides: ``KEY=VALUE`` strings applied to the config and recorded in the manifest.
       quiet: no progress bar (it is also off when stderr is not a terminal).
       manifest_timeout_s: (processes > 0) how long to wait for process 0's manifest.
+      overwrite: replace the sweep already in `out_dir` (one process only). A directory of
+        another command, or not empty without a run, is refused whatever the flags (see
+        `anfc_jax.run_dir.claim`).
 
     Returns:
       One row per (controller, scenario): index, controller, the space's values, every metric
@@ -192,12 +197,17 @@ def run_sweep(
     plan = _Plan(cfg)
     store = SweepStore(out_dir, cfg.format)
     manifest = manifest_for(cfg, __version__, jax.__version__)
+    if overwrite and plan.n_processes > 1:
+        raise ValueError("--overwrite runs in one process: empty --out first, or choose another")
     if plan.process == 0:
+        run_dir.claim(out_dir, "sweep", resume=resume, overwrite=overwrite)
         resumed = store.create(manifest, resume)
     else:
         store.wait_manifest(cfg.canonical, manifest_timeout_s, time.sleep)
         resumed = resume
     store.clean_temp(plan.process)
+    if resumed:
+        store.drop_unreadable(plan.mine)
     todo = [c for c in plan.mine if c not in store.done_chunks()]
     mine_rows = sum(_chunk_indices(cfg, c, plan.batch)[1] for c in plan.mine)
     todo_rows = sum(_chunk_indices(cfg, c, plan.batch)[1] for c in todo)

@@ -2,6 +2,7 @@
 
 Layout of DIR::
 
+    anfc-run.json            says that DIR holds a sweep (`anfc_jax.run_dir`)
     manifest.json            config (canonical), its sha256, overrides, versions; written first
     chunks/chunk-000042.parquet   rows of chunk 42 (every controller), one file per chunk
     results.parquet          every row, sorted by (controller order, index); at the end
@@ -11,8 +12,11 @@ Layout of DIR::
 
 Every file is written atomically (`anfc_jax.atomic.atomic_file`), so a crash or kill -9 leaves
 either the old file or the new one, never a torn one. A chunk file that exists is
-complete, which is all `--resume` needs. Tables are Parquet (pyarrow, the "sweep" extra) or NPZ
-(numpy, no pickle); both read without this package (`pandas.read_parquet`, `numpy.load`).
+complete, which is all `--resume` needs; one torn from outside (truncated, say) is found on
+resume (`drop_unreadable`), named in a warning, and computed again. The directory is claimed
+through `anfc_jax.run_dir` (its marker ``anfc-run.json`` says it holds a sweep). Tables are
+Parquet (pyarrow, the "sweep" extra) or NPZ (numpy, no pickle); both read without this
+package (`pandas.read_parquet`, `numpy.load`).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import json
 import re
 import sys
 import time
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -30,6 +35,7 @@ import numpy as np
 
 from anfc_jax.atomic import atomic_file
 from anfc_jax.jsonio import dump_json
+from anfc_jax.run_dir import MARKER as RUN_MARKER
 from anfc_jax.sweep.config import SweepConfig, config_hash, diff_keys
 
 MANIFEST = "manifest.json"
@@ -68,13 +74,39 @@ def write_table(path: Path, table: dict[str, np.ndarray], fmt: str, tag: str = "
 
 
 def read_table(path: Path) -> dict[str, np.ndarray]:
-    """Read a table written by `write_table` into numpy columns."""
-    if path.suffix == ".parquet":
-        pq = require_pyarrow()
-        t = pq.read_table(path)
-        return {name: _column(t.column(name)) for name in t.column_names}
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    """Read a table written by `write_table` into numpy columns.
+
+    Raises:
+      ValueError: naming the file, if it is not a complete Parquet / NPZ table.
+    """
+    try:
+        if path.suffix == ".parquet":
+            pq = require_pyarrow()
+            t = pq.read_table(path)
+            return {name: _column(t.column(name)) for name in t.column_names}
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(
+            f"{path} is not a complete {path.suffix[1:]} table ({e}): delete it and run again "
+            "with --resume to write it again"
+        ) from None
+
+
+def unreadable(path: Path) -> str | None:
+    """Why the table file at `path` cannot be read (truncated, not a table), or None if its
+    footer (Parquet) or central directory (NPZ) reads, which a truncated file's does not."""
+    try:
+        if path.suffix == ".parquet":
+            require_pyarrow().read_metadata(path)
+        else:
+            with zipfile.ZipFile(path) as z:
+                z.namelist()
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        return str(e) or type(e).__name__
+    return None
 
 
 def _column(col: Any) -> np.ndarray:
@@ -126,7 +158,9 @@ class SweepStore:
         """
         old = self.read_manifest()
         if old is None:
-            if self.root.exists() and any(self.root.iterdir()):
+            if self.root.exists() and any(
+                p.name != RUN_MARKER and not p.name.startswith(".tmp") for p in self.root.iterdir()
+            ):
                 raise ValueError(
                     f"{self.root} is not empty and holds no sweep manifest: choose a new --out"
                 )
@@ -156,6 +190,22 @@ class SweepStore:
             if m and m.group(2) == self.fmt:
                 out.add(int(m.group(1)))
         return out
+
+    def drop_unreadable(self, chunks: list[int], command: str = "anfc sweep") -> list[int]:
+        """Delete the files of these chunks that exist but cannot be read (torn from outside),
+        each with a one-line warning on stderr, so that they are computed again; returns
+        their indices."""
+        done = self.done_chunks()
+        dropped = []
+        for c in chunks:
+            path = self.chunk_path(c)
+            why = unreadable(path) if c in done else None
+            if why is not None:
+                print(f"{command}: warning: {path} cannot be read ({why}): running chunk {c} "
+                      "again", file=sys.stderr)  # fmt: skip
+                path.unlink()
+                dropped.append(c)
+        return dropped
 
     def clean_temp(self, process: int) -> None:
         """Remove this process's temporary files left by a crash (process 0: also the rest)."""

@@ -1,4 +1,4 @@
-"""`anfc tune CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...]`."""
+"""`anfc tune CONFIG --out DIR [--resume | --overwrite] [--quiet] [--set KEY=VALUE ...]`."""
 
 from __future__ import annotations
 
@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
             quiet=args.quiet,
             overrides=args.overrides,
             evaluate=not args.no_evaluate,
+            overwrite=args.overwrite,
         )
     except ValueError as e:
         print(f"anfc tune: error: {e}", file=sys.stderr)

@@ -4,7 +4,7 @@ Output directory: ``manifest.json`` (resolved config, its hash, overrides, packa
 ``checkpoint.npz`` (tuner state, for ``resume``), ``history.csv`` (one row per step),
 ``tuned_gains.json`` (`anfc_jax.gains_io` format: `anfc paper --gains FILE` reads it),
 ``evaluation.csv`` / ``evaluation.md`` / ``paper_cases.csv`` and ``loss_curve.png`` /
-``gains_history.png``.
+``gains_history.png``; ``anfc-run.json`` says it holds a tuning run (`anfc_jax.run_dir`).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 import anfc_jax
+from anfc_jax import run_dir
 from anfc_jax.controllers import Gains
 from anfc_jax.gains_io import save_gains
 from anfc_jax.jsonio import dump_json
@@ -41,8 +42,12 @@ def run_tuning(
     quiet: bool = False,
     overrides: list[str] | None = None,
     evaluate: bool = True,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Tune, save the tuned gains and, unless `evaluate` is False, evaluate them.
+
+    `out` must be new, empty or hold a tuning run: that run is continued with `resume`,
+    replaced with `overwrite`, and refused without either (`anfc_jax.run_dir.claim`).
 
     Returns:
       {"gains": tuned gains, "state": final TunerState, "evaluation": summary rows,
@@ -50,12 +55,13 @@ def run_tuning(
     """
     cfg = config if isinstance(config, TuneConfig) else load_config(config, overrides)
     out = Path(out)
-    if resume and not (out / CHECKPOINT).is_file():
+    found = run_dir.describe(out)
+    if resume and (found is None or found.kind == "tune") and not (out / CHECKPOINT).is_file():
         raise ValueError(
             f"--resume: {out} holds no tuning run to resume (no {CHECKPOINT}): drop --resume "
             "to start one"
         )
-    out.mkdir(parents=True, exist_ok=True)
+    run_dir.claim(out, "tune", resume=resume, overwrite=overwrite)  # another kind: refused
     manifest = {
         "config": cfg.raw,
         "config_hash": cfg.hash,

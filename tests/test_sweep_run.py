@@ -14,7 +14,7 @@ import pytest
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.sweep.report import write_report
 from anfc_jax.sweep.run import run_sweep
-from anfc_jax.sweep.store import read_table
+from anfc_jax.sweep.store import read_table, unreadable, write_table
 
 SPACE = {
     "surface.stiffness": {"dist": "uniform", "low": 2000.0, "high": 20000.0},
@@ -69,6 +69,7 @@ def test_table_has_every_row_once_with_params_and_metrics(baseline):
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["config"]["n"] == 24 and len(manifest["config_hash"]) == 64
     assert manifest["package_version"] and manifest["jax_version"]
+    assert json.loads((out / "anfc-run.json").read_text())["kind"] == "sweep"
     # success is "not diverged and below both default thresholds"
     ok = (~df["diverged"]) & (df["rms_force_error"] < 1.0) & (df["rms_position_error"] < 0.01)
     assert (ok == df["success"]).all()
@@ -123,6 +124,35 @@ def test_existing_directory_needs_resume_and_the_same_config(baseline, tmp_path)
     (tmp_path / "junk").write_text("x")
     with pytest.raises(ValueError, match="not empty"):
         run_sweep(BASE, tmp_path)
+
+
+def test_resume_runs_a_truncated_chunk_again_with_a_one_line_warning(tmp_path, capsys):
+    out = tmp_path / "torn"
+    run_sweep({**BASE, "n": 16}, out)  # two chunks, the module's compiled batch
+    ref = read_table(out / "results.parquet")
+    chunk = out / "chunks" / "chunk-000001.parquet"
+    data = chunk.read_bytes()
+    chunk.write_bytes(data[: len(data) // 2])  # torn from outside the atomic write
+    assert unreadable(chunk) is not None
+    capsys.readouterr()
+    run_sweep({**BASE, "n": 16}, out, resume=True)
+    warned = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(warned) == 1, warned
+    assert warned[0].startswith(f"anfc sweep: warning: {chunk} cannot be read (")
+    assert warned[0].endswith("): running chunk 1 again")
+    assert unreadable(chunk) is None
+    tables_equal(ref, read_table(out / "results.parquet"))
+
+
+@pytest.mark.parametrize("fmt", ["parquet", "npz"])
+def test_reading_a_truncated_table_names_the_file(tmp_path, fmt):
+    path = tmp_path / f"t.{fmt}"
+    write_table(path, {"a": np.arange(100.0)}, fmt)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match=rf"^{path} is not a complete {fmt} table \(.*\): "
+                       "delete it and run again with --resume"):  # fmt: skip
+        read_table(path)
 
 
 def test_report_renders_with_stats_plots_and_worst_series(baseline):

@@ -17,9 +17,10 @@ computes anything. `claim` reads what the directory holds and
 The marker is ``anfc-run.json``: ``{"kind", "command", "package_version", "created"`` (UTC,
 ISO 8601) ``, "argv"}`` (the command line when run through ``anfc``, else the calling
 program's ``sys.argv``), written atomically (`anfc_jax.jsonio.dump_json`). A directory
-written before the marker existed is recognised by the files of its kind (`Kind.files`), so
-old runs are protected too; resuming one adds the marker. `require` is the reader's side:
-``anfc report`` on a directory another command wrote says which command reads it.
+written before the marker existed is recognised by the files of its kind (a `Kind`'s
+``files``), so old runs are protected too; resuming one adds the marker. `require` is the
+reader's side: ``anfc report`` on a directory another command wrote says which command reads
+it.
 
 The kinds are an open set: a new command adds its `Kind` to `KINDS` (one `add_kind` call)
 and calls `claim` with its name.
@@ -113,7 +114,7 @@ class Found:
       kind: the kind's name (one this version may not know, from a newer marker), or None for
         files that are no run this package recognises.
       what, command: as in `Kind` (for an unknown kind, from its marker).
-      evidence: the file it was recognised by (the marker, or one of `Kind.files`).
+      evidence: the file it was recognised by (the marker, or one of its kind's ``files``).
       marker: the marker's content, None when there is none.
     """
 

@@ -107,7 +107,7 @@ def test_planted_failure_found_by_every_method(search):
         assert len(np.unique(ct)) <= CONFIG["falsify"]["starts"]
 
 
-def test_resumed_run_equals_uninterrupted(cfg, search, tmp_path):
+def test_resumed_run_equals_uninterrupted(cfg, search, tmp_path, capsys):
     out, _ = search
     seen = []
 
@@ -120,10 +120,18 @@ def test_resumed_run_equals_uninterrupted(cfg, search, tmp_path):
         find_worst(cfg, tmp_path / "r", witnesses=False, on_group=crash)
     with pytest.raises(ValueError, match="--resume"):
         find_worst(cfg, tmp_path / "r", witnesses=False)
+    # the first group's file torn from outside (truncated): resuming runs that group again
+    torn = tmp_path / "r" / "groups" / f"{seen[0][0]}-{seen[0][1]:04d}.parquet"
+    torn.write_bytes(torn.read_bytes()[:100])
+    capsys.readouterr()
     redone = []
     find_worst(cfg, tmp_path / "r", resume=True, witnesses=False,
                on_group=lambda m, g: redone.append((m, g)))  # fmt: skip
-    assert not set(redone) & set(seen), "a finished group was repeated"
+    assert set(redone) & set(seen) == {seen[0]}, "a finished group was repeated"
+    warned = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(warned) == 1, warned
+    assert warned[0].startswith(f"anfc falsify: warning: {torn} cannot be read (")
+    assert warned[0].endswith(f"running group {seen[0][1]} of {seen[0][0]} again"), warned
     a = read_table(out / "evaluations.parquet")
     b = read_table(tmp_path / "r" / "evaluations.parquet")
     assert a.keys() == b.keys()

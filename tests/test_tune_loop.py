@@ -67,6 +67,8 @@ def test_cli_writes_gains_tables_and_figures(cli_run, cfg):
     assert {r["plants"] for r in rows} == {"heldout", "paper_cases"}
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["config_hash"] == cfg.hash
+    marker = json.loads((out / "anfc-run.json").read_text())  # the directory says what it holds
+    assert marker["kind"] == "tune" and marker["argv"][:3] == ["anfc", "--no-cache", "tune"]
 
 
 def test_resume_after_crash_matches_uninterrupted_run(cli_run, cfg, tmp_path):

@@ -222,3 +222,16 @@ def test_a_marker_of_a_kind_this_version_does_not_know_is_named_from_the_marker(
         f"{d} holds an identify run (anfc-run.json, written by anfc identify); anfc compare "
         "writes its own directory: choose another --out"
     )
+
+
+@pytest.mark.parametrize("kind", ["sweep", "tune", "falsify", "compare"])
+def test_resume_into_another_commands_directory_names_it(tmp_path, capsys, kind):
+    d = tmp_path / "p"
+    before = write_legacy(d, "paper")
+    rc, err = run(capsys, [*COMMANDS[kind], "--resume", "--out", str(d)])
+    assert rc == 2
+    assert err.endswith(
+        f"error: {d} holds a paper study (metrics.json, written by anfc paper); "
+        f"{run_dir.KINDS[kind].command} writes its own directory: choose another --out"
+    ), err
+    assert snapshot(d) == before

@@ -162,12 +162,14 @@ def find_worst(
     t_start = time.perf_counter()
     cfg = config if isinstance(config, FalsifyConfig) else load_config(config, overrides)
     store = FalsifyStore(out_dir)
+    process, n_processes = jax.process_index(), jax.process_count()
+    if process == 0:  # another command's directory is named as such, before "nothing to resume"
+        run_dir.check(out_dir, "falsify", resume=resume, overwrite=overwrite)
     if resume and not (store.root / MANIFEST).is_file():
         raise ValueError(
             f"--resume: {store.root} holds no search to resume (no {MANIFEST}): drop --resume "
             "to start one"
         )
-    process, n_processes = jax.process_index(), jax.process_count()
     if overwrite and n_processes > 1:
         raise ValueError("--overwrite runs in one process: empty --out first, or choose another")
     if process == 0:  # before anything compiles: another command's directory is refused

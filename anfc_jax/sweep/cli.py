@@ -1,4 +1,5 @@
-"""`anfc sweep CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...]` and `anfc report DIR`.
+"""`anfc sweep CONFIG --out DIR [--resume | --overwrite] [--quiet] [--set KEY=VALUE ...]` and
+`anfc report DIR`.
 
 Multi-process: add ``--coordinator HOST:PORT --num-processes P --process-id p`` on each
 process (or ``--distributed`` to let `jax.distributed.initialize()` detect the cluster); see
@@ -51,12 +52,16 @@ def _run_sweep(args: argparse.Namespace) -> int:
     init_distributed(args)
     # the tool is imported when its subcommand runs: `anfc --help` and the other
     # subcommands do not load it
+    from anfc_jax import run_dir
     from anfc_jax.sweep.config import load_config
     from anfc_jax.sweep.run import run_sweep
     from anfc_jax.sweep.store import MANIFEST
 
     try:
         cfg = load_config(args.config, args.overrides)
+        if jax.process_index() == 0:  # (the others find process 0's run there)
+            # another command's directory is named as such, before "nothing to resume"
+            run_dir.check(args.out, "sweep", resume=args.resume, overwrite=args.overwrite)
         if args.resume and not (args.out / MANIFEST).is_file():
             raise ValueError(
                 f"--resume: {args.out} holds no sweep to resume (no {MANIFEST}): drop --resume "

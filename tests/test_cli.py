@@ -70,6 +70,20 @@ def test_paper_command_writes_table_and_figures(tmp_path, capsys):
     assert "mass_anfc.png" in figs and "nominal_comparison.png" in figs
     assert (out / "figures" / "mass_ctm.png").stat().st_size > 10_000
     assert "| mass | ctm |" in capsys.readouterr().out
+    assert json.loads((out / "anfc-run.json").read_text())["kind"] == "paper"
+    # a second study into the same --out is refused before it simulates; --overwrite replaces it
+    again = ["--no-cache", "paper", "--out", str(out), "--cases", "nominal", "mass",
+             "--controllers", "ctm", "--duration", "0.3", "--transient", "0.1",
+             "--no-figures"]  # fmt: skip
+    assert cli.main(again) == 2
+    captured = capsys.readouterr()
+    assert not captured.out and captured.err.strip() == (
+        f"anfc paper: error: {out} already holds a paper study (anfc-run.json, written by anfc "
+        "paper): pass --overwrite to replace it, or choose another --out"
+    )
+    assert cli.main([*again, "--overwrite"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["anfc-run.json", "metrics.csv", "metrics.json"]
+    assert [r["controller"] for r in json.loads((out / "metrics.json").read_text())] == ["ctm"] * 2
 
 
 def test_paper_command_rejects_bad_gains_file(tmp_path, capsys):

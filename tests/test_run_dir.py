@@ -235,3 +235,16 @@ def test_resume_into_another_commands_directory_names_it(tmp_path, capsys, kind)
         f"{run_dir.KINDS[kind].command} writes its own directory: choose another --out"
     ), err
     assert snapshot(d) == before
+
+
+def test_discard_deletes_a_run_and_refuses_other_files(tmp_path):
+    run = tmp_path / "work" / "mc"
+    write_legacy(run, "sweep")
+    run_dir.discard(run)
+    assert not run.exists()
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep me")
+    with pytest.raises(ValueError, match=rf"^{mine} is not empty and holds no anfc run"):
+        run_dir.discard(mine)
+    assert (mine / "notes.txt").read_text() == "keep me"

@@ -22,6 +22,16 @@ written before the marker existed is recognised by the files of its kind (a `Kin
 reader's side: ``anfc report`` on a directory another command wrote says which command reads
 it.
 
+`check` makes `claim`'s refusals without touching anything (for a command that prints
+before it runs); `discard` deletes a run's directory, never a directory of other files. With
+several processes (``anfc sweep`` / ``falsify`` under `jax.distributed`) process 0 claims the
+directory and the others find its run there; ``--overwrite`` is refused with more than one
+process. The library functions behind the commands claim their directories too
+(`anfc_jax.sweep.run_sweep`, `anfc_jax.tune.run_tuning`, `anfc_jax.falsify.find_worst`,
+`anfc_jax.compare.run_compare`, `anfc_jax.study.run_paper_study`), except those of
+``--margin`` and ``--probability`` (`anfc_jax.falsify.robustness_margin` and
+`anfc_jax.falsify.rare.failure_probability`): there the command claims it.
+
 The kinds are an open set: a new command adds its `Kind` to `KINDS` (one `add_kind` call)
 and calls `claim` with its name.
 """

@@ -47,6 +47,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from anfc_jax.jsonio import dump_json
+
 __all__ = [
     "KINDS",
     "MARKER",
@@ -224,8 +226,7 @@ def describe(root: str | Path) -> Found | None:
 
 
 def _write_marker(root: Path, kind: Kind) -> None:
-    import anfc_jax
-    from anfc_jax.jsonio import dump_json
+    import anfc_jax  # for its version, at call time: the package's __init__ is not loaded yet here
 
     dump_json(root / MARKER, {
         "kind": kind.name,

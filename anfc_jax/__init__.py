@@ -27,6 +27,7 @@ from anfc_jax.arm import (
     mass_matrix,
     potential_energy,
 )
+from anfc_jax.catalogue import WORLD_CASES, named_scenario
 from anfc_jax.controllers import (
     ANFC,
     CTM,
@@ -46,14 +47,7 @@ from anfc_jax.controllers import (
 )
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.paths import ForceProfile, PathSpec
-from anfc_jax.scenario import (
-    PAPER_CASES,
-    WORLD_CASES,
-    Scenario,
-    named_scenario,
-    paper_scenario,
-    stack_scenarios,
-)
+from anfc_jax.scenario import PAPER_CASES, Scenario, paper_scenario, stack_scenarios
 from anfc_jax.sensors import SensorModel
 from anfc_jax.sim import Trajectory, rollout, simulate, simulate_batch
 from anfc_jax.surface import SurfaceParams, normal_force, stiffness_estimate, stribeck_friction

@@ -1,9 +1,10 @@
-"""Frozen dataclasses registered as pytrees, and boundary validation helpers.
+"""Frozen dataclasses registered as pytrees, their array fields, and float casts.
 
-Every physical field is a JAX array so that `vmap` can batch it. Validation runs in plain
-Python on concrete values only (at construction, from the user's side of the boundary); when
-JAX rebuilds a dataclass from tracers or placeholders during a transformation, checks are
-skipped, so a traced value is never inspected.
+Every physical field is a JAX array so that `vmap` can batch it. Validation
+(`anfc_jax.validate`) runs in plain Python on concrete values only (at construction, from the
+user's side of the boundary); when JAX rebuilds a dataclass from tracers or placeholders during
+a transformation, ``__init__`` is bypassed, so a traced value is never inspected (`concrete`
+tells the two apart).
 """
 
 from __future__ import annotations
@@ -89,36 +90,6 @@ def concrete(v: Any) -> np.ndarray | None:
         return None
 
 
-def check_range(
-    owner: str,
-    name: str,
-    value: Any,
-    lo: float | None = None,
-    hi: float | None = None,
-    *,
-    lo_open: bool = False,
-    hi_open: bool = False,
-) -> None:
-    """Raise `ValueError` naming ``owner.name`` and the allowed range if a concrete value is out.
-
-    Works elementwise on batched fields. Non-finite values are always rejected.
-    """
-    a = concrete(value)
-    if a is None:
-        return
-    lo_ok = True if lo is None else (a > lo if lo_open else a >= lo)
-    hi_ok = True if hi is None else (a < hi if hi_open else a <= hi)
-    ok = np.isfinite(a) & lo_ok & hi_ok
-    if not np.all(ok):
-        bad = a[~ok] if a.ndim else a
-        lo_s = "-inf" if lo is None else f"{lo:g}"
-        hi_s = "inf" if hi is None else f"{hi:g}"
-        left = "(" if lo_open or lo is None else "["
-        right = ")" if hi_open or hi is None else "]"
-        rng = f"{left}{lo_s}, {hi_s}{right}"
-        raise ValueError(f"{owner}.{name} = {np.ravel(bad)[0]:g} is out of range: allowed {rng}")
-
-
 def cast_floats(tree: T, dtype: Any) -> T:
     """Cast every floating-point leaf of `tree` to `dtype`."""
 
@@ -143,45 +114,3 @@ def broadcast_channels(obj: object, owner: str, per_channel: dict[str, int]) -> 
                 f"{owner}.{name} has shape {jnp.shape(value)}: allowed a number or {n} values, "
                 "one per channel"
             )
-
-
-_NOT_NUMBERS = (str, bytes, bool, dict, set, type(None))
-
-
-def check_number_fields(owner: str, obj: object, models: tuple[str, ...] = ()) -> None:
-    """Raise `ValueError` naming ``owner.name`` for a data field that is not a number or an
-    array of numbers (a string, None, a bool, a nested model, a list of strings...); the
-    fields named in `models` hold nested models (see `check_instance`) and are skipped.
-
-    Called from ``__post_init__`` before `as_array_fields`; tracers and placeholders pass.
-    """
-    for f in dataclasses.fields(obj):
-        if f.metadata.get("static", False) or not f.init or f.name in models:
-            continue
-        v = getattr(obj, f.name)
-        if dataclasses.is_dataclass(v) or isinstance(v, _NOT_NUMBERS):
-            bad = type(v).__name__
-        elif isinstance(v, list | tuple | np.ndarray | np.generic | jax.Array) and not isinstance(
-            v, jax.core.Tracer
-        ):
-            try:
-                kind = np.asarray(v).dtype.kind
-            except (TypeError, ValueError):
-                kind = "O"
-            if kind in "iuf":
-                continue
-            bad = f"{type(v).__name__} of {'bools' if kind == 'b' else 'non-numbers'}"
-        else:
-            continue
-        raise ValueError(
-            f"{owner}.{f.name} has type {bad}: allowed a number or an array of numbers"
-        )
-
-
-def check_instance(owner: str, name: str, value: Any, cls: type) -> None:
-    """Raise `ValueError` naming ``owner.name`` unless `value` is a `cls` (a nested model)."""
-    if not isinstance(value, cls):
-        raise ValueError(
-            f"{owner}.{name} has type {type(value).__name__}: allowed {cls.__name__}(...), "
-            f"e.g. {cls.__name__}()"
-        )

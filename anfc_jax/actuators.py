@@ -32,14 +32,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from anfc_jax._pytree import (
-    as_array_fields,
-    check_number_fields,
-    check_range,
-    pytree_dataclass,
-    static_field,
-)
+from anfc_jax._pytree import as_array_fields, pytree_dataclass, static_field
 from anfc_jax.sensors import check_options, check_range_inf, check_steps, is_on, set_active
+from anfc_jax.validate import check_number_fields, check_range
 
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]

@@ -17,8 +17,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
+from anfc_jax._pytree import as_array_fields, pytree_dataclass
 from anfc_jax.trig import sincos
+from anfc_jax.validate import check_range
 
 Array = jax.Array
 

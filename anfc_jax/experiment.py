@@ -9,8 +9,9 @@ all three:
   (``space.surface.stiffness.high`` reaches ``[space] "surface.stiffness" = {...}``), and a
   number segment indexes an array of tables (``stages.0.steps``); VALUE is a TOML value, or a
   bare string when it does not parse as one;
-- the validators (`check_int`, `check_float`, `check_choice`, `check_bool`, `check_table`),
-  whose ValueError names the key and the allowed values;
+- the validators of config values (`anfc_jax.validate`: `check_int`, `check_float`,
+  `check_choice`, `check_bool`, `check_table`), whose ValueError names the key and the allowed
+  values;
 - the controller name and its gains, given as a preset name or a gains file
   (`resolve_controller`, `resolve_gains`). A relative gains path is looked up in the config
   file's directory, then in the current directory (a config given as a dict has only the
@@ -23,10 +24,9 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import math
 import sys
 import tomllib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -36,82 +36,6 @@ import numpy as np
 
 from anfc_jax.controllers import registry
 from anfc_jax.gains_io import load_gains
-
-# ------------------------------------------------------------------------------ validators
-
-
-def _num(x: float) -> str:
-    return str(x) if isinstance(x, int) else f"{x:g}"
-
-
-def _interval(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
-    if hi is None:
-        return f"> {_num(lo)}" if lo_open else f">= {_num(lo)}"
-    if lo is None:
-        return f"< {_num(hi)}" if hi_open else f"<= {_num(hi)}"
-    return f"in {'(' if lo_open else '['}{_num(lo)}, {_num(hi)}{')' if hi_open else ']'}"
-
-
-def check_int(key: str, v: Any, lo: int, hi: int | None = None) -> int:
-    """`v` if it is an integer in [lo, hi] (hi None: no upper bound), else a ValueError
-    naming `key` and the range."""
-    allowed = f"allowed an integer {_interval(lo, hi, False, False)}"
-    if not isinstance(v, int) or isinstance(v, bool):
-        raise ValueError(f"{key} = {v!r} is not an integer: {allowed}")
-    if v < lo or (hi is not None and v > hi):
-        raise ValueError(f"{key} = {v!r} is out of range: {allowed}")
-    return v
-
-
-def check_float(
-    key: str,
-    v: Any,
-    lo: float | None = None,
-    hi: float | None = None,
-    *,
-    lo_open: bool = False,
-    hi_open: bool = False,
-) -> float:
-    """`v` as a float if it is a finite number in the interval, else a ValueError naming
-    `key` and the interval (None: unbounded on that side; ``*_open``: that end excluded)."""
-    bounded = lo is not None or hi is not None
-    allowed = "allowed a " + (
-        f"number {_interval(lo, hi, lo_open, hi_open)}" if bounded else "finite number"
-    )
-    if not isinstance(v, int | float) or isinstance(v, bool):
-        raise ValueError(f"{key} = {v!r} is not a number: {allowed}")
-    ok = math.isfinite(v)
-    ok = ok and (lo is None or (v > lo if lo_open else v >= lo))
-    ok = ok and (hi is None or (v < hi if hi_open else v <= hi))
-    if not ok:
-        raise ValueError(f"{key} = {v!r} is out of range: {allowed}")
-    return float(v)
-
-
-def check_choice(key: str, v: Any, allowed: Sequence[str]) -> str:
-    """`v` if it is one of `allowed`, else a ValueError listing them."""
-    if not isinstance(v, str) or v not in allowed:
-        raise ValueError(f"{key} = {v!r} is unknown: allowed {', '.join(allowed)}")
-    return v
-
-
-def check_bool(key: str, v: Any) -> bool:
-    """`v` if it is true or false, else a ValueError naming `key`."""
-    if not isinstance(v, bool):
-        raise ValueError(f"{key} = {v!r} must be true or false")
-    return v
-
-
-def check_table(key: str, v: Any, defaults: Mapping[str, Any]) -> dict[str, Any]:
-    """The table `v` over a copy of `defaults`; a ValueError naming the first unknown key (or
-    `key` itself, if `v` is not a table) and the allowed ones."""
-    if not isinstance(v, Mapping):
-        raise ValueError(f"{key} = {v!r} must be a table: allowed keys {', '.join(defaults)}")
-    for k in v:
-        if k not in defaults:
-            raise ValueError(f"{key}.{k} is unknown: allowed {', '.join(defaults)}")
-    return {**copy.deepcopy(dict(defaults)), **v}
-
 
 # ------------------------------------------------------------------------- source, --set
 

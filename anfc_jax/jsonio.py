@@ -5,7 +5,8 @@ not JSON (RFC 8259), and browsers, ``jq`` and most languages' parsers refuse the
 non-finite float is written as ``null``, and a writer whose value is undefined for a reason
 says so beside it: a ``note`` (or, in a table keyed by factor names, ``_note``) string, e.g. a
 Sobol' index of a constant output, or a quantile interval open at one end (see
-`anfc_jax.sweep.stats`). NumPy and JAX scalars and arrays become Python numbers and lists.
+`anfc_jax.sweep.intervals.quantile_interval`). NumPy and JAX scalars and arrays become Python
+numbers and lists.
 
     to_strict(obj)          the object with NaN / inf -> None, arrays -> lists
     dumps(obj)              strict JSON text (``allow_nan=False``: a stray NaN is a bug)

@@ -5,12 +5,20 @@ Force error (N): f_e - f_d, on the true (not measured) signals. Both are accumul
 window t >= transient. A rollout is *diverged* at the first step whose state is non-finite or runs
 away (see `sim.RUNAWAY`); from then on its state is frozen and its error metrics are +inf, so a
 sweep's quantiles and rankings treat it as the worst case and no NaN spreads.
+
+A rollout *meets a spec* (a sweep's or a falsify search's ``[success]`` table, `anfc tune`'s
+thresholds) when it did not diverge and every bounded metric is below its bound: `meets_spec`
+is that definition, which every tool uses.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from anfc_jax._pytree import pytree_dataclass
 
@@ -94,3 +102,22 @@ def finalize_metrics(acc: MetricsAccumulator) -> dict[str, Array]:
         "diverged": ~acc.alive,
         "divergence_time": acc.divergence_time,
     }
+
+
+def meets_spec(metrics: Mapping[str, Any], bounds: Mapping[str, float]) -> np.ndarray:
+    """Which rollouts succeed: not diverged, and every metric named in `bounds` below its bound.
+
+    A diverged rollout fails whatever its metrics; a metric equal to its bound, or NaN, fails.
+
+    Args:
+      metrics: ``diverged`` and the bounded metrics by name (`METRIC_NAMES`), as arrays of
+        one shape: `finalize_metrics`' dict, a sweep's results table or a pandas DataFrame.
+      bounds: metric name -> upper bound (metric units), e.g. a sweep's ``[success]`` table.
+
+    Returns:
+      A bool numpy array of the metrics' shape (a 0-d array for one rollout).
+    """
+    ok = ~np.asarray(metrics["diverged"], bool)
+    for m, bound in bounds.items():
+        ok = ok & (np.asarray(metrics[m], np.float64) < bound)
+    return ok

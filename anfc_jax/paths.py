@@ -44,17 +44,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax._pytree import (
-    as_array_fields,
-    check_number_fields,
-    check_range,
-    concrete,
-    pytree_dataclass,
-    static_field,
-)
+from anfc_jax._pytree import as_array_fields, concrete, pytree_dataclass, static_field
 from anfc_jax.controllers.base import Reference
 from anfc_jax.reference import circle_reference, ramped_phase
 from anfc_jax.trig import sin_cos
+from anfc_jax.validate import check_number_fields, check_range
 
 Array = jax.Array
 Vec2 = tuple[Any, Any]

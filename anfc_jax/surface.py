@@ -26,15 +26,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax._pytree import (
-    as_array_fields,
-    check_number_fields,
-    check_range,
-    concrete,
-    pytree_dataclass,
-    static_field,
-)
+from anfc_jax._pytree import as_array_fields, concrete, pytree_dataclass, static_field
 from anfc_jax.trig import sincos
+from anfc_jax.validate import check_number_fields, check_range
 
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]

@@ -1,7 +1,7 @@
 """What each option beyond the paper's world costs: closed-loop throughput with one option on,
 against the default paper world, in one run (the same process, the same batch, interleaved repeats).
 
-For each named scenario of `anfc_jax.scenario.WORLD_CASES` (and the paper's nominal case as
+For each named scenario of `anfc_jax.catalogue.WORLD_CASES` (and the paper's nominal case as
 the baseline) a batch of B identical copies runs `--steps` steps with `record=False` through
 `simulate_batch` (every local device); each scenario is compiled once, then the scenarios are
 timed round-robin `--repeats` times and the median is kept. Results: scenario-steps per second
@@ -37,8 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
+    from anfc_jax.catalogue import WORLD_CASES, named_scenario
     from anfc_jax.controllers import registry
-    from anfc_jax.scenario import WORLD_CASES, named_scenario
     from anfc_jax.sim import simulate_batch
 
     names = ["nominal"] + [n for f in args.families.split(",") for n in WORLD_CASES[f]]

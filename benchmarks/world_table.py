@@ -1,6 +1,6 @@
 """The world table: the controllers on every named scenario beyond the paper's world.
 
-Each named scenario of `anfc_jax.scenario.WORLD_CASES` (paths and force profiles, sensors and
+Each named scenario of `anfc_jax.catalogue.WORLD_CASES` (paths and force profiles, sensors and
 actuators and timing, surfaces; the paper's nominal case for reference) is run for 10 s at
 1 ms (key 0, float32, metrics from 2 s) with each controller's default preset. A controller
 that does not support a surface frame is not run on a non-flat surface (marked "n/a").
@@ -26,8 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def run(names: list[str], kinds: list[str], duration: float) -> dict[str, dict[str, Any]]:
+    from anfc_jax.catalogue import named_scenario
     from anfc_jax.controllers import registry
-    from anfc_jax.scenario import named_scenario
     from anfc_jax.sim import simulate
 
     out: dict[str, dict[str, Any]] = {}
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--families", default="paths,sensing,surfaces")
     p.add_argument("--duration", type=float, default=10.0)
     args = p.parse_args(argv)
-    from anfc_jax.scenario import WORLD_CASES
+    from anfc_jax.catalogue import WORLD_CASES
 
     kinds = args.controllers.split(",")
     families = {"paper": ("nominal",)}

@@ -159,16 +159,20 @@ for png in sorted(report.parent.glob("*.png")):
 # %% [markdown]
 # ## How sure are these numbers? Intervals
 #
-# A rate from n runs is uncertain: `anfc_jax.sweep.stats` gives each rate (success,
+# A rate from n runs is uncertain: `anfc_jax.sweep.intervals` gives each rate (success,
 # divergence, each `[success]` spec's violation) with a 95% interval (Wilson's score interval;
 # Clopper-Pearson's exact one beside it) and the number of runs that would halve it, and each
 # error quantile with a distribution-free (order-statistic) interval. They take the results
 # table as it is.
 
 # %%
-from anfc_jax.sweep import stats
+from anfc_jax.sweep.dgsm import dgsm, metric_gradients
+from anfc_jax.sweep.importance import fit_proposal
+from anfc_jax.sweep.intervals import quantile_interval
+from anfc_jax.sweep.sobol import sobol_table
+from anfc_jax.sweep.summary import rate_table
 
-rates = stats.rate_table(results, cfg.success)
+rates = rate_table(results, cfg.success)
 pd.DataFrame(
     [
         {
@@ -187,7 +191,7 @@ pd.DataFrame(
 # %%
 pd.DataFrame(
     [
-        {"controller": c, **stats.quantile_interval(g["rms_position_error"] * 1e3, q)}
+        {"controller": c, **quantile_interval(g["rms_position_error"] * 1e3, q)}
         for c, g in results.groupby("controller")
         for q in (0.5, 0.95)
     ]
@@ -210,7 +214,7 @@ shutil.rmtree(SALTELLI, ignore_errors=True)
 sal_overrides = [*OVERRIDES, 'space.design="saltelli"', f"n={BASE_POINTS * (d + 2)}"]
 sal = sweep.run_sweep(CONFIG, SALTELLI, overrides=sal_overrides)
 sal_cfg = sweep.load_config(CONFIG, sal_overrides)
-sobol = stats.sobol_table(sal, cfg.space.random_names, cfg.success, "saltelli")
+sobol = sobol_table(sal, cfg.space.random_names, cfg.success, "saltelli")
 label = cfg.controllers[0].label
 pd.DataFrame(
     {
@@ -224,8 +228,8 @@ pd.DataFrame(
 # ## And the gradients? Derivative-based measures (DGSM)
 #
 # The simulator is differentiable, so the derivative of every metric with respect to every
-# plant factor costs one backward pass: `stats.metric_gradients` re-runs rows of the sweep
-# through `jax.vjp` (on the smooth mean-square loss terms), `stats.dgsm` averages the squared
+# plant factor costs one backward pass: `metric_gradients` re-runs rows of the sweep
+# through `jax.vjp` (on the smooth mean-square loss terms), `dgsm` averages the squared
 # gradients; normalised by a uniform factor's range, nu (b - a)^2 / (pi^2 V) bounds its total
 # Sobol' index. (The change time is a switching time: a discrete-time metric is piecewise
 # constant in it, so it has no DGSM.) `write_report(DIR, gradient_rows=K)` puts both rankings
@@ -236,8 +240,8 @@ pd.DataFrame(
 short = ["duration=0.5", "transient=0.2"] if SMALL else []
 grad_cfg = sweep.load_config(CONFIG, [*sal_overrides, *short])
 rows = np.arange(4 if SMALL else 64) * (d + 2)  # the A rows of the first blocks
-g = stats.metric_gradients(grad_cfg, rows)
-measures = stats.dgsm(g, grad_cfg.space)
+g = metric_gradients(grad_cfg, rows)
+measures = dgsm(g, grad_cfg.space)
 pd.DataFrame({out: {f: r[f]["normalised"] for f in g["names"]} for out, r in measures.items()})
 
 # %%
@@ -251,10 +255,10 @@ display(Markdown(report.read_text().split("## Global sensitivity")[1].split("\n#
 # ## Rare failures: importance sampling
 #
 # Where failures are rare, plain Monte Carlo spends almost every run far from the failure
-# boundary. `stats.fit_proposal` fits an `importance` design (a defensive mixture of the
+# boundary. `fit_proposal` fits an `importance` design (a defensive mixture of the
 # nominal distribution and Beta densities on the unit cube) to the failures of a first pass;
-# a sweep with that design, weighted by `stats.importance_weights`, estimates the failure rate
-# with `stats.importance_estimate`, whose `variance_ratio` compares it with plain Monte Carlo
+# a sweep with that design, weighted by `importance_weights`, estimates the failure rate
+# with `importance_estimate`, whose `variance_ratio` compares it with plain Monte Carlo
 # at the same number of runs (`docs/results/sensitivity_sobol/importance_study.py` does it on a
 # box where the working preset fails in under 1% of plants).
 
@@ -262,7 +266,7 @@ display(Markdown(report.read_text().split("## Global sensitivity")[1].split("\n#
 u = sal_cfg.space.unit_points(sal_cfg.seed, sal.loc[sal.controller == label, "index"].to_numpy())
 fail = ~sal.loc[sal.controller == label, "success"].to_numpy()
 try:
-    print(stats.fit_proposal(u, fail, sal_cfg.space.random_names))
+    print(fit_proposal(u, fail, sal_cfg.space.random_names))
 except ValueError as err:  # too few failures in a small first pass
     print(err)
 

@@ -14,22 +14,20 @@ import pytest
 
 from anfc_jax import cli
 from anfc_jax.controllers import CtmGains, Gains
-from anfc_jax.experiment import (
-    apply_overrides,
-    check_bool,
-    check_choice,
-    check_float,
-    check_int,
-    check_table,
-    parse_override,
-    resolve_gains,
-    set_fields,
-)
+from anfc_jax.experiment import apply_overrides, parse_override, resolve_gains, set_fields
 from anfc_jax.falsify.config import load_config as load_falsify
 from anfc_jax.gains_io import gains_to_dict, save_gains
 from anfc_jax.scenario import Scenario
 from anfc_jax.sweep.config import load_config as load_sweep
 from anfc_jax.tune.config import load_config as load_tune
+from anfc_jax.validate import (
+    check_bool,
+    check_choice,
+    check_float,
+    check_int,
+    check_range,
+    check_table,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 TUNE_RIVALS = ROOT / "sweeps" / "tune_rivals_anfc.toml"
@@ -67,6 +65,26 @@ def test_validators_return_good_values_and_name_the_key_otherwise():
     for call, match in bad:
         with pytest.raises(ValueError, match=match):
             call()
+
+
+def test_config_and_field_validators_word_one_range_alike():
+    """A config value (`check_float`) and a dataclass field (`check_range`, elementwise) out of
+    the same range get the same message; a field shows the bad element in its own precision."""
+    cases = [
+        ((0.0, 1.0), {"lo_open": True}, 0.0, "= 0 is out of range: allowed a number in (0, 1]"),
+        ((0.5, None), {}, 0.25, "= 0.25 is out of range: allowed a number >= 0.5"),
+        ((None, 2.0), {"hi_open": True}, 2.0, "= 2 is out of range: allowed a number < 2"),
+        ((None, None), {}, float("inf"), "= inf is out of range: allowed a finite number"),
+    ]
+    for (lo, hi), kw, v, tail in cases:
+        with pytest.raises(ValueError) as cfg_err:
+            check_float("Model.x", v, lo, hi, **kw)
+        with pytest.raises(ValueError) as field_err:
+            check_range("Model", "x", np.array([1.0, v]) if lo is None else v, lo, hi, **kw)
+        assert str(cfg_err.value) == str(field_err.value) == f"Model.x {tail}"
+    float32 = r"^Model\.x = 0\.1 is out of range: allowed a number >= 1$"  # not 0.100000001
+    with pytest.raises(ValueError, match=float32):
+        check_range("Model", "x", jnp.array([1.0, 0.1], jnp.float32), 1.0)
 
 
 # ----------------------------------------------------------------------------------- --set

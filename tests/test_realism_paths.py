@@ -12,9 +12,9 @@ import pytest
 import anfc_jax as anfc
 from anfc_jax import arm as arm_mod
 from anfc_jax import paths
+from anfc_jax.catalogue import PATH_CASES, path_scenario
 from anfc_jax.paths import ForceProfile, PathSpec
 from anfc_jax.reference import circle_reference
-from anfc_jax.scenario import PATH_CASES, path_scenario
 
 SHAPES = {
     "figure_eight": PathSpec(kind="figure_eight", a=0.2, b=0.3, angle=0.4),

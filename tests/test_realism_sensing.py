@@ -16,7 +16,7 @@ import anfc_jax as anfc
 from anfc_jax import actuators as act
 from anfc_jax import sensors as sens
 from anfc_jax.actuators import ActuatorModel
-from anfc_jax.scenario import SENSING_CASES, sensing_scenario
+from anfc_jax.catalogue import SENSING_CASES, sensing_scenario
 from anfc_jax.sensors import SensorModel
 
 DT = 1e-3

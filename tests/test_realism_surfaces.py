@@ -13,7 +13,8 @@ from tolerances import assert_metrics_close
 import anfc_jax as anfc
 from anfc_jax import sim
 from anfc_jax.arm import inverse_kinematics, jacobian_inverse_apply, kinematics, tip_velocity
-from anfc_jax.scenario import SURFACE_CASES, stack_scenarios, surface_scenario
+from anfc_jax.catalogue import SURFACE_CASES, surface_scenario
+from anfc_jax.scenario import stack_scenarios
 from anfc_jax.surface import (
     SurfaceContact,
     depth_and_normal,

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from test_sweep_run import BASE, SPACE
 
-from anfc_jax.sweep import stats
+from anfc_jax.sweep import dgsm, importance, intervals, sobol
 from anfc_jax.sweep.config import load_config
 from anfc_jax.sweep.design import Design
 from anfc_jax.sweep.report import write_report
@@ -41,8 +41,8 @@ def ishigami(u: np.ndarray) -> np.ndarray:
 def test_rate_intervals_cover_a_known_bernoulli_rate_at_their_level(p, n):
     rng = np.random.default_rng(12345)
     ks = rng.binomial(n, p, size=2000)
-    wilson = [stats.wilson_interval(k, n) for k in ks]
-    cp = [stats.clopper_pearson_interval(k, n) for k in ks]
+    wilson = [intervals.wilson_interval(k, n) for k in ks]
+    cp = [intervals.clopper_pearson_interval(k, n) for k in ks]
     cover_w = np.mean([lo <= p <= hi for lo, hi in wilson])
     cover_cp = np.mean([lo <= p <= hi for lo, hi in cp])
     se = math.sqrt(0.95 * 0.05 / len(ks))
@@ -55,23 +55,24 @@ def test_rate_intervals_cover_a_known_bernoulli_rate_at_their_level(p, n):
         ci = binomtest(int(k), n).proportion_ci(0.95, method="wilson")
         cp_ci = binomtest(int(k), n).proportion_ci(0.95, method="exact")
         # both are closed-form or root-found doubles: 1e-9 of a rate is rounding
-        np.testing.assert_allclose(stats.wilson_interval(k, n), (ci.low, ci.high), atol=1e-9)
-        np.testing.assert_allclose(stats.clopper_pearson_interval(k, n), (cp_ci.low, cp_ci.high),
-                                   atol=1e-9)  # fmt: skip
+        np.testing.assert_allclose(intervals.wilson_interval(k, n), (ci.low, ci.high), atol=1e-9)
+        np.testing.assert_allclose(
+            intervals.clopper_pearson_interval(k, n), (cp_ci.low, cp_ci.high), atol=1e-9
+        )
 
 
 def test_rate_interval_edges_and_runs_to_halve():
-    assert stats.wilson_interval(0, 100)[0] == 0.0 and stats.wilson_interval(0, 100)[1] > 0
-    assert stats.clopper_pearson_interval(100, 100) == (pytest.approx(0.9637, abs=1e-4), 1.0)
+    assert intervals.wilson_interval(0, 100)[0] == 0.0 and intervals.wilson_interval(0, 100)[1] > 0
+    assert intervals.clopper_pearson_interval(100, 100) == (pytest.approx(0.9637, abs=1e-4), 1.0)
     # width ~ 1 / sqrt(n) inside (0, 1): about 4x the runs; ~ 1 / n at 0: about 2x
-    assert 3.6 * 1000 < stats.runs_to_halve(300, 1000) < 4.4 * 1000
-    assert 1.6 * 1000 < stats.runs_to_halve(0, 1000) < 2.6 * 1000
-    r = stats.rate_interval(30, 1000, method="clopper-pearson")
+    assert 3.6 * 1000 < intervals.runs_to_halve(300, 1000) < 4.4 * 1000
+    assert 1.6 * 1000 < intervals.runs_to_halve(0, 1000) < 2.6 * 1000
+    r = intervals.rate_interval(30, 1000, method="clopper-pearson")
     assert r["method"] == "clopper-pearson" and r["lo"] == r["clopper_pearson"][0]
     with pytest.raises(ValueError, match="method = 'exact' is unknown"):
-        stats.rate_interval(3, 10, method="exact")
+        intervals.rate_interval(3, 10, method="exact")
     with pytest.raises(ValueError, match="level"):
-        stats.wilson_interval(3, 10, level=1.5)
+        intervals.wilson_interval(3, 10, level=1.5)
 
 
 def test_quantile_intervals_are_distribution_free():
@@ -80,13 +81,13 @@ def test_quantile_intervals_are_distribution_free():
         truth = -math.log(1 - q) if q == 0.5 else 1.6448536269514722
         hits = 0
         for _ in range(1000):
-            r = stats.quantile_interval(dist(200), q)
+            r = intervals.quantile_interval(dist(200), q)
             hits += r["lo"] <= truth <= r["hi"]
         assert hits / 1000 >= 0.95 - 3 * math.sqrt(0.95 * 0.05 / 1000), (q, hits)
     # diverged rows (+inf) sort last: a high quantile's interval may end at +inf
     v = np.r_[np.arange(98.0), np.inf, np.inf]
-    assert stats.quantile_interval(v, 0.99)["hi"] == np.inf
-    assert stats.quantile_interval(v, 0.5)["value"] == 49.0
+    assert intervals.quantile_interval(v, 0.99)["hi"] == np.inf
+    assert intervals.quantile_interval(v, 0.5)["value"] == 49.0
 
 
 # ------------------------------------------------------------------- Sobol' indices
@@ -100,7 +101,7 @@ def test_sobol_indices_of_ishigami_match_salib_and_the_known_values():
     problem = {"num_vars": 3, "names": ["x1", "x2", "x3"], "bounds": [[-np.pi, np.pi]] * 3}
     x = salib_sample.sample(problem, 4096, calc_second_order=False, seed=3)
     y = ishigami((x + np.pi) / (2 * np.pi))
-    ours = stats.sobol_indices(y, 3, n_boot=200)
+    ours = sobol.sobol_indices(y, 3, n_boot=200)
     ref = salib_sobol.analyze(problem, y, calc_second_order=False, seed=3)
     np.testing.assert_allclose(ours["S1"], ref["S1"], atol=1e-12)
     np.testing.assert_allclose(ours["ST"], ref["ST"], atol=1e-12)
@@ -120,7 +121,7 @@ def test_our_saltelli_design_recovers_the_ishigami_indices_within_their_interval
         expect = a.copy()
         expect[:, i] = b[:, i]
         np.testing.assert_array_equal(blocks[:, 1 + i], expect)
-    s = stats.sobol_indices(ishigami(u), d, n_boot=300)
+    s = sobol.sobol_indices(ishigami(u), d, n_boot=300)
     for name, truth in (("S1", ISHIGAMI_S1), ("ST", ISHIGAMI_ST)):
         assert np.all(s[f"{name}_lo"] <= truth + 0.005) and np.all(truth - 0.005 <= s[f"{name}_hi"])
         np.testing.assert_allclose(s[name], truth, atol=0.04)
@@ -130,7 +131,7 @@ def test_first_order_from_given_data_on_a_sobol_sample():
     u = Design("sobol").unit_points(5, np.arange(8192), 3, None)
     y = ishigami(u)
     for k in range(3):
-        r = stats.first_order_given_data(u[:, k], y, n_boot=100)
+        r = sobol.first_order_given_data(u[:, k], y, n_boot=100)
         assert r["S1_lo"] - 0.02 <= ISHIGAMI_S1[k] <= r["S1_hi"] + 0.02, (k, r)
 
 
@@ -219,20 +220,20 @@ def test_importance_sampling_beats_plain_monte_carlo_on_a_rare_event():
     k, m = names.index("surface.stiffness"), names.index("mass_factor")
     fails = lambda u: (u[:, k] < 0.05) & (u[:, m] < 0.1)  # noqa: E731
     first = fails(u)
-    proposal = stats.fit_proposal(u, first, names)
+    proposal = importance.fit_proposal(u, first, names)
     assert set(proposal["proposal"]) >= {"surface.stiffness", "mass_factor"}
     is_space = ParameterSpace.from_dict({**SPACE, "design": proposal}, n=n)
     ui = is_space.unit_points(2, np.arange(n))
-    w = stats.importance_weights(is_space, 2, np.arange(n))
+    w = importance.importance_weights(is_space, 2, np.arange(n))
     assert np.all(w <= 1 / proposal["defensive"] + 1e-9)
     assert abs(w.mean() - 1) < 0.1  # E_q[p / q] = 1
-    est = stats.importance_estimate(fails(ui), w)
+    est = importance.importance_estimate(fails(ui), w)
     assert est["lo"] <= 0.005 <= est["hi"], est
     assert est["variance_ratio"] > 3, est
-    mc = stats.importance_estimate(first, np.ones(n))
+    mc = importance.importance_estimate(first, np.ones(n))
     assert mc["variance_ratio"] == pytest.approx((n - 1) / n, rel=1e-9)  # plain MC: ~1
     with pytest.raises(ValueError, match="need at least 5"):
-        stats.fit_proposal(u, np.zeros(n, bool), names)
+        importance.fit_proposal(u, np.zeros(n, bool), names)
 
 
 # --------------------------------------------------------- the report, on fake results
@@ -298,7 +299,7 @@ def test_report_has_intervals_sobol_indices_and_a_tornado_chart(fake_saltelli_sw
     st = json.loads((root / "report" / "stats.json").read_text())
     k, n = int(table["success"].sum()), len(table["success"])
     assert st["rates"]["anfc"]["success"]["k"] == k and st["rates"]["anfc"]["success"]["n"] == n
-    lo, hi = stats.wilson_interval(k, n)
+    lo, hi = intervals.wilson_interval(k, n)
     assert f"{100 * k / n:.2f}% [{100 * lo:.2f}, {100 * hi:.2f}]" in md
     assert st["controllers"]["anfc"]["success_rate"] == pytest.approx(k / n)  # the old keys stay
     # failure is driven by stiffness alone; the force error by noise and mass, not stiffness
@@ -371,7 +372,7 @@ def test_dgsm_gradients_equal_finite_differences():
     space = {**SPACE, "arm.joint_viscous": {"dist": "uniform", "low": 0.5, "high": 2.0}}
     cfg = load_config({**SIM_BASE, "duration": 0.2, "transient": 0.05, "space": space})
     idx = np.arange(4)
-    g = stats.metric_gradients(cfg, idx)
+    g = dgsm.metric_gradients(cfg, idx)
     assert "change_time" not in g["names"]  # a switching time: no gradient
     assert g["grad"].shape == (4, 2, len(g["names"])) and not g["diverged"].any()
     for k, name in enumerate(g["names"]):
@@ -386,18 +387,18 @@ def test_dgsm_gradients_equal_finite_differences():
             x_hi, x_lo = g["x"].copy(), g["x"].copy()
             x_hi[:, k] += h
             x_lo[:, k] -= h
-            y_hi = stats.metric_gradients(cfg, idx, x=x_hi)["y"]
-            y_lo = stats.metric_gradients(cfg, idx, x=x_lo)["y"]
+            y_hi = dgsm.metric_gradients(cfg, idx, x=x_hi)["y"]
+            y_lo = dgsm.metric_gradients(cfg, idx, x=x_lo)["y"]
             fd = (y_hi - y_lo) / (2 * h) * span
             ok |= np.isclose(g["grad"][:, :, k] * span, fd, rtol=0.02, atol=6e-3)  # decades
         assert ok.all(), (name, g["grad"][:, :, k] * span)
-    res = stats.dgsm(g, cfg.space)
+    res = dgsm.dgsm(g, cfg.space)
     assert set(res) == {"log10 rms_position_error", "log10 rms_force_error"}
     r = res["log10 rms_position_error"]["mass_factor"]
     assert r["nu"] == pytest.approx(np.mean(g["grad"][:, 0, g["names"].index("mass_factor")] ** 2))
     assert r["nu_lo"] <= r["nu"] <= r["nu_hi"] and r["normalised_lo"] <= r["normalised"]
     # rows left out (here: all but the first) do not count
-    one = stats.dgsm(g, cfg.space, rows=np.arange(4) == 0)["log10 rms_position_error"]
+    one = dgsm.dgsm(g, cfg.space, rows=np.arange(4) == 0)["log10 rms_position_error"]
     assert one["_rows"] == 1 and one["_left_out"] == 3
     assert one["mass_factor"]["nu"] == pytest.approx(
         g["grad"][0, 0, g["names"].index("mass_factor")] ** 2
@@ -405,7 +406,7 @@ def test_dgsm_gradients_equal_finite_differences():
 
 
 def test_manifest_gives_back_the_config_and_an_importance_report_is_weighted(tmp_path):
-    from anfc_jax.sweep.report import config_from_manifest
+    from anfc_jax.sweep.config import config_from_manifest
     from anfc_jax.sweep.store import SweepStore, manifest_for, write_table
 
     design = {"kind": "importance", "defensive": 0.5, "proposal": {"noise": {"a": 4, "b": 1}}}

@@ -4,7 +4,7 @@
   RMS position (m) and force (N) errors and whether the run diverged.
 - `MonteCarloPart`: the first N plants of a sweep config's space (the same seed, so the same
   plants as that sweep's first N rows): success and divergence rates with Wilson 95% intervals
-  (`anfc_jax.sweep.stats.rate_table`) and the quantiles of the RMS errors.
+  (`anfc_jax.sweep.summary.rate_table`) and the quantiles of the RMS errors.
 - `WorstPart`: a worst-case search at a fixed budget on a falsify config's box (method hybrid,
   `budget` simulations in each of `trials` seeded trials): the worst spec margin rho found and
   its plant.
@@ -31,8 +31,10 @@ from anfc_jax.scenario import paper_scenario, stack_scenarios
 from anfc_jax.sim import simulate_batch
 from anfc_jax.sweep.config import load_config as load_sweep_config
 from anfc_jax.sweep.config import read_source
+from anfc_jax.sweep.intervals import quantile_interval
 from anfc_jax.sweep.run import run_sweep
-from anfc_jax.sweep.stats import as_columns, quantile_interval, rate_table
+from anfc_jax.sweep.summary import rate_table
+from anfc_jax.sweep.table import as_columns
 
 QUANTILES = (0.5, 0.95, 0.99)
 

@@ -26,12 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax import fuzzy
-from anfc_jax._pytree import (
-    as_array_fields,
-    broadcast_channels,
-    check_range,
-    pytree_dataclass,
-)
+from anfc_jax._pytree import as_array_fields, broadcast_channels, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
     jacobian_transpose_apply,
@@ -43,6 +38,7 @@ from anfc_jax.arm import (
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
 from anfc_jax.controllers.registry import ControllerKind
 from anfc_jax.surface import stiffness_estimate
+from anfc_jax.validate import check_range
 
 Array = jax.Array
 

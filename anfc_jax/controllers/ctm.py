@@ -19,7 +19,7 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
+from anfc_jax._pytree import as_array_fields, pytree_dataclass
 from anfc_jax.arm import (
     DLS_DAMPING,
     DLS_THRESHOLD,
@@ -38,6 +38,7 @@ from anfc_jax.arm import (
 )
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, Vec3
 from anfc_jax.controllers.registry import ControllerKind
+from anfc_jax.validate import check_range
 
 Array = jax.Array
 

@@ -34,7 +34,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from anfc_jax._pytree import as_array_fields, broadcast_channels, check_range, pytree_dataclass
+from anfc_jax._pytree import as_array_fields, broadcast_channels, pytree_dataclass
 from anfc_jax.arm import (
     DLS_DAMPING,
     DLS_THRESHOLD,
@@ -51,6 +51,7 @@ from anfc_jax.controllers.ctm import (
     hybrid_force_error,
 )
 from anfc_jax.controllers.registry import ControllerKind
+from anfc_jax.validate import check_range
 
 Array = jax.Array
 

@@ -44,7 +44,7 @@ import sys
 import jax
 import jax.numpy as jnp
 
-from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
+from anfc_jax._pytree import as_array_fields, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
     coriolis_vector,
@@ -60,6 +60,7 @@ from anfc_jax.arm import (
 )
 from anfc_jax.controllers.base import Command, Measurement, Reference, carrying_nominal_model
 from anfc_jax.controllers.registry import ControllerKind
+from anfc_jax.validate import check_range
 
 Array = jax.Array
 

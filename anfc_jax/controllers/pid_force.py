@@ -37,13 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax._pytree import (
-    as_array_fields,
-    broadcast_channels,
-    check_range,
-    concrete,
-    pytree_dataclass,
-)
+from anfc_jax._pytree import as_array_fields, broadcast_channels, concrete, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
     gravity_terms,
@@ -54,6 +48,7 @@ from anfc_jax.arm import (
 )
 from anfc_jax.controllers.base import Command, Measurement, Reference, carrying_nominal_model
 from anfc_jax.controllers.registry import ControllerKind
+from anfc_jax.validate import check_range
 
 Array = jax.Array
 

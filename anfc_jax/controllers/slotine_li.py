@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 
 from anfc_jax import regressor
-from anfc_jax._pytree import as_array_fields, check_range, pytree_dataclass
+from anfc_jax._pytree import as_array_fields, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
     Kinematics,
@@ -67,6 +67,7 @@ from anfc_jax.arm import (
 )
 from anfc_jax.controllers.base import Command, Measurement, Reference, carrying_nominal_model
 from anfc_jax.controllers.registry import ControllerKind
+from anfc_jax.validate import check_range
 
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]

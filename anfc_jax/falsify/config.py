@@ -72,10 +72,6 @@ import numpy as np
 
 from anfc_jax.experiment import (
     apply_overrides,
-    check_choice,
-    check_float,
-    check_int,
-    check_table,
     default_preset,
     read_source,
     resolve_controller,
@@ -88,6 +84,7 @@ from anfc_jax.scenario import Scenario
 from anfc_jax.sim import REMATS
 from anfc_jax.sweep.config import SweepConfig
 from anfc_jax.sweep.config import load_config as load_sweep_config
+from anfc_jax.validate import check_choice, check_float, check_int, check_table
 
 # The first methods, in their seed order (a method's index in ALL_METHODS is part of its seed,
 # so new methods go at the end).

@@ -1,11 +1,14 @@
 """Monte Carlo robustness sweeps: parameter spaces, configs, sharded resumable runs, reports.
 
 Modules: `space` (what varies: distributions and grids over Scenario fields), `design` (how
-the rows are drawn: random, quasi-random, Saltelli, importance), `stats` (intervals,
-sensitivity indices, importance-sampling estimates from a results table), `config` (the
-sweep's TOML), `run` (`run_sweep`: one compiled, sharded, vmapped rollout per controller,
-chunk by chunk), `store` (the output directory, atomic writes, resume), `worst` (time series of
-the k worst scenarios), `report` (`write_report`: statistics, plots, Markdown), `cli`.
+the rows are drawn: random, quasi-random, Saltelli, importance), `config` (the sweep's TOML),
+`run` (`run_sweep`: one compiled, sharded, vmapped rollout per controller, chunk by chunk),
+`store` (the output directory, atomic writes, resume), `worst` (time series of the k worst
+scenarios); the statistics of a results table, one concept each: `table` (its columns, a
+finished directory's table), `intervals` (rate and quantile intervals), `sobol` (Sobol'
+indices), `importance` (importance-sampling weights, estimates, the proposal fit), `dgsm`
+(derivative-based measures, re-running rows through `jax.vjp`), `summary` (`analyse`: all of
+them for a report); `report` (`write_report`: the Markdown page and figures), `cli`.
 
 Command line::
 

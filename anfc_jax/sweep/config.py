@@ -52,21 +52,12 @@ import jax.numpy as jnp
 
 from anfc_jax._pytree import cast_floats
 from anfc_jax.controllers import registry
-from anfc_jax.experiment import (
-    apply_overrides,
-    check_bool,
-    check_choice,
-    check_float,
-    check_int,
-    check_table,
-    read_source,
-    resolve_controller,
-    resolve_gains,
-)
-from anfc_jax.gains_io import gains_to_dict
+from anfc_jax.experiment import apply_overrides, read_source, resolve_controller, resolve_gains
+from anfc_jax.gains_io import gains_from_dict, gains_to_dict
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.sweep.design import check_size
 from anfc_jax.sweep.space import ParameterSpace
+from anfc_jax.validate import check_bool, check_choice, check_float, check_int, check_table
 
 INTEGRATORS = ("semi_implicit_euler", "rk4")
 DTYPES = ("float32", "float64")
@@ -289,6 +280,26 @@ def load_config(
         overrides=overrides,
         canonical=canonical,
     )
+
+
+def config_from_manifest(manifest: Mapping[str, Any]) -> SweepConfig:
+    """The `SweepConfig` a sweep directory's manifest records (its canonical ``config``), with
+    the gains by value, so that no gains file is needed."""
+    raw = dict(manifest["config"])
+    ctrls = raw.pop("controllers")
+    raw["controllers"] = {k: {"controller": v["controller"]} for k, v in ctrls.items()}
+    cfg = load_config(raw)
+    specs = tuple(
+        dataclasses.replace(
+            s,
+            gains_path=ctrls[s.label]["gains_file"],
+            gains=None
+            if ctrls[s.label]["gains"] is None
+            else gains_from_dict(ctrls[s.label]["gains"]),
+        )
+        for s in cfg.controllers
+    )
+    return dataclasses.replace(cfg, controllers=specs)
 
 
 def diff_keys(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:

@@ -16,12 +16,12 @@ Kinds (``[space] design = "sobol"`` or a table ``design = { kind = "sobol", scra
   the 2d-dimensional scrambled Sobol' point j = i // (d + 2), with A_j its first d and B_j its
   last d coordinates, row r = i % (d + 2) is A_j (r = 0), A_j with coordinate r - 1 taken from
   B_j (r = 1..d), or B_j (r = d + 1) -- SALib's order without second-order terms. n must be a
-  multiple of d + 2; `anfc_jax.sweep.stats.sobol_indices` reads the blocks back;
+  multiple of d + 2; `anfc_jax.sweep.sobol.sobol_indices` reads the blocks back;
 - ``importance``: draws from a proposal density q on the unit cube, for rare failures: with
   probability ``defensive`` a uniform point, else every name in ``proposal`` from its
   Beta(a, b) (the other names uniform); the weight of a row is 1 / q(u_i)
-  (`anfc_jax.sweep.stats.importance_weights`). `anfc_jax.sweep.stats.fit_proposal` fits the
-  table from a first pass.
+  (`anfc_jax.sweep.importance.importance_weights`); `anfc_jax.sweep.importance.fit_proposal`
+  fits the table from a first pass.
 
 Determinism: every kind but ``lhs`` is a pure function of (seed, i) (the scrambled sequences are
 generated from ``numpy.random.default_rng(seed)`` and fast-forwarded to i; ``importance`` uses

@@ -1,25 +1,27 @@
-"""The report of a sweep directory: statistics, plots and a Markdown page beside them.
+"""The report of a sweep directory, rendered: a Markdown page and its figures.
 
-`write_report(DIR)` reads ``DIR/manifest.json`` and ``DIR/results.*`` and writes into
-``DIR/report/``: ``report.md`` (self-contained text, images linked beside it), ``stats.json``,
-``ecdf.png`` (ECDFs of RMS position and force error per controller; diverged rows are +inf,
-so a curve that tops out below 1 shows the divergence rate), ``factors.png`` (binned medians
-and quartiles of both errors against every varied factor) and ``failure_map.png`` (failure
-rate over the two factors whose bins change the failure rate most), and the sections of
-`anfc_jax.sweep.stats`: every rate with a 95% interval (Wilson's; Clopper-Pearson's in
-stats.json) and the runs that would halve it, error quantiles with distribution-free intervals,
-Sobol' indices (first-order and total from a Saltelli design, else first-order from the given
-data) with a tornado chart ``sensitivity.png``, derivative-based measures (DGSM) when
-``DIR/dgsm.json`` exists (``write_report(DIR, gradient_rows=K)`` computes it), their ranking
-against the Sobol' one, and the importance-sampling estimate of an ``importance`` design.
+`write_report(DIR)` reads ``DIR/manifest.json`` and ``DIR/results.*``, computes every
+statistic with `anfc_jax.sweep.summary.analyse` (with ``DIR/dgsm.json`` when it exists and
+belongs to the same config; ``write_report(DIR, gradient_rows=K)`` first computes it,
+`anfc_jax.sweep.dgsm.write_dgsm`) and writes into ``DIR/report/``: ``stats.json`` (all of it),
+``report.md`` (self-contained text, images linked beside it), ``ecdf.png`` (ECDFs of RMS
+position and force error per controller; diverged rows are +inf, so a curve that tops out
+below 1 shows the divergence rate), ``factors.png`` (binned medians and quartiles of both
+errors against every varied factor), ``failure_map.png`` (failure rate over the two factors
+whose bins change the failure rate most) and ``sensitivity.png`` (a tornado chart of the
+Sobol' indices, with the DGSM bounds). The Markdown sections: every rate with a 95% interval
+(Wilson's; Clopper-Pearson's in stats.json) and the runs that would halve it, error quantiles
+with distribution-free intervals, Sobol' indices (first-order and total from a Saltelli
+design, else first-order from the given data), the DGSM and their ranking against the Sobol'
+one, and the importance-sampling estimate of an ``importance`` design.
 
-A row *succeeds* when it did not diverge and each metric of the config's ``[success]`` table
-is below its bound (default RMS force error < 1 N and RMS position error < 1 cm).
+A row *succeeds* when it meets the config's ``[success]`` spec (`anfc_jax.metrics.meets_spec`:
+not diverged and each metric below its bound; by default RMS force error < 1 N and RMS
+position error < 1 cm).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -27,102 +29,20 @@ from typing import Any
 import numpy as np
 
 from anfc_jax.atomic import atomic_file
-from anfc_jax.gains_io import gains_from_dict
-from anfc_jax.jsonio import nan_for_null
+from anfc_jax.metrics import meets_spec
 from anfc_jax.plots import file_subplots
-from anfc_jax.sweep import stats as st_
-from anfc_jax.sweep.config import load_config
-from anfc_jax.sweep.store import read_table, write_json
+from anfc_jax.sweep.dgsm import SWITCHING, read_dgsm, write_dgsm
+from anfc_jax.sweep.store import write_json
+from anfc_jax.sweep.summary import QUANTILES, analyse, factor_bins, sample_quantile
+from anfc_jax.sweep.table import load_results
 
-QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
+__all__ = ["stats_sections", "write_report"]
+
+# How the report shows each error: (metric, title, unit, scale from the metric's unit)
 ERRORS = (
     ("rms_position_error", "RMS position error", "mm", 1e3),
     ("rms_force_error", "RMS force error", "N", 1.0),
 )
-N_BINS = 10
-
-
-def load_results(out_dir: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """(manifest, results table) of a finished sweep directory."""
-    root = Path(out_dir)
-    mpath = root / "manifest.json"
-    if not mpath.is_file():
-        raise ValueError(f"{root} holds no sweep (no manifest.json)")
-    manifest = json.loads(mpath.read_text())
-    fmt = manifest["config"]["format"]
-    rpath = root / f"results.{fmt}"
-    if not rpath.is_file():
-        raise ValueError(f"{root} holds no results.{fmt}: the sweep has not finished (--resume)")
-    return manifest, read_table(rpath)
-
-
-def _quantile(v: np.ndarray, q: Any) -> Any:
-    """Sample quantiles without interpolation, so +inf (diverged) rows give inf, not NaN."""
-    return np.quantile(v, q, method="inverted_cdf")
-
-
-def success_mask(table: dict[str, np.ndarray], success: dict[str, float]) -> np.ndarray:
-    """Not diverged and every thresholded metric below its bound."""
-    ok = ~table["diverged"].astype(bool)
-    for m, bound in success.items():
-        ok &= table[m] < bound
-    return ok
-
-
-def controller_stats(
-    table: dict[str, np.ndarray], controllers: list[str], success: dict[str, float]
-) -> dict[str, dict[str, Any]]:
-    """Per controller: rows, success and divergence rate, error quantiles (m, N)."""
-    ok = success_mask(table, success)
-    out = {}
-    for c in controllers:
-        rows = table["controller"] == c
-        n = int(rows.sum())
-        st: dict[str, Any] = {
-            "n": n,
-            "success_rate": float(ok[rows].mean()) if n else float("nan"),
-            "divergence_rate": float(table["diverged"][rows].mean()) if n else float("nan"),
-        }
-        for m, *_ in ERRORS:
-            v = table[m][rows]
-            st[m] = {
-                f"q{round(q * 100):02d}": float(_quantile(v, q)) if n else float("nan")
-                for q in QUANTILES
-            }
-            if n and np.isinf(list(st[m].values())).any():
-                st[m]["note"] = "+inf quantiles (null in JSON): diverged runs count as +inf"
-        out[c] = st
-    return out
-
-
-def _bins(v: np.ndarray) -> tuple[np.ndarray, list[str], np.ndarray | None]:
-    """Bin codes, labels, and numeric bin centres (None for a categorical factor)."""
-    if v.dtype.kind in "US" or len(np.unique(v)) <= N_BINS:
-        cats = np.unique(v)
-        codes = np.searchsorted(cats, v)
-        centres = None if v.dtype.kind in "US" else cats.astype(float)
-        return codes, [f"{c:.3g}" if centres is not None else str(c) for c in cats], centres
-    edges = np.quantile(v, np.linspace(0, 1, N_BINS + 1))
-    edges = np.unique(edges)
-    codes = np.clip(np.searchsorted(edges, v, side="right") - 1, 0, len(edges) - 2)
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    return codes, [f"{c:.3g}" for c in centres], centres
-
-
-def influence(
-    table: dict[str, np.ndarray], factors: list[str], controllers: list[str], ok: np.ndarray
-) -> dict[str, float]:
-    """Per factor: the spread (max - min) of binned failure rates, averaged over controllers."""
-    out = {}
-    for f in factors:
-        codes, _, _ = _bins(table[f])
-        spreads = []
-        for c in controllers:
-            rows = table["controller"] == c
-            rates = [1 - ok[rows & (codes == b)].mean() for b in np.unique(codes[rows])]
-            spreads.append(max(rates) - min(rates) if rates else 0.0)
-        out[f] = float(np.mean(spreads))
-    return out
 
 
 def _plots(table, factors, controllers, success, ok, infl, out: Path) -> list[str]:
@@ -154,7 +74,7 @@ def _plots(table, factors, controllers, success, ok, infl, out: Path) -> list[st
     if factors:
         fig, axes = file_subplots(len(factors), 2, figsize=(10, 2.8 * len(factors)), squeeze=False)
         for i, f in enumerate(factors):
-            codes, labels, centres = _bins(table[f])
+            codes, labels, centres = factor_bins(table[f])
             x = centres if centres is not None else np.arange(len(labels))
             for j, (m, title, unit, scale) in enumerate(ERRORS):
                 ax = axes[i, j]
@@ -163,7 +83,7 @@ def _plots(table, factors, controllers, success, ok, infl, out: Path) -> list[st
                     qs = []
                     for b in range(len(labels)):
                         v = table[m][rows & (codes == b)] * scale
-                        qs.append(_quantile(v, [0.25, 0.5, 0.75]) if len(v) else [np.nan] * 3)
+                        qs.append(sample_quantile(v, [0.25, 0.5, 0.75]) if len(v) else [np.nan] * 3)
                     qs = np.where(np.isfinite(qs), qs, np.nan)
                     ax.plot(x, qs[:, 1], "o-", color=colors[c], label=c, ms=3)
                     ax.fill_between(x, qs[:, 0], qs[:, 2], color=colors[c], alpha=0.15)
@@ -183,8 +103,8 @@ def _plots(table, factors, controllers, success, ok, infl, out: Path) -> list[st
 
     if len(factors) >= 2:
         f1, f2 = sorted(factors, key=lambda f: -infl[f])[:2]
-        c1, l1, _ = _bins(table[f1])
-        c2, l2, _ = _bins(table[f2])
+        c1, l1, _ = factor_bins(table[f1])
+        c2, l2, _ = factor_bins(table[f2])
         fig, axes = file_subplots(
             1, len(controllers), figsize=(5 * len(controllers), 4.2), squeeze=False
         )
@@ -222,7 +142,7 @@ def write_report(
     Args:
       out_dir: a finished sweep directory.
       gradient_rows: if > 0, first compute the DGSM of that many rows per controller (re-run
-        through `jax.vjp`, see `anfc_jax.sweep.stats.metric_gradients`) into DIR/dgsm.json;
+        through `jax.vjp`, see `anfc_jax.sweep.dgsm.metric_gradients`) into DIR/dgsm.json;
         by default an existing DIR/dgsm.json of the same config is reported.
       n_boot: bootstrap replicates of the Sobol' intervals.
     """
@@ -232,20 +152,19 @@ def write_report(
     controllers = list(manifest["controllers"])
     success = dict(cfg["success"])
     factors = [f for f in manifest["varied"] if f in table]
-    ok = success_mask(table, success)
-    stats = controller_stats(table, controllers, success)
-    infl = influence(table, factors, controllers, ok) if factors else {}
     if gradient_rows:
         write_dgsm(root, gradient_rows)
-    extra = analyse(root, manifest, table, n_boot=n_boot)
+    extra = analyse(
+        table, cfg, controllers=controllers, factors=factors, n_boot=n_boot,
+        dgsm_result=read_dgsm(root, manifest["config_hash"]),
+    )  # fmt: skip
+    stats, infl = extra["controllers"], extra["influence"]
     out = root / "report"
     out.mkdir(parents=True, exist_ok=True)
+    ok = meets_spec(table, success)
     images = _plots(table, factors, controllers, success, ok, infl, out)
     images += _tornado(extra, out)
-    write_json(
-        out / "stats.json",
-        {"controllers": stats, "influence": infl, "success": success, **extra},
-    )
+    write_json(out / "stats.json", extra)
 
     summary = {}
     if (root / "summary.json").is_file():
@@ -342,71 +261,6 @@ def write_report(
     return path
 
 
-# ------------------------------------------------------------ the statistics sections
-
-
-def config_from_manifest(manifest: dict[str, Any]) -> Any:
-    """The `SweepConfig` a manifest records (gains by value, so no gains file is needed)."""
-
-    raw = dict(manifest["config"])
-    ctrls = raw.pop("controllers")
-    raw["controllers"] = {k: {"controller": v["controller"]} for k, v in ctrls.items()}
-    cfg = load_config(raw)
-    specs = tuple(
-        dataclasses.replace(
-            s,
-            gains_path=ctrls[s.label]["gains_file"],
-            gains=None
-            if ctrls[s.label]["gains"] is None
-            else gains_from_dict(ctrls[s.label]["gains"]),
-        )
-        for s in cfg.controllers
-    )
-    return dataclasses.replace(cfg, controllers=specs)
-
-
-def gradient_indices(space: Any, rows: int, n: int) -> np.ndarray:
-    """The rows whose gradients the DGSM uses: the A rows of a Saltelli design, else the first."""
-    block = space.design.block(len(space.random_names))
-    return np.arange(min(rows, n // block), dtype=np.int64) * block
-
-
-def write_dgsm(out_dir: str | Path, rows: int) -> Path:
-    """Compute the DGSM of `rows` rows per controller of a finished sweep into DIR/dgsm.json."""
-    root = Path(out_dir)
-    manifest, table = load_results(root)
-    cfg = config_from_manifest(manifest)
-    if cfg.space.design.kind == "importance":
-        raise ValueError("DGSM needs rows drawn from the nominal distribution, not a proposal")
-    idx = gradient_indices(cfg.space, int(rows), cfg.n)
-    res: dict[str, Any] = {}
-    per_row: dict[str, Any] = {}
-    for spec in cfg.controllers:
-        g = st_.metric_gradients(cfg, idx, spec.label)
-        mine = table["controller"] == spec.label
-        ok = dict(zip(table["index"][mine].tolist(), table["success"][mine].tolist(), strict=True))
-        met = np.array([ok[int(i)] for i in idx], bool)
-        res[spec.label] = st_.dgsm(g, cfg.space, rows=met)
-        keep = ("names", "metrics", "x", "y", "grad", "diverged")
-        per_row[spec.label] = {**{k: g[k] for k in keep}, "success": met}
-    path = root / "dgsm.json"
-    write_json(
-        path,
-        {"config_hash": manifest["config_hash"], "indices": idx, "dgsm": res, "rows": per_row},
-    )
-    return path
-
-
-def analyse(root: Path, manifest: dict[str, Any], table: Any, n_boot: int = 200) -> dict:
-    """`anfc_jax.sweep.stats.analyse` of a sweep directory, with its dgsm.json if current."""
-    dg = None
-    path = root / "dgsm.json"
-    if path.is_file():
-        saved = json.loads(path.read_text())
-        if saved.get("config_hash") == manifest["config_hash"]:
-            dg = nan_for_null(saved["dgsm"])  # undefined measures are null in the file
-    return st_.analyse(table, manifest["config"], dgsm_result=dg, n_boot=n_boot)
-
 
 def _iv(r: dict[str, Any], scale: float = 100.0, digits: int = 2) -> str:
     lo, hi = scale * r["lo"], scale * r["hi"]
@@ -447,9 +301,9 @@ def stats_sections(extra: dict[str, Any]) -> list[str]:
         "Distribution-free (order-statistic) intervals; a diverged row counts as +inf.",
         "",
         "| controller | metric | "
-        + " | ".join(f"q{round(100 * q):02d}" for q in st_.QUANTILES)
+        + " | ".join(f"q{round(100 * q):02d}" for q in QUANTILES)
         + " |",
-        "|---|---|" + "---|" * len(st_.QUANTILES),
+        "|---|---|" + "---|" * len(QUANTILES),
     ]
     for c, per in extra["quantiles"].items():
         for m, qs in per.items():
@@ -532,7 +386,7 @@ def _dgsm_lines(extra: dict[str, Any]) -> list[str]:
         "box, failures included (a diverged row's error at its cap), so the two rankings answer "
         "different questions: what decides failure, and what moves the error where the "
         "controller works. "
-        f"Switching times ({', '.join(st_.SWITCHING)}) have no DGSM: a discrete-time metric is "
+        f"Switching times ({', '.join(SWITCHING)}) have no DGSM: a discrete-time metric is "
         "piecewise constant in them, so their gradient is zero almost everywhere.",
         "",
     ]

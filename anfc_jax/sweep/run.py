@@ -35,7 +35,7 @@ from jax.sharding import PartitionSpec as P
 from anfc_jax import __version__
 from anfc_jax._pytree import cast_floats
 from anfc_jax.experiment import progress
-from anfc_jax.metrics import METRIC_NAMES
+from anfc_jax.metrics import METRIC_NAMES, meets_spec
 from anfc_jax.sim import rollout
 from anfc_jax.sweep.config import SweepConfig, load_config
 from anfc_jax.sweep.report import write_report
@@ -142,10 +142,7 @@ def chunk_rows(
     for m in METRIC_NAMES:
         a = np.asarray(metrics[m])[:b]
         rows[m] = a.astype(bool) if m == "diverged" else a.astype(np.float64)
-    ok = ~rows["diverged"]
-    for m, bound in cfg.success.items():
-        ok &= rows[m] < bound
-    rows["success"] = ok
+    rows["success"] = meets_spec(rows, cfg.success)
     return rows
 
 

@@ -19,7 +19,7 @@ The list is derived from the dataclasses (`allowed_names()`), so new fields are 
 ``force_profile.<field>`` of the richer world among them).
 
 The base scenario, which every unvaried field comes from, is `Scenario()` unless the table
-names one: ``base = "figure_eight"`` (any name of `anfc_jax.scenario.named_scenario`: a paper
+names one: ``base = "figure_eight"`` (any name of `anfc_jax.catalogue.named_scenario`: a paper
 case, a path, sensing or surface scenario). That is how a sweep, a tuning run or a worst-case
 search runs on another path, surface, sensor or actuator model: their kinds are static.
 
@@ -67,8 +67,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anfc_jax.catalogue import named_scenario
 from anfc_jax.experiment import set_fields
-from anfc_jax.scenario import Scenario, named_scenario, paper_scenario
+from anfc_jax.scenario import Scenario, paper_scenario
 from anfc_jax.sweep.design import DESIGNS, Design, parse_design
 from anfc_jax.sweep.dists import DISTRIBUTIONS, Dist, parse_spec, transform, unit_uniforms
 

@@ -22,22 +22,13 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from anfc_jax.experiment import (
-    apply_overrides,
-    check_bool,
-    check_choice,
-    check_float,
-    check_int,
-    check_table,
-    read_source,
-    resolve_controller,
-    resolve_gains,
-)
+from anfc_jax.experiment import apply_overrides, read_source, resolve_controller, resolve_gains
 from anfc_jax.sim import DTYPES, INTEGRATORS
 from anfc_jax.sweep.space import ParameterSpace
 from anfc_jax.tune.loss import GradSpec, LossSpec
 from anfc_jax.tune.minmax import MINMAX_DEFAULTS, MinmaxSpec, minmax_spec
 from anfc_jax.tune.params import ParamSpace
+from anfc_jax.validate import check_bool, check_choice, check_float, check_int, check_table
 
 OPTIMIZERS = ("adam", "sgd")
 SCHEDULES = ("constant", "cosine", "warmup_cosine")

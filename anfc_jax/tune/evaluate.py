@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax._pytree import cast_floats
+from anfc_jax.metrics import meets_spec
 from anfc_jax.plots import file_subplots
 from anfc_jax.sim import rollout
 from anfc_jax.tune.loss import LossSpec, SimSpec, tracking_cost
@@ -159,6 +160,10 @@ def _paper_rows(label: str, cases: tuple[str, ...], m: dict[str, Array]) -> list
         pos = float(m["rms_position_error"][i])
         force = float(m["rms_force_error"][i])
         div = bool(m["diverged"][i])
+        met = meets_spec(
+            {"diverged": div, "rms_position_error": pos, "rms_force_error": force},
+            {"rms_position_error": pos_lim, "rms_force_error": force_lim},
+        )
         rows.append(
             {
                 "gains": label,
@@ -166,7 +171,7 @@ def _paper_rows(label: str, cases: tuple[str, ...], m: dict[str, Array]) -> list
                 "rms_position_error_m": pos,
                 "rms_force_error_N": force,
                 "diverged": div,
-                "meets_threshold": (not div) and pos < pos_lim and force < force_lim,
+                "meets_threshold": bool(met),
             }
         )
     return rows

@@ -35,7 +35,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax._pytree import cast_floats
-from anfc_jax.experiment import check_float, check_int
 from anfc_jax.falsify.box import Box, box_from_space
 from anfc_jax.falsify.config import METHODS, SearchSettings
 from anfc_jax.falsify.evaluate import Evaluator
@@ -43,6 +42,7 @@ from anfc_jax.falsify.methods import run_trials
 from anfc_jax.falsify.objective import Spec
 from anfc_jax.scenario import Scenario
 from anfc_jax.sweep.space import ParameterSpace
+from anfc_jax.validate import check_float, check_int
 
 MINMAX_DEFAULTS: dict[str, Any] = {
     "every": 5,

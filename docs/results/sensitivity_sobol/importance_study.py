@@ -4,7 +4,7 @@ The box is `sweeps/sensitivity_sobol.toml`'s (the robustness_100k box) with the 
 stiffness from 4 kN/m up, where the working ANFC preset fails in under 1% of plants. Steps:
 
 1. a plain Monte Carlo pass of N runs (random design, seed 1);
-2. `anfc_jax.sweep.stats.fit_proposal` on its failures (unit-cube coordinates) gives an
+2. `anfc_jax.sweep.importance.fit_proposal` on its failures (unit-cube coordinates) gives an
    ``importance`` design;
 3. an importance-sampling pass of N runs with that design (seed 2), weighted by 1 / q(u);
 4. both estimates, their variances and the variance ratio go to ``importance.json`` and
@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from anfc_jax.sweep import stats
+from anfc_jax.sweep import importance, intervals, sobol, table
 from anfc_jax.sweep.config import load_config
-from anfc_jax.sweep.report import load_results, write_report
+from anfc_jax.sweep.report import write_report
 from anfc_jax.sweep.run import run_sweep
 from anfc_jax.sweep.store import write_json
 
@@ -56,36 +56,36 @@ def main() -> None:
     args = ap.parse_args()
 
     mc_cfg = box_config(args.n, 1)
-    mc = stats.as_columns(run_sweep(mc_cfg, args.runs / "mc", resume=(args.runs / "mc").exists()))
+    mc = table.as_columns(run_sweep(mc_cfg, args.runs / "mc", resume=(args.runs / "mc").exists()))
     cfg = load_config(mc_cfg)
     success = cfg.success
-    fail_mc = stats.sensitivity_outputs(mc, success)["failure"]
+    fail_mc = sobol.sensitivity_outputs(mc, success)["failure"]
     u = cfg.space.unit_points(cfg.seed, mc["index"])
-    proposal = stats.fit_proposal(u, fail_mc.astype(bool), cfg.space.random_names)
+    proposal = importance.fit_proposal(u, fail_mc.astype(bool), cfg.space.random_names)
 
     is_cfg = box_config(args.n, 2, proposal)
     is_dir = args.runs / "is"
-    tab = stats.as_columns(run_sweep(is_cfg, is_dir, resume=is_dir.exists()))
+    tab = table.as_columns(run_sweep(is_cfg, is_dir, resume=is_dir.exists()))
     write_report(is_dir)
     is_space = load_config(is_cfg).space
-    w = stats.importance_weights(is_space, 2, tab["index"])
-    fail_is = stats.sensitivity_outputs(tab, success)["failure"]
+    w = importance.importance_weights(is_space, 2, tab["index"])
+    fail_is = sobol.sensitivity_outputs(tab, success)["failure"]
 
     out = {
         "box": {"surface.stiffness low (N/m)": LOW_STIFFNESS, "config": mc_cfg["space"]},
         "runs_per_pass": args.n,
         "proposal": proposal,
-        "plain_mc": stats.importance_estimate(fail_mc, np.ones(len(fail_mc))),
-        "plain_mc_wilson": stats.rate_interval(int(fail_mc.sum()), len(fail_mc)),
-        "importance": stats.importance_estimate(fail_is, w),
+        "plain_mc": importance.importance_estimate(fail_mc, np.ones(len(fail_mc))),
+        "plain_mc_wilson": intervals.rate_interval(int(fail_mc.sum()), len(fail_mc)),
+        "importance": importance.importance_estimate(fail_is, w),
     }
     if args.repeats:
         out["repeats"] = repeats(args, proposal, success, out)
     if args.sobol_dir:
-        _, sob = load_results(args.sobol_dir)
+        _, sob = table.load_results(args.sobol_dir)
         inside = sob["surface.stiffness"] >= LOW_STIFFNESS
-        f = stats.sensitivity_outputs(sob, success)["failure"][inside]
-        out["reference_saltelli_rows_in_box"] = stats.rate_interval(int(f.sum()), len(f))
+        f = sobol.sensitivity_outputs(sob, success)["failure"][inside]
+        out["reference_saltelli_rows_in_box"] = intervals.rate_interval(int(f.sum()), len(f))
     write_json(HERE / "importance.json", out)
     (HERE / "importance.md").write_text(markdown(out))
     print(markdown(out))
@@ -104,11 +104,11 @@ def repeats(args: argparse.Namespace, proposal: dict, success: dict, out: dict) 
         ):
             cfg = box_config(args.n, seed, design)
             d = args.runs / f"{kind}_{seed}"
-            tab = stats.as_columns(run_sweep(cfg, d, resume=d.exists()))
-            fail = stats.sensitivity_outputs(tab, success)["failure"]
+            tab = table.as_columns(run_sweep(cfg, d, resume=d.exists()))
+            fail = sobol.sensitivity_outputs(tab, success)["failure"]
             w = np.ones(len(fail))
             if kind == "importance":
-                w = stats.importance_weights(load_config(cfg).space, seed, tab["index"])
+                w = importance.importance_weights(load_config(cfg).space, seed, tab["index"])
             est[kind].append(float(np.mean(w * fail)))
     res = {
         k: {"estimates": v, "empirical_variance": float(np.var(v, ddof=1))} for k, v in est.items()

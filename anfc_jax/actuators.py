@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from anfc_jax._pytree import as_array_fields, pytree_dataclass, static_field
-from anfc_jax.sensors import check_options, check_range_inf, check_steps, is_on, set_active
+from anfc_jax.sensors import check_options, check_steps, is_on, set_active
 from anfc_jax.validate import check_number_fields, check_range
 
 Array = jax.Array
@@ -75,7 +75,7 @@ class ActuatorModel:
             v = getattr(self, name)
             if jnp.shape(v)[-1:] != (3,):
                 raise ValueError(f"{own}.{name} has shape {jnp.shape(v)}: allowed (3,), per joint")
-            check_range_inf(own, name, v, 0.0, lo_open=True)
+            check_range(own, name, v, 0.0, lo_open=True, off=True)
         check_range(own, "motor_time_constant", self.motor_time_constant, 0.0, 10.0)
         check_steps(own, "control_period_steps", self.control_period_steps, 1,
                     MAX_CONTROL_PERIOD_STEPS)  # fmt: skip

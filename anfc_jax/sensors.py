@@ -48,14 +48,6 @@ SENSOR_OPTIONS = ("encoders", "force_bias", "force_filter")
 MAX_DELAY_STEPS = 1000
 
 
-def check_range_inf(owner: str, name: str, value: Any, lo: float, *, lo_open: bool) -> None:
-    """`check_range` on (lo, inf] or [lo, inf]: +inf allowed (the "off" value), NaN refused."""
-    a = concrete(value)
-    if a is None:
-        return
-    check_range(owner, name, np.where(np.isposinf(a), lo + 1.0, a), lo, None, lo_open=lo_open)
-
-
 def check_steps(owner: str, name: str, value: Any, lo: int, hi: int) -> None:
     """A whole number of steps (a Python int, static) in [lo, hi]."""
     ok = isinstance(value, int | np.integer) and not isinstance(value, bool) and lo <= value <= hi
@@ -127,7 +119,7 @@ class SensorModel:
                 f"{own}.rate_estimator = {self.rate_estimator!r} is unknown: allowed "
                 f"{', '.join(RATE_ESTIMATORS)}"
             )
-        check_range_inf(own, "encoder_counts", self.encoder_counts, 16.0, lo_open=False)
+        check_range(own, "encoder_counts", self.encoder_counts, 16.0, off=True)
         counts = concrete(self.encoder_counts)
         fractional = None if counts is None else np.isfinite(counts) & (counts != np.round(counts))
         if fractional is not None and np.any(fractional):

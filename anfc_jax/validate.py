@@ -152,11 +152,13 @@ def check_range(
     *,
     lo_open: bool = False,
     hi_open: bool = False,
+    off: bool = False,
 ) -> None:
     """Raise `ValueError` naming ``owner.name`` and the allowed range if a concrete value is out.
 
     Works elementwise on batched fields (the message shows the first value out of range).
-    Non-finite values are always rejected; a traced value is not inspected.
+    Non-finite values are rejected, but with `off` +inf is allowed (an option's "off" value,
+    e.g. no torque limit); a traced value is not inspected.
     """
     a = concrete(value)
     if a is None:
@@ -164,13 +166,13 @@ def check_range(
     lo_ok = True if lo is None else (a > lo if lo_open else a >= lo)
     hi_ok = True if hi is None else (a < hi if hi_open else a <= hi)
     ok = np.isfinite(a) & lo_ok & hi_ok
+    if off:
+        ok |= np.isposinf(a)
     if not np.all(ok):
         own = np.asarray(value)  # the value in its own precision, for the message
         first = np.ravel(own[~ok] if own.ndim else own)[0]
-        raise ValueError(
-            f"{owner}.{name} = {_shown(first)} is out of range: "
-            f"{_allowed_number(lo, hi, lo_open, hi_open)}"
-        )
+        allowed = _allowed_number(lo, hi, lo_open, hi_open) + (" or inf (off)" if off else "")
+        raise ValueError(f"{owner}.{name} = {_shown(first)} is out of range: {allowed}")
 
 
 _NOT_NUMBERS = (str, bytes, bool, dict, set, type(None))

@@ -228,7 +228,8 @@ def test_explicit_defaults_are_bit_identical_and_forced_options_agree():
 @pytest.mark.parametrize(
     ("build", "field", "allowed"),
     [
-        (lambda: SensorModel(encoder_counts=8.0), "SensorModel.encoder_counts", "[16, inf)"),
+        (lambda: SensorModel(encoder_counts=8.0), "SensorModel.encoder_counts",
+         ">= 16 or inf (off)"),
         (lambda: SensorModel(rate_estimator="kalman"), "SensorModel.rate_estimator", "alpha_beta"),
         (lambda: SensorModel(rate_time_constant=-1e-3), "SensorModel.rate_time_constant", "[0, 1]"),
         (lambda: SensorModel(alpha=0.0), "SensorModel.alpha", "(0, 1]"),
@@ -239,9 +240,9 @@ def test_explicit_defaults_are_bit_identical_and_forced_options_agree():
         (lambda: SensorModel(delay_steps=2.5), "SensorModel.delay_steps", "[0, 1000]"),
         (lambda: SensorModel(force_delay_steps=-1), "SensorModel.force_delay_steps", "[0, 1000]"),
         (lambda: SensorModel(enable=("gps",)), "SensorModel.enable", "encoders"),
-        (lambda: ActuatorModel(torque_limit=0.0), "ActuatorModel.torque_limit", "(0, inf)"),
+        (lambda: ActuatorModel(torque_limit=0.0), "ActuatorModel.torque_limit", "> 0 or inf"),
         (lambda: ActuatorModel(torque_limit=(1.0, 2.0)), "ActuatorModel.torque_limit", "(3,)"),
-        (lambda: ActuatorModel(torque_rate_limit=-5.0), "ActuatorModel.torque_rate_limit", "(0,"),
+        (lambda: ActuatorModel(torque_rate_limit=-5.0), "ActuatorModel.torque_rate_limit", "> 0"),
         (lambda: ActuatorModel(motor_time_constant=-1.0), "ActuatorModel.motor_time_constant",
          "[0, 10]"),
         (lambda: ActuatorModel(control_period_steps=0), "ActuatorModel.control_period_steps",

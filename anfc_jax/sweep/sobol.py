@@ -3,8 +3,8 @@
 - From the Saltelli design (`anfc_jax.sweep.design`): first order by Saltelli et al. (2010),
   S_i = mean(f(B) (f(AB_i) - f(A))) / V, total by Jansen (1999),
   ST_i = mean((f(A) - f(AB_i))^2) / (2 V), V the variance of f over A and B -- the estimators
-  of SALib's ``sobol.analyze`` -- with percentile-bootstrap intervals over the base points
-  (`sobol_indices`).
+  of SALib's Sobol' analysis (SALib.analyze.sobol) -- with percentile-bootstrap intervals
+  over the base points (`sobol_indices`).
 - For any other design, first-order indices from the given data (binned correlation ratio,
   bias-corrected: `first_order_given_data`).
 

@@ -99,7 +99,9 @@ def register(sub: Any) -> None:
     p.set_defaults(run=_run)
 
 
-def _plan(args: argparse.Namespace) -> list[dict[str, Any]]:
+def plan(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """The runs `anfc bench` makes for its parsed arguments: one spec per worker process (a
+    section's kind, its rows or settings), in the order they run."""
     q = args.quick
     sections = args.sections or (["throughput", "numpy", "grad"] if q else list(SECTIONS))
     ctrls = args.controllers or (["anfc"] if q else ["anfc", "ctm"])
@@ -238,7 +240,9 @@ def _run_cache(spec: dict[str, Any], env: dict[str, str], tree: Path | None = No
     return [cold, {**warm, "compile_s": warm["first_s"] - warm["steady_s"]}]
 
 
-def _speedups(rows: list[dict[str, Any]]) -> None:
+def add_speedups(rows: list[dict[str, Any]]) -> None:
+    """Give each row that has a NumPy-reference row of the same controller, dtype, integrator
+    and batch its ``vs_numpy`` speed-up (in place)."""
     ref = {
         (r["controller"], r["dtype"], r["integrator"], r["batch"]): r["steps_per_s"]
         for r in rows if r["kind"] == "numpy" and r.get("tree", "this") == "this"
@@ -274,7 +278,7 @@ def _run(args: argparse.Namespace) -> int:
     unknown = set(args.sections or []) - set(SECTIONS)
     if unknown:
         raise ValueError(f"--sections {sorted(unknown)[0]!r} is unknown: allowed {SECTIONS}")
-    specs = _plan(args)
+    specs = plan(args)
     machine = bench_worker.machine()
     print(f"anfc bench on {machine['cpu']} ({machine['cores']} cores, {machine['platform']}); "
           f"{len(specs)} worker processes", flush=True)  # fmt: skip
@@ -294,7 +298,7 @@ def _run(args: argparse.Namespace) -> int:
             rows.extend(got)
             print(f"  [{time.perf_counter() - t0:6.0f} s] {spec['kind']} ({label}): "
                   f"{len(got)} rows", flush=True)  # fmt: skip
-    _speedups(rows)
+    add_speedups(rows)
     print(format_table(rows))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -50,8 +50,8 @@ def machine() -> dict[str, Any]:
             "devices": [str(d) for d in jax.devices()]}  # fmt: skip
 
 
-def _batch(n: int, dtype: str, cases: tuple[str, ...] = CASES) -> Any:
-    """n scenarios: the given paper cases, cycled."""
+def scenario_batch(n: int, dtype: str, cases: tuple[str, ...] = CASES) -> Any:
+    """n scenarios: the given paper cases, cycled, cast to `dtype` (the benchmarks' batch)."""
     import jax
     import jax.numpy as jnp
 
@@ -63,7 +63,8 @@ def _batch(n: int, dtype: str, cases: tuple[str, ...] = CASES) -> Any:
     return cast_floats(jax.tree_util.tree_map(lambda x: x[idx], st), jnp.dtype(dtype))
 
 
-def _gains(controller: str, dtype: str) -> Any:
+def cast_gains(controller: str, dtype: str) -> Any:
+    """A controller's default gains (a name or "module:attribute"), cast to `dtype`."""
     import jax.numpy as jnp
 
     import anfc_jax as anfc
@@ -87,7 +88,9 @@ def _timed(fn: Any, repeats: int) -> tuple[float, float, list[float]]:
     return statistics.median(walls), statistics.median(cpus), walls
 
 
-def _rollout_fn(controller: str, integrator: str, steps: int, noisy: bool = False, **kw: Any):
+def rollout_fn(
+    controller: str, integrator: str, steps: int, noisy: bool = False, **kw: Any
+) -> Any:
     """The closed loop on a stacked batch as `simulate_batch` runs it: natively batched, in
     tiles (`batching.default_tile`), spread over every device."""
     from anfc_jax import sim
@@ -114,12 +117,12 @@ def throughput(spec: dict[str, Any]) -> list[dict[str, Any]]:
     for row in spec["rows"]:
         b, steps, dtype = row["batch"], row["steps"], row["dtype"]
         noisy = row.get("noise") == "keys"
-        sc = _batch(b, dtype, CASES + (("noise",) if noisy else ()))
-        gains = _gains(row["controller"], dtype)
+        sc = scenario_batch(b, dtype, CASES + (("noise",) if noisy else ()))
+        gains = cast_gains(row["controller"], dtype)
         key = jax.random.split(jax.random.PRNGKey(0), b) if noisy else jax.random.PRNGKey(0)
         dt = jnp.asarray(spec["dt"], dtype)
         transient = jnp.asarray(min(0.5, steps * spec["dt"] / 4), dtype)
-        f = _rollout_fn(row["controller"], row["integrator"], steps, noisy)
+        f = rollout_fn(row["controller"], row["integrator"], steps, noisy)
         args = (sc, gains, key, dt, transient)
         key_sh = shard if noisy else repl
         jf = jax.jit(f, in_shardings=(shard, repl, key_sh, repl, repl), out_shardings=(shard, None))
@@ -181,12 +184,12 @@ def grad(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
     jax.config.update("jax_enable_compilation_cache", False)
     b, steps = spec["batch"], spec["steps"]
-    sc, gains = _batch(b, "float32"), _gains("anfc", "float32")
+    sc, gains = scenario_batch(b, "float32"), cast_gains("anfc", "float32")
     key, dt = jax.random.PRNGKey(0), jnp.float32(spec["dt"])
     transient = jnp.float32(min(0.5, steps * spec["dt"] / 4))
 
     def loss(g, remat):  # the tuning loss: mean squared errors, in (1 mm)^2 and (1 N)^2
-        f = _rollout_fn("anfc", "semi_implicit_euler", steps, remat=remat)
+        f = rollout_fn("anfc", "semi_implicit_euler", steps, remat=remat)
         m, _ = f(sc, g, key, dt, transient)
         return jnp.mean(m["rms_position_error"] ** 2 * 1e6 + m["rms_force_error"] ** 2)
 
@@ -223,13 +226,13 @@ def memory(spec: dict[str, Any]) -> list[dict[str, Any]]:
 
     jax.config.update("jax_enable_compilation_cache", False)
     b, steps, mode = spec["batch"], spec["steps"], spec["mode"]
-    sc, gains = _batch(b, "float32"), _gains("anfc", "float32")
+    sc, gains = scenario_batch(b, "float32"), cast_gains("anfc", "float32")
     key, dt = jax.random.PRNGKey(0), jnp.float32(spec["dt"])
     transient = jnp.float32(min(0.5, steps * spec["dt"] / 4))
 
     def loss(g):
         remat = {"grad_remat": "step", "grad_segment": "segment"}.get(mode, "none")
-        f = _rollout_fn("anfc", "semi_implicit_euler", steps, remat=remat)
+        f = rollout_fn("anfc", "semi_implicit_euler", steps, remat=remat)
         m, _ = f(sc, g, key, dt, transient)
         return jnp.mean(m["rms_position_error"] ** 2 * 1e6 + m["rms_force_error"] ** 2)
 

@@ -261,7 +261,7 @@ def shape_point(
     )
 
 
-def _params(path: PathSpec, lead: bool) -> tuple[dict[str, Any], list]:
+def shape_params(path: PathSpec, lead: bool) -> tuple[dict[str, Any], list]:
     """The shape parameters; `lead`: per-harmonic coefficients indexed on the leading axes (the
     closed loop's layout, batch last), else on the trailing ones (a stacked Scenario's)."""
     names = ("center_x", "center_y", "a", "b", "angle", "exponent", "blend")
@@ -312,7 +312,7 @@ def reference(sc: Any, t: Array) -> Reference:
         ref = circle_reference(t, sc.radius, sc.angular_speed, sc.ramp_time, sc.force)
     else:
         phi, omega, alpha = ramped_phase(t, sc.angular_speed, sc.ramp_time)
-        p, terms = _params(path, lead=True)
+        p, terms = shape_params(path, lead=True)
         x, dx, ddx = shape_point(path.kind, p, terms, phi, jnp)
         ref = Reference(
             x_d=x,
@@ -329,7 +329,7 @@ def start_point(sc: Any) -> Vec2:
     """The path's point at t = 0 (m): where the arm starts, at rest (`sim.initial_state`)."""
     if sc.path.kind == "circle":
         return sc.radius, jnp.zeros_like(sc.radius)
-    p, terms = _params(sc.path, lead=True)
+    p, terms = shape_params(sc.path, lead=True)
     phi0, _, _ = ramped_phase(jnp.zeros_like(sc.angular_speed), sc.angular_speed, sc.ramp_time)
     return shape_point(sc.path.kind, p, terms, phi0, jnp)[0]
 
@@ -345,7 +345,7 @@ def path_points(path: PathSpec, radius: Any = None) -> tuple[np.ndarray, np.ndar
     if path.kind == "circle":
         r = concrete(radius)
         return None if r is None else (r[..., None] * np.cos(phi), r[..., None] * np.sin(phi))
-    p, terms = _params(path, lead=False)
+    p, terms = shape_params(path, lead=False)
     p = {k: concrete(v) for k, v in p.items()}
     terms = [tuple(concrete(c) for c in term) for term in terms]
     if any(v is None for v in p.values()) or any(c is None for term in terms for c in term):

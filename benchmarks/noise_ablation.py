@@ -2,7 +2,7 @@
 
 One process, the library's default devices and flags, ANFC float32, semi-implicit Euler, 4096
 scenarios (the paper's cases and its noise case, cycled; a key per scenario), 2000 steps,
-`simulate_batch`'s program (`bench_worker._rollout_fn`). Variants, each its own compiled
+`simulate_batch`'s program (`anfc_jax.bench_worker.rollout_fn`). Variants, each its own compiled
 program (the replacement is made at trace time, by patching the name `anfc_jax.chain` looks
 up), timed in turn, median of 5:
 
@@ -55,15 +55,15 @@ def main() -> None:
                 "uniform (hash, no Box-Muller)": (True, uniform),
                 "no hash, no Box-Muller": (True, no_hash)}  # fmt: skip
     progs = {}
-    sc = bw._batch(b, "float32", bw.CASES + ("noise",))
-    gains = bw._gains("anfc", "float32")
+    sc = bw.scenario_batch(b, "float32", bw.CASES + ("noise",))
+    gains = bw.cast_gains("anfc", "float32")
     key = jax.random.split(jax.random.PRNGKey(0), b)
     shs = (shard, repl, shard, repl, repl)
     args = jax.device_put((sc, gains, key, jnp.float32(1e-3), jnp.float32(0.5)), shs)
     try:
         for name, (noisy, fn) in variants.items():
             chain.sensor_noise = fn
-            f = bw._rollout_fn("anfc", "semi_implicit_euler", steps, noisy)
+            f = bw.rollout_fn("anfc", "semi_implicit_euler", steps, noisy)
             compiled = jax.jit(f, in_shardings=shs).lower(*args).compile()
             jax.block_until_ready(compiled(*args)[0])
             progs[name] = (compiled, [])

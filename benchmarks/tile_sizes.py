@@ -40,15 +40,15 @@ def main() -> None:
     shard, repl = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
     progs = {}
     for dtype, noisy in (("float32", False), ("float32", True), ("float64", False)):
-        sc = bw._batch(b, dtype, bw.CASES + (("noise",) if noisy else ()))
-        gains = bw._gains("anfc", dtype)
+        sc = bw.scenario_batch(b, dtype, bw.CASES + (("noise",) if noisy else ()))
+        gains = bw.cast_gains("anfc", dtype)
         key = jax.random.split(jax.random.PRNGKey(0), b) if noisy else jax.random.PRNGKey(0)
         shs = (shard, repl, shard if noisy else repl, repl, repl)
         call_args = jax.device_put(
             (sc, gains, key, jnp.asarray(1e-3, dtype), jnp.asarray(0.5, dtype)), shs
         )
         for tile in args.tiles:
-            f = bw._rollout_fn("anfc", "semi_implicit_euler", steps, noisy, tile=tile)
+            f = bw.rollout_fn("anfc", "semi_implicit_euler", steps, noisy, tile=tile)
             compiled = jax.jit(f, in_shardings=shs).lower(*call_args).compile()
             jax.block_until_ready(compiled(*call_args)[0])
             progs[(dtype, noisy, tile)] = (compiled, call_args, [])

@@ -4,11 +4,11 @@ Each variant (a set of extra `XLA_FLAGS`, on top of each tree's own defaults: he
 fusion, 512-bit vectors and one host device per core) is a resident worker process that compiles
 the rows once; then the variants take turns, run by run, so that a change in the machine's load
 hits them alike. A row is
-`simulate_batch`'s program as `anfc bench` times it (`bench_worker._rollout_fn`: natively batched,
-in tiles, sharded over every host device): ANFC float32 noiseless, float32 noisy (a key per
-scenario) and float64 noiseless, 4096 paper scenarios, `--steps` steps. Prints one Markdown row
-per variant and row: M scenario-steps/s, median of `--repeats` timed runs (range in brackets),
-the compile time and the number of loop kernels in the compiled program.
+`simulate_batch`'s program as `anfc bench` times it (`anfc_jax.bench_worker.rollout_fn`:
+natively batched, in tiles, sharded over every host device): ANFC float32 noiseless, float32
+noisy (a key per scenario) and float64 noiseless, 4096 paper scenarios, `--steps` steps. Prints
+one Markdown row per variant and row: M scenario-steps/s, median of `--repeats` timed runs
+(range in brackets), the compile time and the number of loop kernels in the compiled program.
 
     .venv/bin/python benchmarks/xla_cpu_flags.py --repeats 7 --json benchmarks/xla_cpu_flags.json
 """
@@ -55,11 +55,11 @@ def worker(spec: dict) -> None:
     progs, info = [], []
     for dtype, noisy in ROWS:
         jax.config.update("jax_enable_x64", dtype == "float64")
-        sc = bw._batch(b, dtype, bw.CASES + (("noise",) if noisy else ()))
-        gains = bw._gains("anfc", dtype)
+        sc = bw.scenario_batch(b, dtype, bw.CASES + (("noise",) if noisy else ()))
+        gains = bw.cast_gains("anfc", dtype)
         key = jax.random.split(jax.random.PRNGKey(0), b) if noisy else jax.random.PRNGKey(0)
         args = (sc, gains, key, jnp.asarray(1e-3, dtype), jnp.asarray(0.5, dtype))
-        f = bw._rollout_fn("anfc", "semi_implicit_euler", steps, noisy)
+        f = bw.rollout_fn("anfc", "semi_implicit_euler", steps, noisy)
         key_sh = shard if noisy else repl
         shs = (shard, repl, key_sh, repl, repl)
         args = jax.device_put(args, shs)

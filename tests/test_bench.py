@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 
+import jax
 import pytest
 
 from anfc_jax import bench
@@ -20,7 +23,7 @@ def _args(*argv: str) -> argparse.Namespace:
 
 def test_default_plan_covers_the_whole_matrix(monkeypatch):
     monkeypatch.setattr(bench.bench_worker, "all_devices", lambda: 2)
-    specs = bench._plan(_args())
+    specs = bench.plan(_args())
     kinds = [s["kind"] for s in specs]
     assert set(kinds) == set(bench.SECTIONS)
     rows = [r for s in specs if s["kind"] == "throughput" for r in s["rows"]]
@@ -57,7 +60,7 @@ def test_table_format_and_speedup():
         {"kind": "throughput", "controller": "anfc", "dtype": "float32", "batch": 8, "devices": 1,
          "integrator": "semi_implicit_euler", "steps": 10, "steps_per_s": 3.0e6, "compile_s": 1.5},
     ]  # fmt: skip
-    bench._speedups(rows)
+    bench.add_speedups(rows)
     assert rows[1]["vs_numpy"] == pytest.approx(15.0)
     lines = bench.format_table(rows).splitlines()
     assert lines[0].split() == list(bench.COLUMNS)
@@ -76,7 +79,9 @@ def test_tiny_run_writes_a_well_formed_table_and_json(tmp_path, capsys):
     header = [line for line in printed.splitlines() if line.startswith("tree")]
     assert header and header[0].split() == list(bench.COLUMNS)
     doc = json.loads(out.read_text())
-    assert doc["machine"]["cores"] >= 1 and doc["machine"]["cpu"]
+    # the machine it ran on: this one (the worker is a child process on the same host)
+    assert doc["machine"]["cores"] == os.cpu_count()
+    assert doc["machine"]["platform"] == jax.default_backend()
     by_kind = {r["kind"]: r for r in doc["rows"]}
     assert set(by_kind) == {"throughput", "numpy"}
     row = by_kind["throughput"]
@@ -84,6 +89,10 @@ def test_tiny_run_writes_a_well_formed_table_and_json(tmp_path, capsys):
         assert k in row, k
     got = (row["controller"], row["dtype"], row["batch"], row["steps"])
     assert got == ("ctm", "float32", 4, 20)
-    assert row["steps_per_s"] > 0 and row["compile_s"] > 0
-    assert by_kind["numpy"]["steps_per_s"] > 0
+    for r in by_kind.values():
+        # a rate is the scenario-steps of the run over its measured time; with one repeat the
+        # median time is the fastest, so the detail's "min" rate is the same number
+        assert r["steps_per_s"] == pytest.approx(r["batch"] * r["steps"] / r["wall_s"], rel=1e-12)
+        fastest = float(re.search(r"min ([0-9.]+) M/s", r["detail"]).group(1))
+        assert fastest == pytest.approx(r["steps_per_s"] / 1e6, abs=0.006), r["detail"]
     assert row["vs_numpy"] == pytest.approx(row["steps_per_s"] / by_kind["numpy"]["steps_per_s"])

@@ -6,12 +6,18 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numpy as np
 import pytest
+from matplotlib.image import imread
 
 from anfc_jax import cli
 from anfc_jax.compare import parse_entries, parse_entry
 from anfc_jax.compare import parts as compare_parts
+from anfc_jax.compare import report as compare_report
+from anfc_jax.compare.run import file_label
 from anfc_jax.controllers import registry
+from anfc_jax.plots import file_subplots
+from anfc_jax.sweep.intervals import wilson_interval
 
 TINY = [
     "--controllers", "anfc,ctm:default", "--cases", "nominal,mass", "--duration", "0.5",
@@ -39,7 +45,7 @@ def tiny(tmp_path_factory, request):
     mp.undo()
 
 
-def test_writes_table_results_and_figures(tiny):
+def test_writes_table_results_and_figures(tiny, tmp_path, monkeypatch):
     out, _ = tiny
     doc = _strict((out / "results.json").read_text())
     assert list(doc["controllers"]) == ["anfc", "ctm:default"]
@@ -48,14 +54,45 @@ def test_writes_table_results_and_figures(tiny):
     assert 0 < nominal["rms_position_error"] < 0.01 and not nominal["diverged"]
     for label in ("anfc", "ctm:default"):
         s = doc["monte_carlo"]["controllers"][label]["success"]
-        assert s["n"] == 4 and 0 <= s["lo"] <= s["rate"] <= s["hi"] <= 1
+        # the rate and its Wilson interval, recomputed from the count
+        assert s["n"] == 4 and s["rate"] == s["k"] / 4
+        assert (s["lo"], s["hi"]) == pytest.approx(wilson_interval(s["k"], 4), abs=1e-12)
         assert isinstance(doc["worst_case"][label]["worst_value"], float)
     table = (out / "table.md").read_text().splitlines()
     assert table[0].startswith("| controller | knows | nominal | mass | MC success %")
     assert len(table) == 4 and table[3].startswith("| ctm:default | nominal model |")
+    # each figure draws results.json: drawn again from it here (its axes kept), the same pixels
+    axes = []
+
+    def keep(*args, **kwargs):
+        fig, ax = file_subplots(*args, **kwargs)
+        axes.append(ax)
+        return fig, ax
+
+    monkeypatch.setattr(compare_report, "file_subplots", keep)
+    compare_report.write_outputs(doc, tmp_path)
     for fig in ("paper_errors", "mc_success", "worst_margin"):
-        assert (out / "figures" / f"{fig}.png").stat().st_size > 0
-    assert len(list((out / "parts").glob("*/*.json"))) == 6
+        written, again = (imread(d / "figures" / f"{fig}.png") for d in (out, tmp_path))
+        np.testing.assert_array_equal(written, again, err_msg=fig)
+    paper_ax, mc_ax, worst_ax = axes
+    for label, points in zip(doc["paper_cases"], paper_ax.collections, strict=True):
+        pc = doc["paper_cases"][label]
+        shown = [(1e3 * pc[c]["rms_position_error"], max(pc[c]["rms_force_error"], 1e-3))
+                 for c in ("nominal", "mass") if not pc[c]["diverged"]]  # fmt: skip
+        np.testing.assert_allclose(points.get_offsets(), shown, err_msg=label)
+    mc = doc["monte_carlo"]["controllers"]
+    bars = [b.get_width() for b in mc_ax.patches]
+    np.testing.assert_allclose(bars, [100 * mc[k]["success"]["rate"] for k in mc])
+    rho = [b.get_width() for b in worst_ax.patches]
+    np.testing.assert_allclose(rho, [w["worst_value"] for w in doc["worst_case"].values()])
+    # one stored result per (part, entry), each the one results.json reports
+    section = {"paper": doc["paper_cases"], "mc": doc["monte_carlo"]["controllers"],
+               "worst": doc["worst_case"]}  # fmt: skip
+    stored = {(p.parent.name, p.stem): _strict(p.read_text()) for p in out.glob("parts/*/*.json")}
+    assert set(stored) == {(part, file_label(k)) for part in section for k in doc["controllers"]}
+    for part, label in ((part, k) for part in section for k in doc["controllers"]):
+        saved = stored[(part, file_label(label))]
+        assert saved["label"] == label and saved["result"] == section[part][label], (part, label)
 
 
 def test_resume_reads_back_without_computing(tiny, monkeypatch):

@@ -62,7 +62,7 @@ def test_phase_derivatives_agree_with_finite_differences():
     h = 1e-5
     phi = np.linspace(0.05, 2 * np.pi - 0.05, 200)
     for name, spec in SHAPES.items():
-        p, terms = paths._params(spec, lead=False)
+        p, terms = paths.shape_params(spec, lead=False)
         p = {k: np.asarray(v, np.float64) for k, v in p.items()}
         terms = [tuple(np.asarray(c, np.float64) for c in t) for t in terms]
 
@@ -75,7 +75,7 @@ def test_phase_derivatives_agree_with_finite_differences():
         np.testing.assert_allclose(d1, fd1, atol=1e-8, err_msg=name)
         np.testing.assert_allclose(d2, fd2, atol=1e-4, err_msg=name)
     spec = SHAPES["strokes"]
-    p, terms = paths._params(spec, lead=False)
+    p, terms = paths.shape_params(spec, lead=False)
     turn = np.array([np.pi, 2 * np.pi])
     for side in (-1e-9, 1e-9):
         _, d1, d2 = paths.shape_point("strokes", p, terms, turn + side, np)
@@ -163,7 +163,7 @@ def test_waypoint_fit_interpolates_and_is_smooth():
     spec = paths.fourier_from_waypoints(pts, 3)  # N = 2K + 1: exact interpolation
     chords = np.linalg.norm(np.diff(np.vstack([pts, pts[:1]]), axis=0), axis=1)
     phi = 2 * np.pi * np.concatenate([[0.0], np.cumsum(chords)[:-1]]) / chords.sum()
-    p, terms = paths._params(spec, lead=False)
+    p, terms = paths.shape_params(spec, lead=False)
     x = np.stack(paths.shape_point("fourier", p, terms, phi, np)[0], 1)
     np.testing.assert_allclose(x, pts, atol=1e-6)
     with pytest.raises(ValueError, match="n_harmonics"):

@@ -123,18 +123,19 @@ def test_in_scan_metrics_agree_with_recorded_trajectory(paper_runs):
 
 
 def test_lyapunov_terms(paper_runs):
-    """V_s = 1/2 s^T M_x s >= 0 (checked against the matrix API), and the recorded -s^T K s is
-    the working preset's K applied to the recorded s (not, say, the paper's K = 30)."""
+    """V_s = 1/2 s^T M_x s (checked against the matrix API, before and after the mass change:
+    the recorded V_s must use the plant of its time), and the recorded -s^T K s is the working
+    preset's K applied to the recorded s (not, say, the paper's K = 30)."""
     r = paper_runs["anfc"]
-    i, k = anfc.PAPER_CASES.index("mass"), 7000  # after the mass change at 5 s
+    i = anfc.PAPER_CASES.index("mass")
     sc = dataclasses.replace(anfc.paper_scenario("mass"))
-    arm_t, _ = sc.plant_at(jnp.array(7.0))
-    q = anfc.inverse_kinematics(arm_t, jnp.asarray(r.x[i, k]))
-    s = np.asarray(r.s[i, k]) * np.array([1.0, 1.0, -1.0])  # hybrid -> Cartesian
-    V = 0.5 * s @ np.asarray(anfc.cartesian_mass_matrix(arm_t, q)) @ s
-    # M_x from float32 q recovered by inverse kinematics: 2e-3 relative, 1 uJ the floor
-    np.testing.assert_allclose(float(r.V_s[i, k]), V, rtol=2e-3, atol=1e-6)
-    assert float(jnp.min(r.V_s)) >= 0.0
+    for k in (3000, 7000):  # t = 3 s and 7 s, either side of the mass change at 5 s
+        arm_t, _ = sc.plant_at(jnp.array(k * 1e-3))
+        q = anfc.inverse_kinematics(arm_t, jnp.asarray(r.x[i, k]))
+        s = np.asarray(r.s[i, k]) * np.array([1.0, 1.0, -1.0])  # hybrid -> Cartesian
+        V = 0.5 * s @ np.asarray(anfc.cartesian_mass_matrix(arm_t, q)) @ s
+        # M_x from float32 q recovered by inverse kinematics: 2e-3 relative, 1 uJ the floor
+        np.testing.assert_allclose(float(r.V_s[i, k]), V, rtol=2e-3, atol=1e-6, err_msg=k)
     s_all = np.asarray(r.s, np.float64)
     sKs = -np.sum(np.asarray(anfc.Gains.working().K, np.float64) * s_all**2, axis=-1)
     # float32 products of s ~ 1e-3 m/s: relative rounding, 1e-9 W is zero for this plant

@@ -13,11 +13,16 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from matplotlib.image import imread
 
 from anfc_jax.cli import main
 from anfc_jax.controllers import Gains
 from anfc_jax.gains_io import load_gains
+from anfc_jax.plots import file_subplots
+from anfc_jax.scenario import PAPER_CASES
+from anfc_jax.tune import evaluate
 from anfc_jax.tune.config import load_config
+from anfc_jax.tune.evaluate import DEFAULT_THRESHOLD, THRESHOLDS
 from anfc_jax.tune.loop import tune
 from anfc_jax.tune.loss import batch_value_and_grad
 
@@ -29,11 +34,27 @@ def cfg():
     return load_config(SMOKE)
 
 
+# the axes of the figures the module's `anfc tune` run draws, in order
+FIGURE_AXES: list = []
+
+
 @pytest.fixture(scope="module")
 def cli_run(tmp_path_factory):
-    """`anfc tune sweeps/tune_smoke.toml --out DIR --quiet`, once for the module."""
+    """`anfc tune sweeps/tune_smoke.toml --out DIR --quiet`, once for the module (the axes its
+    figures draw kept in `FIGURE_AXES`)."""
     out = tmp_path_factory.mktemp("tune_cli")
-    rc = main(["--no-cache", "tune", str(SMOKE), "--out", str(out), "--quiet"])
+
+    def keep(*args, **kwargs):
+        fig, ax = file_subplots(*args, **kwargs)
+        FIGURE_AXES.append(ax)
+        return fig, ax
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(evaluate, "file_subplots", keep)
+    try:
+        rc = main(["--no-cache", "tune", str(SMOKE), "--out", str(out), "--quiet"])
+    finally:
+        mp.undo()
     return rc, out
 
 
@@ -46,25 +67,40 @@ def test_cli_writes_gains_tables_and_figures(cli_run, cfg):
     with np.load(out / "checkpoint.npz") as z:
         best = cfg.space.to_gains(jnp.asarray(z["u"]), cfg.start_gains)
     np.testing.assert_allclose(tuned.Lambda, best.Lambda, rtol=1e-6)
-    for name in (
-        "evaluation.csv",
-        "evaluation.md",
-        "paper_cases.csv",
-        "loss_curve.png",
-        "gains_history.png",
-        "manifest.json",
-        "checkpoint.npz",
-    ):
-        assert (out / name).stat().st_size > 0, name
     with open(out / "history.csv") as f:
         hist = list(csv.DictReader(f))
     assert len(hist) == cfg.stages[0].steps
     assert all(np.isfinite(float(r["loss"])) for r in hist)
     assert hist[0]["K[0]"] != hist[-1]["K[0]"]  # the optimiser moved the gains
+    # the figures draw the history: the loss curve its losses, a gains panel each gain's path
+    loss_ax, gains_axes = FIGURE_AXES[-2], FIGURE_AXES[-1]
+    steps, losses = loss_ax.lines[0].get_data()
+    np.testing.assert_array_equal(steps, [int(r["step"]) for r in hist])
+    np.testing.assert_allclose(losses, [float(r["loss"]) for r in hist], rtol=1e-6)
+    (k_ax,) = [ax for ax in gains_axes.flat if ax.get_title() == "K"]
+    for j, line in enumerate(k_ax.lines):
+        np.testing.assert_allclose(line.get_ydata(), [float(r[f"K[{j}]"]) for r in hist],
+                                   rtol=1e-6, err_msg=f"K[{j}]")  # fmt: skip
+    for png, ax in (("loss_curve.png", loss_ax), ("gains_history.png", k_ax)):
+        w, h = ax.figure.get_size_inches() * 120  # saved at 120 dpi: the PNG is that figure
+        assert imread(out / png).shape[:2] == (round(h), round(w)), png
     with open(out / "evaluation.csv") as f:
         rows = list(csv.DictReader(f))
     assert {r["gains"] for r in rows} == {"paper", "tuned", "working"}
     assert {r["plants"] for r in rows} == {"heldout", "paper_cases"}
+    md = (out / "evaluation.md").read_text()
+    for r in rows:  # evaluation.md tabulates the same rows
+        assert f"| {r['gains']} | {r['plants']} | {r['n']} |" in md, r
+    with open(out / "paper_cases.csv") as f:
+        paper = list(csv.DictReader(f))
+    assert {(r["gains"], r["case"]) for r in paper} == {
+        (g, c) for g in ("paper", "tuned", "working") for c in PAPER_CASES
+    }
+    for r in paper:  # the paper-case thresholds, applied here by hand
+        pos, force = THRESHOLDS.get(r["case"], DEFAULT_THRESHOLD)
+        met = r["diverged"] == "False" and float(r["rms_position_error_m"]) < pos
+        met = met and float(r["rms_force_error_N"]) < force
+        assert r["meets_threshold"] == str(met), r
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["config_hash"] == cfg.hash
 

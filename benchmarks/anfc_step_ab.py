@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, fn in steps.items():
         anfc_mod.flat_step = fn  # read when the loop is traced
         try:
-            grads[name] = jax.jit(lambda a, b, c, d: tl._batch_value_and_grad(
+            grads[name] = jax.jit(lambda a, b, c, d: tl.traceable_batch_value_and_grad(
                 a, b, c, d, **kw)).lower(u_r, base_r, sc, keys).compile()  # fmt: skip
             forwards[name] = jax.jit(lambda s_, g_, k_: anfc.simulate_batch(
                 s_, "anfc", g_, duration=args.horizon, key=k_, record=False,

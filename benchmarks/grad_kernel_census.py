@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     def setup(batch: int):
         prob = tuning_problem(batch, args.horizon)
         sc, keys = prob.plants.scenarios, prob.plants.keys
-        grad = jax.jit(lambda a, b, c, d: tl._batch_value_and_grad(a, b, c, d, **prob.kw))
+        grad = jax.jit(lambda a, b, c, d: tl.traceable_batch_value_and_grad(a, b, c, d, **prob.kw))
         compiled = grad.lower(prob.u_r, prob.base_r, sc, keys).compile()
 
         def grad_call():

@@ -208,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
 
             def program(u_, base_, sc_, keys_, kw=kw):  # a fresh function: a fresh trace
-                return tl._batch_value_and_grad(u_, base_, sc_, keys_, **kw)
+                return tl.traceable_batch_value_and_grad(u_, base_, sc_, keys_, **kw)
 
         if override == "native":
             tl.per_plant_value_and_grad = native_per_plant_value_and_grad

@@ -8,7 +8,8 @@ up), timed in turn, median of 5:
 
 - noiseless: no noise at all (the controller reuses the plant's kinematics);
 - noisy: as shipped (a counter-based hash, Box-Muller, the noisy angles' own kinematics);
-- uniform: the hash's uniforms minus 1/2 instead of normals (no Box-Muller);
+- uniform: the hash's uniforms minus 1/2 instead of normals (no Box-Muller; built from the
+  library's own hash, `anfc_jax.noise._mix32`, the part under ablation);
 - no hash: a smooth function of the key and the step instead (neither hash nor Box-Muller).
 
 The last two are not noise models: they keep the rest of the noisy step as it is (noisy

@@ -32,6 +32,8 @@ def tiled(fn, *args) -> bool:
 
 @pytest.mark.parametrize("cores, split", [(2, True), (1, False)])
 def test_one_cpu_device_with_spare_cores_runs_two_tiles(monkeypatch, members, cores, split):
+    """White-box: `batching._devices` is stubbed to one device, a one-device process's layout,
+    which this (multi-device) test process does not otherwise have."""
     monkeypatch.setattr(batching, "_devices", lambda: jax.local_devices()[:1])
     monkeypatch.setattr(xla_flags, "cores", lambda: cores)
     scale = jnp.float32(0.7)
@@ -47,6 +49,8 @@ def test_one_cpu_device_with_spare_cores_runs_two_tiles(monkeypatch, members, co
 
 
 def test_untiled_slices_stay_untiled_and_larger_ones_tile(monkeypatch, members):
+    """White-box: `batching._devices` is stubbed to one device, a one-device process's layout,
+    which this (multi-device) test process does not otherwise have."""
     monkeypatch.setattr(batching, "_devices", lambda: jax.local_devices()[:1])
     monkeypatch.setattr(xla_flags, "cores", lambda: 1)
     scale = jnp.float32(0.7)

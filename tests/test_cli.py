@@ -80,6 +80,9 @@ def test_paper_command_rejects_bad_gains_file(tmp_path, capsys):
 
 
 def test_host_devices_flag_is_set_once_and_respects_the_user(monkeypatch):
+    """White-box: `xla_flags._backends_initialised` is stubbed False, the state of a process
+    whose JAX backend has not started (this test process's has), the only one in which the
+    flag may change."""
     from anfc_jax import xla_flags
 
     monkeypatch.setattr(xla_flags, "_backends_initialised", lambda: False)

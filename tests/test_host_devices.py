@@ -52,6 +52,9 @@ def test_a_users_device_count_wins():
 
 
 def test_release_takes_out_only_what_configure_added(monkeypatch):
+    """White-box: `xla_flags._backends_initialised` is stubbed False, the state of a process
+    whose JAX backend has not started (this test process's has), the only one in which the
+    flag may change."""
     monkeypatch.setattr(xla_flags, "_backends_initialised", lambda: False)
     monkeypatch.setattr(xla_flags, "_HOST_ADDED", None)  # restored after the test
     monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")

@@ -131,7 +131,9 @@ def test_reference_without_the_noise_samples_differs(jax_results):
 def test_time_loop_allocates_no_arrays(monkeypatch, controller, integrator):
     """The baseline of `anfc bench` allocates its work arrays once, before the loop: over the
     steps between the second and the last, the traced memory never rises by half a (B,) row
-    (NumPy's own iterator scratch, 8192 elements whatever B, stays under that at this B)."""
+    (NumPy's own iterator scratch, 8192 elements whatever B, stays under that at this B).
+    White-box: the reference's `_Reference.at`, called once a step, is wrapped to sample the
+    memory at step boundaries."""
     import tracemalloc
 
     import anfc_jax as anfc

@@ -6,6 +6,13 @@ Tiny on purpose: 4 plants of the smoke config's space, 0.05 s, 10-step segments 
 nested remat), CVaR 0.5 and per-plant clipping on; the program is spread over this process's
 local devices (two host devices by default on two cores), so the exported program carries the
 sharding of its inputs.
+
+White-box: what is under test is that nothing is exported, loaded or compiled twice, which no
+public name shows; so the tests empty `export_cache._LOADED` (the process's table of loaded
+programs) for each test and count what it holds, stop `export_cache._exported` at the path it
+would write, test `export_cache._static_token` (the cache key of a static setting) on its own,
+stub `batching._devices` to one device, and read JAX's `_cache_size()` of the jitted step
+(`loop._step`), validation and loaded programs (how many programs each compiled).
 """
 
 from __future__ import annotations

@@ -5,6 +5,11 @@ Needs two host devices: if this process has one, the module re-runs itself in a 
 ``--xla_force_host_platform_device_count=2``. Tiny on purpose: 5 plants of the smoke config's
 space (padded to 6 for 2 devices, 3 each, run 2 at a time: both paddings are exercised; one
 device: 5 padded to 6, 2 at a time), 0.2 s, CVaR 0.5 and per-plant clipping on.
+
+White-box in two places: `batching._devices` is stubbed to one device (the one-device layout,
+in this two-device process), and JAX's count of compiled programs of the jitted gradient
+(`tune_loss._batch_value_and_grad_jit._cache_size()`) is how a test sees that a new placement
+compiled nothing new; no public name shows either.
 """
 
 from __future__ import annotations

@@ -329,7 +329,7 @@ def _bound_pulls(grads: Array, pulled: Array, live: Array) -> Array:
     return grads * factor[:, None]
 
 
-def _batch_value_and_grad(
+def traceable_batch_value_and_grad(
     u: Array,
     base: Any,
     sc: Scenario,
@@ -343,13 +343,14 @@ def _batch_value_and_grad(
 ) -> tuple[Array, Array, dict[str, Array]]:
     """Batch loss, its gradient w.r.t. u and diagnostics, for a stacked scenario and (B, 2) keys.
 
+    The function to trace: `batch_value_and_grad` is the one to call (it jits this); a
+    benchmark that lowers the gradient into its own program traces this one.
+
     The per-plant values and gradients come from `per_plant_value_and_grad` (every local
     device, in tiles); the batch weights, the masking and the clipping then combine them, so
     they are exact whatever the device count. `valid` (B,) bool, if given, masks rows out of
     the loss (min-max tuning's empty pool slots; see `masked_batch_weights`); None is the whole
-    batch. With the cache of exported programs on (`anfc_jax.export_cache`, which the `anfc`
-    command turns on), a call with concrete arguments runs the program it holds for these
-    settings, so a new process does not trace and lower it again.
+    batch.
 
     Returns:
       (loss, grad, info): info has ``losses`` (B,), ``diverged`` (B,), ``masked`` (B,) (plants
@@ -388,11 +389,10 @@ def _batch_value_and_grad(
 
 
 _batch_value_and_grad_jit = jax.jit(
-    _batch_value_and_grad, static_argnames=("space", "loss", "sim", "grad")
+    traceable_batch_value_and_grad, static_argnames=("space", "loss", "sim", "grad")
 )
 
 
-@functools.wraps(_batch_value_and_grad)
 def batch_value_and_grad(
     u: Array,
     base: Any,
@@ -405,6 +405,11 @@ def batch_value_and_grad(
     grad: GradSpec,
     valid: Array | None = None,
 ) -> tuple[Array, Array, dict[str, Array]]:
+    """`traceable_batch_value_and_grad` (see there), compiled once per setting: the parameters
+    replicated on every local device, as the last step's outputs are. With the cache of
+    exported programs on (`anfc_jax.export_cache`, which the `anfc` command turns on), a call
+    with concrete arguments runs the program it holds for these settings, so a new process
+    does not trace and lower it again."""
     # the parameters on every device (`batching.replicate`), as the last step's outputs are
     u, base, valid = replicate((u, base, valid))
     statics = dict(space=space, loss=loss, sim=sim, grad=grad)

@@ -18,12 +18,14 @@ import numpy as np
 import pytest
 from test_sweep_run import BASE, SPACE
 
+from anfc_jax.metrics import meets_spec
 from anfc_jax.sweep import dgsm, importance, intervals, sobol
 from anfc_jax.sweep.config import load_config
 from anfc_jax.sweep.design import Design
 from anfc_jax.sweep.report import write_report
 from anfc_jax.sweep.space import ParameterSpace
 from anfc_jax.sweep.store import read_table
+from anfc_jax.sweep.summary import controller_stats, rate_table
 
 ISHIGAMI_S1 = np.array([0.3139, 0.4424, 0.0])
 ISHIGAMI_ST = np.array([0.5576, 0.4424, 0.2437])
@@ -88,6 +90,32 @@ def test_quantile_intervals_are_distribution_free():
     v = np.r_[np.arange(98.0), np.inf, np.inf]
     assert intervals.quantile_interval(v, 0.99)["hi"] == np.inf
     assert intervals.quantile_interval(v, 0.5)["value"] == 49.0
+
+
+def test_success_has_one_definition_that_every_statistic_counts():
+    """`meets_spec`: not diverged and every bounded metric below its bound (equal fails, NaN
+    fails, a diverged row fails whatever its metrics); the rate table, the per-controller
+    rate and the Sobol' failure indicator count exactly those rows."""
+    force = np.array([0.5, 0.5, 1.0, np.nan, 0.99, 0.2])
+    pos = np.array([1e-3, 1e-3, 1e-3, 1e-3, 0.02, 5e-3])
+    t = {
+        "index": np.arange(6),
+        "controller": np.array(["a", "a", "a", "b", "b", "b"]),
+        "diverged": np.array([False, True, False, False, False, False]),
+        "rms_force_error": force,
+        "rms_position_error": pos,
+        **{m: np.ones(6) for m in ("max_position_error", "max_force_error", "peak_torque")},
+        "contact_loss_fraction": np.zeros(6),
+    }
+    spec = {"rms_force_error": 1.0, "rms_position_error": 0.01}
+    ok = meets_spec(t, spec)
+    np.testing.assert_array_equal(ok, [True, False, False, False, False, True])
+    rates = rate_table(t, spec)
+    per = controller_stats(t, ["a", "b"], spec)
+    for c, rows in (("a", slice(0, 3)), ("b", slice(3, 6))):
+        assert rates[c]["success"]["k"] == int(ok[rows].sum()) == 1
+        assert per[c]["success_rate"] == pytest.approx(1 / 3)
+    np.testing.assert_array_equal(sobol.sensitivity_outputs(t, spec)["failure"], ~ok)
 
 
 # ------------------------------------------------------------------- Sobol' indices

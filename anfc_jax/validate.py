@@ -105,7 +105,7 @@ def check_float(
     """`v` as a float if it is a finite number in the interval, else a ValueError naming
     `key` and the interval (None: unbounded on that side; ``*_open``: that end excluded)."""
     allowed = _allowed_number(lo, hi, lo_open, hi_open)
-    if not isinstance(v, int | float) or isinstance(v, bool):
+    if not isinstance(v, int | float | np.integer | np.floating) or isinstance(v, bool):
         raise ValueError(f"{key} = {v!r} is not a number: {allowed}")
     ok = math.isfinite(v)
     ok = ok and (lo is None or (v > lo if lo_open else v >= lo))

@@ -205,7 +205,11 @@ def test_design_rows_are_pure_functions_of_seed_and_index(kind):
         ("sobl", 16, r"config.space.design.kind = 'sobl' is unknown: allowed random, sobol"),
         ({"kind": "sobol", "bits": 30}, 16, r"space.design.bits is unknown.*allowed kind, scr"),
         ({"kind": "halton", "scramble": 1}, 16, "scramble = 1 must be true or false"),
-        ({"kind": "lhs", "strength": 3}, 16, r"strength = 3 is out of range: allowed 1, 2"),
+        (
+            {"kind": "lhs", "strength": 3},
+            16,
+            r"strength = 3 is out of range: allowed an integer in \[1, 2\]",
+        ),
         ("saltelli", 25, r"config.n = 25 must be a multiple of d \+ 2 = 6.*n = 24 or 30"),
         (
             {"kind": "importance", "proposal": {"radius": {"a": 1, "b": 2}}},
@@ -215,9 +219,13 @@ def test_design_rows_are_pure_functions_of_seed_and_index(kind):
         (
             {"kind": "importance", "proposal": {"noise": {"a": 0, "b": 2}}},
             16,
-            r"proposal.noise.a = 0 is out of range: allowed \(0, 1e4\]",
+            r"proposal.noise.a = 0 is out of range: allowed a number in \(0, 10000\]",
         ),
-        ({"kind": "importance", "defensive": 0.0, "proposal": {}}, 16, "defensive = 0.0"),
+        (
+            {"kind": "importance", "defensive": 0.0, "proposal": {}},
+            16,
+            r"defensive = 0 is out of range: allowed a number in \(0, 1\]",
+        ),
     ],
 )
 def test_bad_designs_are_refused_naming_the_key(design, n, match):

@@ -43,6 +43,8 @@ from typing import Any
 
 import numpy as np
 
+from anfc_jax.validate import check_bool, check_float, check_int
+
 DESIGNS = ("random", "sobol", "halton", "lhs", "saltelli", "importance")
 _KEYS: dict[str, set[str]] = {
     "random": set(),
@@ -175,14 +177,9 @@ def parse_design(spec: Any, random_names: tuple[str, ...], has_grid: bool) -> De
         )
     params: dict[str, Any] = {}
     if "scramble" in spec:
-        if not isinstance(spec["scramble"], bool):
-            raise ValueError(f"space.design.scramble = {spec['scramble']!r} must be true or false")
-        params["scramble"] = spec["scramble"]
+        params["scramble"] = check_bool("space.design.scramble", spec["scramble"])
     if "strength" in spec:
-        s = spec["strength"]
-        if s not in (1, 2) or isinstance(s, bool):
-            raise ValueError(f"space.design.strength = {s!r} is out of range: allowed 1, 2")
-        params["strength"] = s
+        params["strength"] = check_int("space.design.strength", spec["strength"], 1, 2)
     if kind == "saltelli" and not random_names:
         raise ValueError("space.design = 'saltelli' needs at least one distributed name")
     if kind == "importance":
@@ -191,9 +188,7 @@ def parse_design(spec: Any, random_names: tuple[str, ...], has_grid: bool) -> De
 
 
 def _parse_importance(spec: dict[str, Any], random_names: tuple[str, ...]) -> dict[str, Any]:
-    alpha = spec.get("defensive", 0.2)
-    if isinstance(alpha, bool) or not isinstance(alpha, int | float) or not 0 < alpha <= 1:
-        raise ValueError(f"space.design.defensive = {alpha!r} is out of range: allowed (0, 1]")
+    alpha = check_float("space.design.defensive", spec.get("defensive", 0.2), 0, 1, lo_open=True)
     prop = spec.get("proposal")
     if not isinstance(prop, Mapping) or not prop:
         raise ValueError(
@@ -209,14 +204,11 @@ def _parse_importance(spec: dict[str, Any], random_names: tuple[str, ...]) -> di
             )
         if not isinstance(ab, Mapping) or set(ab) != {"a", "b"}:
             raise ValueError(f"space.design.proposal.{n} must be a table {{a, b}}")
-        for k in ("a", "b"):
-            v = ab[k]
-            if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v <= 1e4:
-                raise ValueError(
-                    f"space.design.proposal.{n}.{k} = {v!r} is out of range: allowed (0, 1e4]"
-                )
-        out[str(n)] = {"a": float(ab["a"]), "b": float(ab["b"])}
-    return {"defensive": float(alpha), "proposal": out}
+        out[str(n)] = {
+            k: check_float(f"space.design.proposal.{n}.{k}", ab[k], 0, 1e4, lo_open=True)
+            for k in ("a", "b")
+        }
+    return {"defensive": alpha, "proposal": out}
 
 
 def check_size(design: Design, n: int, d: int) -> None:

@@ -18,6 +18,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from anfc_jax.validate import check_float
+
 __all__ = [
     "INTERVAL_METHODS",
     "clopper_pearson_interval",
@@ -35,11 +37,8 @@ def z_score(level: float) -> float:
     """The standard normal quantile z with P(|Z| <= z) = level (1.96 at 0.95)."""
     from scipy.stats import norm
 
-    if not 0 < level < 1:
-        raise ValueError(f"level = {level!r} is out of range: allowed (0, 1)")
+    check_float("level", level, 0, 1, lo_open=True, hi_open=True)
     return float(norm.ppf(0.5 + level / 2))
-
-
 
 def wilson_interval(k: float, n: int, level: float = 0.95) -> tuple[float, float]:
     """Wilson's score interval of a binomial rate with k successes in n trials."""
@@ -138,8 +137,7 @@ def quantile_interval(x: np.ndarray, q: float, level: float = 0.95) -> dict[str,
 
     v = np.sort(np.asarray(x, float))
     n = len(v)
-    if not 0 < q < 1:
-        raise ValueError(f"q = {q!r} is out of range: allowed (0, 1)")
+    check_float("q", q, 0, 1, lo_open=True, hi_open=True)
     if n == 0:
         return {"q": q, "value": float("nan"), "lo": float("nan"), "hi": float("nan")}
     a = (1 - level) / 2

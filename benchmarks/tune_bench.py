@@ -42,7 +42,7 @@ def one(mode: str, horizon: float, batch: int, segment: int) -> dict:
 
     from anfc_jax._pytree import cast_floats
     from anfc_jax.tune.config import load_config
-    from anfc_jax.tune.loss import GradSpec, SimSpec, batch_value_and_grad, plant_loss
+    from anfc_jax.tune.loss import GradSpec, SimSpec, plant_loss, traceable_batch_value_and_grad
     from anfc_jax.tune.plants import plant_batch
 
     cfg = load_config(CONFIG, [f"batch.train={batch}"])
@@ -63,7 +63,7 @@ def one(mode: str, horizon: float, batch: int, segment: int) -> dict:
         m, remat = MODES[mode]
         grad = GradSpec(mode=m, remat=remat, segment_steps=segment)
         fn = functools.partial(
-            batch_value_and_grad.__wrapped__, space=cfg.space, loss=cfg.loss, sim=sim, grad=grad
+            traceable_batch_value_and_grad, space=cfg.space, loss=cfg.loss, sim=sim, grad=grad
         )
     args = (u, base, plants.scenarios, plants.keys)
     t0 = time.perf_counter()

@@ -75,7 +75,7 @@ def one_device(problem):
     mp.setattr(batching, "_devices", lambda: jax.local_devices()[:1])
     mp.setattr(tune_loss, "grad_tile", lambda: 2)
     try:  # a fresh jit: batch_value_and_grad's cache holds the sharded program
-        fresh = jax.jit(batch_value_and_grad.__wrapped__, static_argnames=STATICS)
+        fresh = jax.jit(tune_loss.traceable_batch_value_and_grad, static_argnames=STATICS)
         return jax.block_until_ready(fresh(*args, **kw))
     finally:
         mp.undo()

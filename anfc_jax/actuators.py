@@ -33,8 +33,8 @@ import jax
 import jax.numpy as jnp
 
 from anfc_jax._pytree import as_array_fields, pytree_dataclass, static_field
-from anfc_jax.sensors import check_options, check_steps, is_on, set_active
-from anfc_jax.validate import check_number_fields, check_range
+from anfc_jax.sensors import is_on, set_active
+from anfc_jax.validate import check_number_fields, check_options, check_range, check_steps
 
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax._pytree import as_array_fields, concrete, pytree_dataclass, static_field
-from anfc_jax.validate import check_number_fields, check_range
+from anfc_jax.validate import check_number_fields, check_options, check_range, check_steps
 
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]
@@ -46,25 +46,6 @@ Vec3 = tuple[Array, Array, Array]
 RATE_ESTIMATORS = ("true", "finite_difference", "alpha_beta")
 SENSOR_OPTIONS = ("encoders", "force_bias", "force_filter")
 MAX_DELAY_STEPS = 1000
-
-
-def check_steps(owner: str, name: str, value: Any, lo: int, hi: int) -> None:
-    """A whole number of steps (a Python int, static) in [lo, hi]."""
-    ok = isinstance(value, int | np.integer) and not isinstance(value, bool) and lo <= value <= hi
-    if not ok:
-        raise ValueError(
-            f"{owner}.{name} = {value!r} is out of range: allowed a whole number of steps "
-            f"(a Python int) in [{lo}, {hi}]"
-        )
-
-
-def check_options(owner: str, enable: Any, allowed: tuple[str, ...]) -> tuple[str, ...]:
-    """`enable` as a sorted tuple of option names, each one of `allowed`."""
-    names = (enable,) if isinstance(enable, str) else tuple(enable)
-    for n in names:
-        if n not in allowed:
-            raise ValueError(f"{owner}.enable: {n!r} is unknown: allowed {', '.join(allowed)}")
-    return tuple(sorted(set(names)))
 
 
 def is_on(value: Any, off: float) -> bool:

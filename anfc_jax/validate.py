@@ -39,7 +39,9 @@ __all__ = [
     "check_instance",
     "check_int",
     "check_number_fields",
+    "check_options",
     "check_range",
+    "check_steps",
     "check_table",
     "interval",
 ]
@@ -176,6 +178,27 @@ def check_range(
 
 
 _NOT_NUMBERS = (str, bytes, bool, dict, set, type(None))
+
+
+def check_steps(owner: str, name: str, value: Any, lo: int, hi: int) -> None:
+    """Raise `ValueError` naming ``owner.name`` unless `value` is a whole number of steps (a
+    Python int: a static field, part of the compiled program) in [lo, hi]."""
+    ok = isinstance(value, int | np.integer) and not isinstance(value, bool) and lo <= value <= hi
+    if not ok:
+        raise ValueError(
+            f"{owner}.{name} = {value!r} is out of range: allowed a whole number of steps "
+            f"(a Python int) {interval(lo, hi)}"
+        )
+
+
+def check_options(owner: str, enable: Any, allowed: Sequence[str]) -> tuple[str, ...]:
+    """`enable` (a name or names of optional features) as a sorted tuple, each one of
+    `allowed`, else a ValueError naming ``owner.enable`` and the allowed names."""
+    names = (enable,) if isinstance(enable, str) else tuple(enable)
+    for n in names:
+        if n not in allowed:
+            raise ValueError(f"{owner}.enable: {n!r} is unknown: allowed {', '.join(allowed)}")
+    return tuple(sorted(set(names)))
 
 
 def check_number_fields(owner: str, obj: object, models: tuple[str, ...] = ()) -> None:

@@ -80,10 +80,6 @@ import numpy as np
 
 from anfc_jax.experiment import (
     apply_overrides,
-    check_choice,
-    check_float,
-    check_int,
-    check_table,
     default_preset,
     read_source,
     resolve_controller,
@@ -99,6 +95,7 @@ from anfc_jax.scenario import Scenario
 from anfc_jax.sim import REMATS
 from anfc_jax.sweep.config import SweepConfig
 from anfc_jax.sweep.config import load_config as load_sweep_config
+from anfc_jax.validate import check_choice, check_float, check_int, check_table
 
 GRAD_MODES = ("forward", "reverse")
 _COMMON = ("name", "description", "duration", "dt", "integrator", "dtype", "transient", "tile")

@@ -435,7 +435,8 @@ def test_a_row_count_below_one_is_refused(tmp_path, capsys, rows):
     assert capsys.readouterr().err == (
         f"anfc report: error: --gradient-rows = {rows} is out of range: allowed an integer >= 1\n"
     )
-    from anfc_jax.sweep.report import write_dgsm, write_report
+    from anfc_jax.sweep.dgsm import write_dgsm
+    from anfc_jax.sweep.report import write_report
 
     with pytest.raises(ValueError, match=f"^gradient_rows = {rows} is out of range"):
         write_report(tmp_path, gradient_rows=int(rows))

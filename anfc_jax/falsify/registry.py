@@ -51,7 +51,7 @@ import re
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from anfc_jax.experiment import check_choice, check_float, check_int
+from anfc_jax.validate import check_choice, check_float, check_int
 
 _NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 # The [falsify] keys of the search as a whole (anfc_jax.falsify.config): not method names.

@@ -110,8 +110,8 @@ def _print_summary(out: Path, table: object) -> None:
 
 def _run_report(args: argparse.Namespace) -> int:
     # loaded when the subcommand runs, as above
-    from anfc_jax.experiment import check_int
     from anfc_jax.sweep.report import write_report
+    from anfc_jax.validate import check_int
 
     try:
         if args.gradient_rows is not None:

@@ -18,9 +18,9 @@ import numpy as np
 from scipy.special import ndtr
 from scipy.stats import beta, norm
 
-from anfc_jax.experiment import check_float, check_int
 from anfc_jax.falsify.registry import Method, register, setting
 from anfc_jax.falsify.search import Trials
+from anfc_jax.validate import check_float, check_int
 
 
 def check_subset(n: Any, p0: Any, runs: Any = 1, *, corr: Any = 0.8, level: Any = 0.95,

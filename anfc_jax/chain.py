@@ -19,8 +19,14 @@ import jax.numpy as jnp
 from anfc_jax import actuators as _act
 from anfc_jax import sensors as _sens
 from anfc_jax.arm import kinematics, tip_position, tip_velocity
-from anfc_jax.controllers.base import Command, Measurement, Reference, TipKinematics
-from anfc_jax.controllers.registry import FastPath
+from anfc_jax.controllers.base import (
+    Command,
+    Controller,
+    Measurement,
+    Reference,
+    StepContext,
+    TipKinematics,
+)
 from anfc_jax.noise import sensor_noise
 from anfc_jax.plant import Contact, PlantState
 from anfc_jax.scenario import Scenario
@@ -96,24 +102,24 @@ def sense(sc: Scenario, plant: PlantState, con: Contact, key: Array, i: Array,
 ChainStep = Callable[[ChainState, Any, PlantState, Contact, Reference, Array], ChainOut]
 
 
-def make_chain(sc: Scenario, impl: FastPath, gains: Any, dt: Array, key: Array, noisy: bool,
-               record: bool, bshape: tuple, dtype: Any
+def make_chain(sc: Scenario, ctrl: Controller, gains: Any, dt: Array, key: Array, noisy: bool,
+               record: bool, bshape: tuple, dtype: Any, cmd0: Command
                ) -> tuple[ChainStep, ChainState]:  # fmt: skip
     """`(chain_step, state0)` of the scenario's sensors and actuators (module docstring):
     `chain_step(state, cstate, plant, con, ref, i) -> ChainOut`; the filters and delay lines of
-    `state0` are filled with the first reading at step 0."""
+    `state0` are filled with the first reading at step 0, and the held command with `cmd0`
+    (zeros of the controller's `Command`)."""
     sm, am = sc.sensors, sc.actuators
     period = am.control_period_steps
     dt_c = dt * period
-    prepared = impl.prepare(gains, dt_c)
+    prepared = ctrl.prepare(gains, dt_c)
     z = jnp.zeros(bshape, dtype)
     z3 = (z, z, z)
     exact_pre = (sm.rate_estimator == "true" and not sm.delay_steps
                  and "encoders" not in sm.active and not noisy)  # fmt: skip
     held0 = None
     if period > 1:
-        held0 = Held(Command(tau=z3, s=z3, k_hat=z, f_s_hat=(z, z)),
-                     Reading(z3, z) if record else None)  # fmt: skip
+        held0 = Held(cmd0, Reading(z3, z) if record else None)
     state0 = ChainState(sens=_sens.init_state(sm, z3, z3, z), est=_sens.rate_init(sm, z3),
                         act=_act.init_state(am, z3), held=held0)  # fmt: skip
 
@@ -138,7 +144,8 @@ def make_chain(sc: Scenario, impl: FastPath, gains: Any, dt: Array, key: Array, 
                 pre = TipKinematics(kin_m, tip_position(kin_m),
                                     tip_velocity(sc.arm, kin_m, *qd_m))  # fmt: skip
             meas = Measurement(q=q_m, qd=qd_m, f_e=f_m)
-            cmd, cstate = impl.flat_step(cstate, meas, ref, gains, dt_c, sc.arm, pre, prepared)
+            cmd, cstate = ctrl.step(cstate, meas, ref, gains,
+                                    StepContext(dt_c, sc.arm, pre, prepared))  # fmt: skip
             return cmd, cstate, est, (Reading(pre.x, f_m) if record else None)
 
         if st.held is None:

@@ -1,9 +1,8 @@
-"""The controller's side of the loop: how a controller is driven, and the surface frame it sees.
+"""The controller's side of the loop: the surface frame it sees, and the errors on the true one.
 
-`driver` gives the loop one fast-path interface (`controllers.registry.FastPath`) for every
-controller: its own fast path, or `PlainDriver` around its plain `Controller(init, step)`; on a
-non-flat surface `Framed` hands it the nominal `SurfaceFrame` at the measured tip. The recorded
-desired point and the tangential position error are defined here as well, on the true surface.
+On a non-flat surface `framed` wraps a `Controller` so that its step is handed the nominal
+`SurfaceFrame` at the measured tip. The recorded desired point and the tangential position
+error are defined here as well, on the true surface.
 """
 
 from __future__ import annotations
@@ -12,45 +11,20 @@ from typing import Any
 
 import jax
 
-from anfc_jax.arm import ArmParams, kinematics, tip_position, tip_velocity
 from anfc_jax.controllers.base import (
     Command,
     Controller,
     Measurement,
     Reference,
+    StepContext,
     SurfaceFrame,
-    TipKinematics,
 )
-from anfc_jax.controllers.registry import ControllerKind, FastPath, names, resolve
+from anfc_jax.controllers.registry import ControllerKind, names, resolve
 from anfc_jax.plant import Contact
 from anfc_jax.surface import SurfaceParams, depth_and_normal, lift, surface_height, tangents
 
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]
-
-
-class PlainDriver:
-    """The fast-path interface around a plain `Controller`: its state is the controller's own,
-    its step `Controller.step` (for a stacked batch the loop `vmap`s over the members)."""
-
-    def __init__(self, ctrl: Controller) -> None:
-        self.ctrl = ctrl
-
-    def prepare(self, gains: Any, dt: Array) -> None:
-        return None
-
-    def flat_init(self, model: ArmParams, gains: Any) -> Any:
-        return self.ctrl.init(model, gains)
-
-    def flat_step(self, state: Any, meas: Measurement, ref: Reference, gains: Any, dt: Array,
-                  model: ArmParams, pre: TipKinematics | None = None, c: Any = None
-                  ) -> tuple[Command, Any]:  # fmt: skip
-        return self.ctrl.step(state, meas, ref, gains, dt)
-
-
-def driver(kind: ControllerKind) -> FastPath:
-    """The interface the loop drives `kind` through: its fast path, else `PlainDriver`."""
-    return kind.fast if kind.fast is not None else PlainDriver(kind.controller)
 
 
 def desired_point(surface: SurfaceParams, ref: Reference) -> Vec3:
@@ -87,27 +61,16 @@ def surface_frame(nominal: SurfaceParams, x: Vec3, ref: Reference) -> SurfaceFra
     return SurfaceFrame(normal=n, t1=t1, t2=t2, depth=depth, x_d=x_d, xd_d=xd_d, xdd_d=xdd_d)
 
 
-class Framed:
-    """A driver whose step is given the nominal `SurfaceFrame` at the measured tip in
+def framed(ctrl: Controller, nominal: SurfaceParams) -> Controller:
+    """`ctrl` with its step given the nominal `SurfaceFrame` at the measured tip in
     `Reference.frame` (a non-flat surface; the controller supports frames)."""
 
-    def __init__(self, impl: FastPath, nominal: SurfaceParams) -> None:
-        self.impl, self.nominal = impl, nominal
+    def step(state: Any, meas: Measurement, ref: Reference, gains: Any, ctx: StepContext
+             ) -> tuple[Command, Any]:  # fmt: skip
+        ref = ref._replace(frame=surface_frame(nominal, ctx.tip.x, ref))
+        return ctrl.step(state, meas, ref, gains, ctx)
 
-    def prepare(self, gains: Any, dt: Array) -> Any:
-        return self.impl.prepare(gains, dt)
-
-    def flat_init(self, model: ArmParams, gains: Any) -> Any:
-        return self.impl.flat_init(model, gains)
-
-    def flat_step(self, state: Any, meas: Measurement, ref: Reference, gains: Any, dt: Array,
-                  model: ArmParams, pre: TipKinematics | None = None, c: Any = None
-                  ) -> tuple[Command, Any]:  # fmt: skip
-        if pre is None:
-            kin = kinematics(model, *meas.q)
-            pre = TipKinematics(kin, tip_position(kin), tip_velocity(model, kin, *meas.qd))
-        ref = ref._replace(frame=surface_frame(self.nominal, pre[1], ref))
-        return self.impl.flat_step(state, meas, ref, gains, dt, model, pre, c)
+    return ctrl._replace(step=step)
 
 
 def check_surface_frame(kind: ControllerKind, surface: SurfaceParams) -> None:

@@ -20,9 +20,16 @@ from jax.sharding import Mesh, PartitionSpec
 from anfc_jax.arm import ArmParams
 from anfc_jax.batching import tiled
 from anfc_jax.chain import ChainState, Reading, make_chain, sense
-from anfc_jax.controllers.base import Command, Reference
+from anfc_jax.controllers.base import (
+    Command,
+    Controller,
+    Reference,
+    StepContext,
+    check_step,
+    conform_torques,
+)
 from anfc_jax.controllers.registry import ControllerKind, resolve
-from anfc_jax.frame import Framed, check_surface_frame, desired_point, driver, position_error_sq
+from anfc_jax.frame import check_surface_frame, desired_point, framed, position_error_sq
 from anfc_jax.metrics import MetricsAccumulator, finalize_metrics, init_metrics, update_metrics
 from anfc_jax.paths import reference
 from anfc_jax.plant import (
@@ -92,11 +99,13 @@ def runaway_step(total: Array, alive: Array, qd: Vec3, height: Array, tau_max: A
     return total + jnp.where(alive, functools.reduce(jnp.maximum, terms), 1.0)
 
 
-def record_step(kind: ControllerKind, cstate: Any, gains: Any, cmd: Command, con: Contact,
-                reading: Reading, ref: Reference, arm_t: ArmParams, surf_t: SurfaceParams,
-                alive: Array, bshape: tuple) -> dict[str, Array]:  # fmt: skip
-    """One step of the recorded series (see `Trajectory`), and what the controller's
-    `ControllerKind.record` adds; NaN from a divergence on."""
+def record_step(kind: ControllerKind, cmd: Command, con: Contact, reading: Reading,
+                ref: Reference, arm_t: ArmParams, surf_t: SurfaceParams, alive: Array,
+                bshape: tuple) -> dict[str, Array]:  # fmt: skip
+    """One step of the recorded series (see `Trajectory`) and the controller's own diagnostics
+    (`Command.record`), by name; NaN from a divergence on. A diagnostic "s" (a sliding vector
+    in hybrid coordinates: tangents, then into the surface) also gets its energy
+    V_s = 1/2 s^T M_x s on the true arm (J)."""
 
     def live(a):
         return jnp.where(alive.reshape(bshape + (1,) * (jnp.ndim(a) - len(bshape))), a, jnp.nan)
@@ -104,11 +113,6 @@ def record_step(kind: ControllerKind, cstate: Any, gains: Any, cmd: Command, con
     def stack(xs):
         return jnp.stack(xs, axis=-1)
 
-    s_cart = (cmd.s[0], cmd.s[1], -cmd.s[2])
-    if con.local is not None:  # s along the true tangents and normal
-        lc = con.local
-        s_cart = tuple(cmd.s[0] * lc.t1[i] + cmd.s[1] * lc.t2[i] - cmd.s[2] * lc.normal[i]
-                       for i in range(3))  # fmt: skip
     out = {
         "x": live(stack(con.x)),
         "x_des": stack(desired_point(surf_t, ref)),
@@ -118,19 +122,46 @@ def record_step(kind: ControllerKind, cstate: Any, gains: Any, cmd: Command, con
         "x_meas": live(stack(reading.x)),
         "f_meas": live(reading.f_e),
         "f_s": live(stack(con.f_s)),
-        "f_s_hat": live(stack(cmd.f_s_hat)),
-        "k_hat": live(cmd.k_hat),
         "stiffness": surf_t.stiffness,
-        "s": live(stack(cmd.s)),
-        "V_s": live(cartesian_energy(arm_t, con.kin, s_cart)),
     }
-    if kind.record is not None:
-        own = kind.record(cstate, cmd, gains)
-        clash = sorted(set(own) & set(out))
-        if clash:
-            raise ValueError(f"controller {kind.name!r} records {clash}: generic series names")
-        out.update({k: live(jnp.asarray(v)) for k, v in own.items()})
+    own = dict(cmd.record)
+    clash = sorted(set(own) & (set(out) | {"V_s", "V_s_dot", "t"}))
+    if clash:
+        raise ValueError(f"controller {kind.name!r} records {clash}: generic series names")
+    out.update({k: live(jnp.asarray(v)) for k, v in own.items()})
+    if "s" in own:
+        s = tuple(jnp.asarray(own["s"])[..., i] for i in range(3))
+        s_cart = (s[0], s[1], -s[2])
+        if con.local is not None:  # s along the true tangents and normal
+            lc = con.local
+            s_cart = tuple(s[0] * lc.t1[i] + s[1] * lc.t2[i] - s[2] * lc.normal[i]
+                           for i in range(3))  # fmt: skip
+        out["V_s"] = live(cartesian_energy(arm_t, con.kin, s_cart))
     return out
+
+
+def first_command(kind: ControllerKind, ctrl: Controller, sc: Scenario, gains: Any, dt: Array,
+                  cstate: Any, constants: Any, bshape: tuple, dtype: Any
+                  ) -> Command:  # fmt: skip
+    """The controller's step evaluated abstractly (`jax.eval_shape`) at the initial state,
+    its result held to the rule of `controllers.base` (`check_step`: a ValueError naming the
+    controller and the leaf), and zeros of its `Command` (torques in `dtype`): what the
+    control-period hold starts from."""
+
+    def probe(cstate, sc, gains, dt, constants):
+        t = jnp.zeros((), dtype)
+        arm_t, surf_t = sc.plant_at(t)
+        plant = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, bshape) if bshape else a,
+                                       initial_state(sc))  # fmt: skip
+        con = contact(arm_t, surf_t, plant.q, plant.qd)
+        meas, tip = sense(sc, plant, con, None, jnp.zeros((), jnp.int32), False)
+        return ctrl.step(cstate, meas, reference(sc, t), gains,
+                         StepContext(dt, sc.arm, tip, constants))  # fmt: skip
+
+    out = jax.eval_shape(probe, cstate, sc, gains, dt, constants)
+    check_step(kind.name, out, cstate, bshape)
+    zeros = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), out[0])
+    return conform_torques(zeros, dtype)
 
 
 def scan_steps(step: Any, carry0: Carry, n_steps: int, remat: str, segment_steps: int,
@@ -227,16 +258,16 @@ def rollout(
         raise ValueError(f"segment_steps = {segment_steps} is out of range: allowed >= 1")
     check_surface_frame(kind, sc.surface)
     bshape = () if batch_size(sc) is None else (batch_size(sc),)
-    if bshape and kind.fast is None:  # a plain controller: one member at a time, vmapped
+    if bshape and not kind.elementwise:  # one member at a time, vmapped
         key_axis = 0 if jnp.ndim(key) == 2 else None
         fn = functools.partial(rollout, **statics)
         return jax.vmap(fn, in_axes=(0, None, key_axis, None, None))(sc, gains, key, dt, transient)
-    impl = driver(kind)
+    ctrl = kind.controller
     if bshape:
         sc = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1) if a.ndim > 1 else a, sc)
     dtype = jnp.asarray(sc.radius).dtype
     if sc.surface.kind != "flat":  # the controller works in its nominal surface frame
-        impl = Framed(impl, sc.nominal_surface())
+        ctrl = framed(ctrl, sc.nominal_surface())
 
     def batched(tree: Any) -> Any:  # per-scenario scalars -> (B,); unbatched: as they are
         if not bshape:
@@ -244,12 +275,16 @@ def rollout(
         return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, bshape), tree)
 
     loss0 = batched((jnp.zeros((), dtype),) * (len(LOSS_TERMS) + 1)) if loss_terms else ()
+    cstate0 = batched(ctrl.init(sc.arm, gains))
+    prepared = ctrl.prepare(gains, dt)  # gain-derived constants, once, outside the loop
+    cmd0 = first_command(kind, ctrl, sc, gains, dt, cstate0, prepared, bshape, dtype)
+    ctrl = ctrl._replace(step=_conformed(ctrl.step, dtype))  # torques in the float dtype
     chain_step, chain0 = None, None
     if not (sc.sensors.ideal and sc.actuators.ideal):  # real sensors and actuators
-        chain_step, chain0 = make_chain(sc, impl, gains, dt, key, noisy, record, bshape, dtype)
-    carry0 = Carry(batched(initial_state(sc)), batched(impl.flat_init(sc.arm, gains)),
-                   batched(init_metrics(dtype)), loss0, chain0)  # fmt: skip
-    prepared = impl.prepare(gains, dt)  # gain-derived constants, once, outside the loop
+        chain_step, chain0 = make_chain(sc, ctrl, gains, dt, key, noisy, record, bshape, dtype,
+                                        cmd0)  # fmt: skip
+    carry0 = Carry(batched(initial_state(sc)), cstate0, batched(init_metrics(dtype)), loss0,
+                   chain0)  # fmt: skip
 
     def keep_if(keep, new, old):
         return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), new, old)
@@ -263,7 +298,8 @@ def rollout(
         ref = reference(sc, t)  # the circle's `circle_reference` by default (anfc_jax.paths)
         if sensed is not None:
             meas, pre = sensed
-            cmd, cstate_new = impl.flat_step(cstate, meas, ref, gains, dt, sc.arm, pre, prepared)
+            cmd, cstate_new = ctrl.step(cstate, meas, ref, gains,
+                                        StepContext(dt, sc.arm, pre, prepared))  # fmt: skip
             tau, reading, chain_new = cmd.tau, Reading(pre.x, meas.f_e), None
         else:  # the torque the plant receives, `tau`, may differ from the command
             cmd, cstate_new, tau, reading, chain_new = chain_step(carry.chain, cstate, plant,
@@ -275,7 +311,7 @@ def rollout(
         if chain_step is not None:  # the runaway check on the command, the peak on the applied
             tau_max = functools.reduce(jnp.maximum, [jnp.abs(a) for a in tau])
             cmd = cmd._replace(tau=tau)
-        if kind.fast is None:  # a plain controller's state may go non-finite on its own
+        if not kind.elementwise:  # a vmapped controller's state may go non-finite on its own
             leaves = jax.tree_util.tree_leaves((plant_new, cstate_new))
             ok = ok & functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a)) for a in leaves])
         keep = ok & acc.alive  # freeze the state from the divergence on
@@ -300,8 +336,8 @@ def rollout(
                                         con.height(), tau_checked),)  # fmt: skip
         out = None
         if record:
-            out = record_step(kind, cstate, gains, cmd, con, reading, ref, arm_t, surf_t,
-                              acc_new.alive, bshape)  # fmt: skip
+            out = record_step(kind, cmd, con, reading, ref, arm_t, surf_t, acc_new.alive,
+                              bshape)  # fmt: skip
         return Carry(plant_next, cstate_next, acc_new, loss, chain_next), out
 
     carry, records = scan_steps(step, carry0, n_steps, remat, segment_steps, truncate)
@@ -314,6 +350,14 @@ def rollout(
     if loss_terms:
         metrics[RUNAWAY_MEASURE] = carry.loss[-1] / n_steps
     return metrics, records
+
+
+def _conformed(step: Any, dtype: Any) -> Any:
+    def conformed(*args: Any) -> tuple[Command, Any]:
+        cmd, state = step(*args)
+        return conform_torques(cmd, dtype), state
+
+    return conformed
 
 
 def rollout_sharded(

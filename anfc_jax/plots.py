@@ -1,7 +1,9 @@
 """Figures for one rollout: the counterparts of the paper's Figs 11-27 (matplotlib, PNG).
 
 Each panel function draws on a given Axes from a single (unbatched) `Trajectory`;
-`scenario_figure` puts them together in one PNG per scenario and controller.
+`scenario_figure` puts them together in one PNG per scenario and controller. The panels of a
+controller's own diagnostics read them from `Trajectory.extras` by name ("f_s_hat", "w",
+"k_hat", "V_s_dot", "sKs": what the ANFC records) and say so on a controller that records none.
 """
 
 from __future__ import annotations
@@ -15,10 +17,20 @@ from anfc_jax.sim import Trajectory
 
 
 def _np(traj: Trajectory) -> dict[str, Any]:
-    return {
+    """The series as numpy arrays, the controller's (`Trajectory.extras`) beside the generic
+    ones; a name the controller does not record reads None."""
+    out: dict[str, Any] = {"f_s_hat": None, "w": None, "k_hat": None, "V_s_dot": None,
+                           "sKs": None}  # fmt: skip
+    out.update({k: np.asarray(v) for k, v in traj.extras.items()})
+    out.update({
         k: (np.asarray(v) if v is not None and not isinstance(v, dict) else v)
-        for k, v in vars(traj).items()
-    }
+        for k, v in vars(traj).items() if k != "extras"
+    })  # fmt: skip
+    return out
+
+
+def _not_recorded(ax: Any, what: str) -> None:
+    ax.set(title=f"no {what} recorded", xticks=[], yticks=[])
 
 
 def member(traj: Trajectory, i: int) -> Trajectory:
@@ -86,7 +98,8 @@ def plot_friction(ax: Any, traj: Trajectory) -> None:
     d = _np(traj)
     for i in range(2):
         ax.plot(d["t"], d["f_s"][:, i], label=f"f_s{i + 1} actual")
-        ax.plot(d["t"], d["f_s_hat"][:, i], "--", label=f"f_s{i + 1} estimated")
+        if d["f_s_hat"] is not None:  # the controller's estimate, if it records one
+            ax.plot(d["t"], d["f_s_hat"][:, i], "--", label=f"f_s{i + 1} estimated")
     ax.set(xlabel="t (s)", ylabel="friction (N)", title="surface friction")
     ax.legend(fontsize=7)
 
@@ -95,7 +108,7 @@ def plot_weights(ax: Any, traj: Trajectory, channel: int = 0) -> None:
     """Adaptive weights w_i of one subcontroller over time, the Fig. 26 counterpart."""
     d = _np(traj)
     if d["w"] is None:  # a controller without adaptive weights records none
-        ax.set(title="no adaptive weights", xticks=[], yticks=[])
+        _not_recorded(ax, "adaptive weights")
         return
     ax.plot(d["t"], d["w"][:, channel, :], lw=0.8)
     ax.set(xlabel="t (s)", ylabel="weight (N)", title=f"weights w{channel + 1} (9 rules)")
@@ -104,7 +117,8 @@ def plot_weights(ax: Any, traj: Trajectory, channel: int = 0) -> None:
 def plot_stiffness(ax: Any, traj: Trajectory) -> None:
     """Estimated against true surface stiffness (N/m)."""
     d = _np(traj)
-    ax.plot(d["t"], d["k_hat"], label="k_hat")
+    if d["k_hat"] is not None:  # the controller's estimate, if it records one
+        ax.plot(d["t"], d["k_hat"], label="k_hat")
     ax.plot(d["t"], d["stiffness"], "--", label="k_e")
     ax.set(xlabel="t (s)", ylabel="stiffness (N/m)", title="stiffness estimate (eq. 10)")
     ax.legend(fontsize=7)
@@ -113,6 +127,9 @@ def plot_stiffness(ax: Any, traj: Trajectory) -> None:
 def plot_lyapunov(ax: Any, traj: Trajectory) -> None:
     """dV_s/dt with V_s = 1/2 s^T M_x s, and -s^T K s (W), the Fig. 27 counterpart."""
     d = _np(traj)
+    if d["V_s_dot"] is None:  # the controller records no sliding vector "s"
+        _not_recorded(ax, "sliding vector")
+        return
     ax.plot(d["t"], d["V_s_dot"], lw=0.6, label="dV_s/dt")
     if d["sKs"] is not None:  # recorded by the controller (the ANFC's sliding gain K)
         ax.plot(d["t"], d["sKs"], lw=0.6, label="-s^T K s")

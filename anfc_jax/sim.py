@@ -48,11 +48,8 @@ from anfc_jax.surface import SurfaceContact, contact_tip_force
 Array = jax.Array
 
 DTYPES = ("float32", "float64")
-# The series a controller's `ControllerKind.record` fills by name; any other go to `extras`.
-CONTROLLER_SERIES = ("w", "theta", "sKs")
 
 __all__ = [
-    "CONTROLLER_SERIES",
     "DTYPES",
     "INTEGRATORS",
     "LOSS_TERMS",
@@ -90,14 +87,14 @@ class Trajectory:
       vertically onto the true surface, pressed in along its normal by f_d / k_e:
       `desired_point`), m; f_e, f_des (T,) true and desired normal force, N;
       tau (T, 3) joint torques, N m; x_meas (T, 3), f_meas (T,) what the sensors reported;
-      f_s, f_s_hat (T, 2) true and estimated surface friction along x1, x2 (on a non-flat
-      surface along the true and the nominal tangents t1, t2), N;
-      k_hat, stiffness (T,) estimated and true k_e, N/m; s (T, 3) sliding vector (hybrid
-      coordinates), m/s; V_s (T,) = 1/2 s^T M_x s, J; V_s_dot (T,) its time derivative, W;
-      metrics: see `anfc_jax.metrics`.
-      What the controller records (`ControllerKind.record`): w (T, 3, 9), theta (T, 2, 7)
-      adaptive weights and sKs (T,) = -s^T K s, W, for the ANFC (None for a controller that
-      records none of them); extras: any other series it records, by name.
+      f_s (T, 2) true surface friction along x1, x2 (on a non-flat surface along the true
+      tangents t1, t2), N; stiffness (T,) true k_e, N/m; metrics: see `anfc_jax.metrics`.
+      extras: what the controller records (`Command.record`), by name, each (T, ...): the
+        ANFC's "s" (T, 3) sliding vector in hybrid coordinates (m/s), "k_hat" (T,) stiffness
+        estimate (N/m), "f_s_hat" (T, 2) friction estimate along x1, x2 (along the nominal
+        tangents on a non-flat surface, N), "w" (T, 3, 9) and "theta" (T, 2, 7) adaptive
+        weights, "sKs" (T,) = -s^T K s (W); for a controller that records "s" also "V_s" (T,)
+        = 1/2 s^T M_x s (J) and "V_s_dot" (T,) its time derivative (W).
     """
 
     t: Array
@@ -109,16 +106,8 @@ class Trajectory:
     x_meas: Array
     f_meas: Array
     f_s: Array
-    f_s_hat: Array
-    k_hat: Array
     stiffness: Array
-    s: Array
-    V_s: Array
-    V_s_dot: Array
     metrics: dict[str, Array]
-    w: Array | None = None
-    theta: Array | None = None
-    sKs: Array | None = None  # noqa: N815 (the paper's name)
     extras: dict[str, Array] = dataclasses.field(default_factory=dict)
 
 
@@ -182,10 +171,10 @@ def _run(sc, gains, key, dt, transient, *, controller, n_steps, integrator, reco
 
 def _derived(records: dict[str, Array], dt: Array, n_steps: int) -> dict[str, Array]:
     """The Trajectory series computed from the records (in the jit)."""
-    return {
-        "t": jnp.arange(n_steps, dtype=records["f_e"].dtype) * dt,
-        "V_s_dot": jnp.gradient(records["V_s"], dt, axis=-1),
-    }
+    out = {"t": jnp.arange(n_steps, dtype=records["f_e"].dtype) * dt}
+    if "V_s" in records:
+        out["V_s_dot"] = jnp.gradient(records["V_s"], dt, axis=-1)
+    return out
 
 
 _FIELDS = frozenset(f.name for f in dataclasses.fields(Trajectory))
@@ -193,9 +182,10 @@ _FIELDS = frozenset(f.name for f in dataclasses.fields(Trajectory))
 
 def _finish(records: dict[str, Array], metrics: dict[str, Array], derived: dict[str, Array]
             ) -> Trajectory:  # fmt: skip
-    fields = {k: v for k, v in records.items() if k in _FIELDS}
-    extras = {k: v for k, v in records.items() if k not in _FIELDS}
-    return Trajectory(metrics=metrics, extras=extras, **derived, **fields)
+    series = {**records, **derived}
+    fields = {k: v for k, v in series.items() if k in _FIELDS}
+    extras = {k: v for k, v in series.items() if k not in _FIELDS}
+    return Trajectory(metrics=metrics, extras=extras, **fields)
 
 
 def _prepare(key: Any, sc: Scenario, n_steps: int, n_members: int | None = None) -> Array:
@@ -296,4 +286,4 @@ def simulate_batch(
 
 def _metrics_only(metrics: dict[str, Array]) -> Trajectory:
     fields = {name: None for name in _FIELDS - {"metrics", "extras"}}
-    return Trajectory(metrics=metrics, **fields)
+    return Trajectory(metrics=metrics, extras={}, **fields)

@@ -190,11 +190,12 @@ fig.tight_layout()
 plt.show()
 
 k_change = int(round(CHANGE_TIME / DT))
+w_mass = mass.extras["w"]  # what the ANFC records: its weights, (T, 3, 9)
 drift = pd.DataFrame(
     {
-        "before change": np.linalg.norm(mass.w[k_change - 1] - gains.w0, axis=-1),
-        "end": np.linalg.norm(mass.w[-1] - gains.w0, axis=-1),
-        "moved after change": np.linalg.norm(mass.w[-1] - mass.w[k_change - 1], axis=-1),
+        "before change": np.linalg.norm(w_mass[k_change - 1] - gains.w0, axis=-1),
+        "end": np.linalg.norm(w_mass[-1] - gains.w0, axis=-1),
+        "moved after change": np.linalg.norm(w_mass[-1] - w_mass[k_change - 1], axis=-1),
     },
     index=CHANNELS,
 )
@@ -206,8 +207,8 @@ drift.round(3).rename_axis("|w - w(0)| (N)")
 
 # %%
 i = CHANNEL
-z_change = rule_surface(mass.w[k_change - 1, i], i)
-z_end = rule_surface(mass.w[-1, i], i)
+z_change = rule_surface(w_mass[k_change - 1, i], i)
+z_end = rule_surface(w_mass[-1, i], i)
 fig, axes = plt.subplots(1, 3, figsize=(16, 3.8))
 draw_surface(axes[0], z_change, i, f"t = {CHANGE_TIME:g} s (change)")
 draw_surface(axes[1], z_end, i, f"t = {DURATION:g} s")
@@ -233,7 +234,7 @@ plt.show()
 sf = traj["surface_friction"]
 fig, axes = plt.subplots(1, 3, figsize=(17, 3.5))
 for i in range(2):
-    axes[i].plot(sf.t, sf.theta[:, i, :], lw=0.8)
+    axes[i].plot(sf.t, sf.extras["theta"][:, i, :], lw=0.8)
     axes[i].axvline(CHANGE_TIME, color="grey", ls="--", lw=0.8)
     axes[i].set(xlabel="t (s)", ylabel="theta", title=f"surface friction case: theta_{i + 1}")
 axes[0].legend(V_SETS, fontsize=6, ncol=4)
@@ -251,7 +252,7 @@ true_mu, _ = anfc.stribeck_friction(surface_after, v, np.zeros_like(v), 1.0)
 axes[2].plot(v, np.asarray(true_mu), "k", label="true f_s / f_e (after change)")
 axes[2].plot(v, xi @ gains.theta0[0], ":", label="theta(0)")
 for i in range(2):
-    axes[2].plot(v, xi @ sf.theta[-1, i], "--", label=f"learnt y_{i + 1}")
+    axes[2].plot(v, xi @ sf.extras["theta"][-1, i], "--", label=f"learnt y_{i + 1}")
 axes[2].set(xlabel="tip velocity component (m/s)", ylabel="f_s / f_e", title="friction curve")
 axes[2].legend(fontsize=7)
 fig.tight_layout()
@@ -274,10 +275,10 @@ fig.tight_layout()
 plt.show()
 
 window = sf.t >= TRANSIENT
-err = np.sqrt(np.mean((sf.f_s_hat[window] - sf.f_s[window]) ** 2, axis=0))
+err = np.sqrt(np.mean((sf.extras["f_s_hat"][window] - sf.f_s[window]) ** 2, axis=0))
 print(f"RMS friction estimate error over t >= {TRANSIENT:g} s: {err.round(3)} N (x1, x2)")
 st = traj["stiffness"]
-print(f"k_hat at the end: {st.k_hat[-1]:.0f} N/m (true {st.stiffness[-1]:.0f} N/m)")
+print(f"k_hat at the end: {st.extras['k_hat'][-1]:.0f} N/m (true {st.stiffness[-1]:.0f} N/m)")
 
 # %% [markdown]
 # ## Lyapunov terms
@@ -289,7 +290,7 @@ print(f"k_hat at the end: {st.k_hat[-1]:.0f} N/m (true {st.stiffness[-1]:.0f} N/
 
 # %%
 fig, axes = plt.subplots(1, 2, figsize=(14, 3.8))
-axes[0].plot(mass.t, mass.V_s, lw=0.8)
+axes[0].plot(mass.t, mass.extras["V_s"], lw=0.8)
 axes[0].set(xlabel="t (s)", ylabel="J", title="V_s = 1/2 s^T M_x s (mass case)", yscale="log")
 plots.plot_lyapunov(axes[1], mass)
 for ax in axes:
@@ -298,7 +299,8 @@ fig.tight_layout()
 plt.show()
 
 w = mass.t >= TRANSIENT
+v_s, v_dot = mass.extras["V_s"], mass.extras["V_s_dot"]
 print(
-    f"over t >= {TRANSIENT:g} s: dV_s/dt < 0 at {np.mean(mass.V_s_dot[w] < 0):.0%} of steps, "
-    f"max dV_s/dt = {mass.V_s_dot[w].max():.2e} W, max V_s = {mass.V_s[w].max():.2e} J"
+    f"over t >= {TRANSIENT:g} s: dV_s/dt < 0 at {np.mean(v_dot[w] < 0):.0%} of steps, "
+    f"max dV_s/dt = {v_dot[w].max():.2e} W, max V_s = {v_s[w].max():.2e} J"
 )

@@ -62,6 +62,7 @@ from anfc_jax.controllers import (
     ControllerKind,
     Measurement,
     Reference,
+    StepContext,
     pytree_dataclass,
     register,
 )
@@ -93,10 +94,15 @@ class MyGains:
 # ## 2. `init` and `step`
 #
 # `init(model, gains)` gets the *nominal* arm (`anfc.ArmParams`: what the controller may know
-# of the plant) and returns the state. `step(state, meas, ref, gains, dt)` gets the measured
+# of the plant) and returns the state. `step(state, meas, ref, gains, ctx)` gets the measured
 # joint angles and rates and the measured normal force (`Measurement`), the desired motion and
-# force (`Reference`), and returns a `Command` (joint torques plus diagnostics) and the new
-# state. Both must be pure JAX: the loop jits, scans and `vmap`s them.
+# force (`Reference`), and the loop's `StepContext`: the period `ctx.dt`, the nominal arm
+# `ctx.model` and the tip position and velocity of the measured angles `ctx.tip` (computed once
+# per step by the loop). It returns a `Command` (the joint torques, and by name whatever it
+# wants recorded: they land in `Trajectory.extras`) and the new state. Both must be pure JAX:
+# the loop jits, scans and `vmap`s them. Before a run the loop evaluates `step` abstractly and
+# holds its result to one rule (`anfc_jax.controllers.base`): a `(Command, state)` pair, three
+# floating torques (cast to the simulation's dtype), and a state of unchanged structure.
 #
 # The law: PD on the tip position along the surface (x1, x2), feed-forward plus PI on the force
 # along the normal (x3 up: pressing is -x3), mapped to joint torques through J(q)^T, plus the
@@ -107,37 +113,32 @@ class MyGains:
 
 
 # %%
-def my_init(model: anfc.ArmParams, gains: MyGains) -> tuple:
-    # the nominal arm rides in the state: step is not given it
-    return model, jnp.zeros_like(jnp.asarray(model.l2))
+def my_init(model: anfc.ArmParams, gains: MyGains) -> jax.Array:
+    return jnp.zeros_like(jnp.asarray(model.l2))  # the force integral z (N)
 
 
-def my_step(state: tuple, meas: Measurement, ref: Reference, gains: MyGains,
-            dt: jax.Array) -> tuple[Command, tuple]:  # fmt: skip
-    model, z = state
-    q, qd = jnp.stack(meas.q), jnp.stack(meas.qd)
-    x = anfc.forward_kinematics(model, q)  # tip position (m)
+def my_step(z: jax.Array, meas: Measurement, ref: Reference, gains: MyGains,
+            ctx: StepContext) -> tuple[Command, jax.Array]:  # fmt: skip
+    model, dt, q = ctx.model, ctx.dt, jnp.stack(meas.q)
+    x, v = ctx.tip.x, ctx.tip.xdot  # tip position (m) and velocity (m/s)
     jac = anfc.jacobian(model, q)
-    v = jac @ qd  # tip velocity (m/s)
     f1 = gains.kp * (ref.x_d[0] - x[0]) + gains.kd * (ref.xd_d[0] - v[0])
     f2 = gains.kp * (ref.x_d[1] - x[1]) + gains.kd * (ref.xd_d[1] - v[1])
     e_f = ref.f_d - meas.f_e  # force error (N)
     z = jnp.clip(z + gains.ki * e_f * dt, -gains.integral_limit, gains.integral_limit)
     f3 = -(ref.f_d + gains.kf * e_f + z) - gains.kd_normal * v[2]
     tau = jac.T @ jnp.stack([f1, f2, f3]) + anfc.gravity(model, q)
-    zero = jnp.zeros_like(meas.f_e)
-    cmd = Command(tau=(tau[0], tau[1], tau[2]), s=(zero, zero, zero), k_hat=zero,
-                  f_s_hat=(zero, zero))  # fmt: skip
-    return cmd, (model, z)
+    return Command(tau=(tau[0], tau[1], tau[2]), record={"force_integral": z}), z
 
 
 # %% [markdown]
 # ## 3. The controller as a value, registered
 #
 # `ControllerKind` names the gains class, the presets (the first is the default), the
-# `Controller(init, step)` pair and what the controller assumes (`knows`: it uses the nominal
-# link lengths and gravity, so "nominal model"). There is no fast path (`fast=None`): the loop
-# calls `step` itself, a little slower than the built-ins' scalar fast paths.
+# `Controller(init, step)` and what the controller assumes (`knows`: it uses the nominal
+# link lengths and gravity, so "nominal model"). Its step is not elementwise (it stacks and
+# multiplies matrices), so a batch runs it one member at a time through `vmap`, a little slower
+# than the built-ins, whose steps are elementwise over the batch (`elementwise=True`).
 #
 # `register` makes its name usable wherever a controller name is (`parse_entries` below, a
 # sweep config in this process). A name is taken once per process: after changing the code,
@@ -162,7 +163,7 @@ print(MY_PD, "-", MY_PD.summary)
 #
 # `anfc.simulate` takes the object itself (or its name). The case doubles the surface
 # stiffness at `CHANGE_TIME`; `pid_force`, the built-in with the same law and default gains,
-# runs beside it through its fast path: the two curves should lie on each other.
+# runs beside it: the two curves should lie on each other.
 
 # %%
 scenario = dataclasses.replace(anfc.paper_scenario(CASE), change_time=CHANGE_TIME)

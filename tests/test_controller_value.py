@@ -37,33 +37,31 @@ class PdGains:
 
 
 def pd_force(scale: float = 1.0) -> Controller:
-    """PD position + PI-like force through J^T, written only as init/step (no fast path)."""
+    """PD position + PI-like force through J^T, written only as init/step (not elementwise)."""
 
     def init(model, gains):  # noqa: ANN001, ANN202
         return {"z": jnp.zeros(()), "l2": model.l2, "l3": model.l3}
 
-    def step(state, meas: Measurement, ref: Reference, gains, dt):  # noqa: ANN001, ANN202
+    def step(state, meas: Measurement, ref: Reference, gains, ctx):  # noqa: ANN001, ANN202
         geo = anfc.ArmParams(l2=state["l2"], l3=state["l3"])
         kin = kinematics(geo, *meas.q)
         x = tip_position(kin)
         v = tip_velocity(geo, kin, *meas.qd)
+        dt = ctx.dt
         f1 = gains.kp * (ref.x_d[0] - x[0]) + gains.kd * (ref.xd_d[0] - v[0])
         f2 = gains.kp * (ref.x_d[1] - x[1]) + gains.kd * (ref.xd_d[1] - v[1])
         e_f = ref.f_d - meas.f_e
         z = state["z"] + dt * e_f
         f3 = -(ref.f_d + 0.5 * e_f + gains.ki * z) * scale
         tau = jacobian_transpose_apply(geo, kin, f1, f2, f3)
-        zero = jnp.zeros_like(meas.f_e)
-        cmd = Command(tau=tau, s=(zero, zero, zero), k_hat=zero, f_s_hat=(zero, zero))
-        return cmd, {**state, "z": z}
+        return Command(tau=tau, record={"integral": state["z"]}), {**state, "z": z}
 
     return Controller(init=init, step=step)
 
 
 def pd_kind(name: str, scale: float = 1.0) -> ControllerKind:
     return ControllerKind(name=name, gains_cls=PdGains, presets={"default": PdGains},
-                          controller=pd_force(scale), knows="none",
-                          record=lambda state, cmd, gains: {"integral": state["z"]})  # fmt: skip
+                          controller=pd_force(scale), knows="none")  # fmt: skip
 
 
 def test_a_controller_from_outside_runs_through_simulate_and_simulate_batch():
@@ -71,7 +69,7 @@ def test_a_controller_from_outside_runs_through_simulate_and_simulate_batch():
     sc = anfc.paper_scenario("nominal")
     one = anfc.simulate(sc, kind, duration=DUR)
     assert one.tau.shape == (50, 3) and bool(jnp.all(jnp.isfinite(one.tau)))
-    assert one.w is None and one.extras["integral"].shape == (50,)
+    assert set(one.extras) == {"integral"} and one.extras["integral"].shape == (50,)
     batch = anfc.stack_scenarios([sc, anfc.paper_scenario("stiffness")])
     many = anfc.simulate_batch(batch, kind, duration=DUR)
     assert many.tau.shape == (2, 50, 3) and many.extras["integral"].shape == (2, 50)
@@ -79,11 +77,11 @@ def test_a_controller_from_outside_runs_through_simulate_and_simulate_batch():
     assert not bool(jnp.any(many.metrics["diverged"]))
 
 
-def test_a_built_in_controller_without_its_fast_path_gives_the_same_torques():
+def test_a_built_in_controller_run_through_vmap_gives_the_same_torques():
     import dataclasses
 
     ctm = resolve("ctm")
-    plain = dataclasses.replace(ctm, name="ctm_plain_test", fast=None)
+    plain = dataclasses.replace(ctm, name="ctm_plain_test", elementwise=False)
     assert plain is not ctm and plain != ctm and hash(plain) != hash(ctm)
     batch = anfc.stack_scenarios([anfc.paper_scenario("nominal"), anfc.paper_scenario("mass")])
     a = anfc.simulate_batch(batch, ctm, duration=DUR)
@@ -132,7 +130,7 @@ def test_import_strings_resolve_and_the_built_in_switch_refuses_them(tmp_path, m
             pass
 
         KIND = ControllerKind(name="test_plugin_pd", gains_cls=PluginGains,
-                              presets={"default": PluginGains}, controller=CTM)
+                              presets={"default": PluginGains}, controller=CTM.controller)
     """)
     )
     monkeypatch.syspath_prepend(str(tmp_path))

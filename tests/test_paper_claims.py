@@ -43,7 +43,7 @@ def test_anfc_beats_computed_torque_on_position_in_the_mass_case(paper_runs):
 def test_adaptive_weights_react_to_the_mass_change(paper_runs):
     """Fig. 26: the weights move much faster in the 0.3 s after the change at t = 5 s than in the
     0.3 s before, and than in the nominal case over the same window."""
-    w = np.asarray(paper_runs["anfc"].w)
+    w = np.asarray(paper_runs["anfc"].extras["w"])
     mass, nominal = anfc.PAPER_CASES.index("mass"), anfc.PAPER_CASES.index("nominal")
     before = np.abs(w[mass, 5000] - w[mass, 4700]).max()
     after = np.abs(w[mass, 5300] - w[mass, 5000]).max()

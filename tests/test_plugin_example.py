@@ -171,7 +171,7 @@ def test_both_routes_resolve_to_the_one_object(plugin):
     assert ENTRY_POINT in registry.plugin_names()
     assert anfc.resolve(IMPORT_STRING) is kind
     assert anfc.resolve(ENTRY_POINT) is kind
-    assert kind.fast is None and kind.fingerprint() is not None  # cacheable across processes
+    assert not kind.elementwise and kind.fingerprint() is not None  # cacheable across processes
 
 
 def test_simulate_runs_the_plain_step_and_matches_pid_force(plugin):

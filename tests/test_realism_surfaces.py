@@ -245,7 +245,7 @@ def test_a_controller_without_a_surface_frame_is_refused_before_tracing():
     from anfc_jax.controllers import ANFC, ControllerKind
 
     user = ControllerKind(name="user_anfc", gains_cls=anfc.Gains, presets={"d": anfc.Gains},
-                          controller=ANFC)  # fmt: skip
+                          controller=ANFC.controller)  # fmt: skip
     with pytest.raises(ValueError, match="does not support a non-flat surface") as err:
         anfc.simulate(surface_scenario("wavy"), user, gains=anfc.Gains(), duration=0.01)
     assert "allowed" in str(err.value) and "anfc" in str(err.value)

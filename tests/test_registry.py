@@ -21,8 +21,8 @@ def test_every_registered_kind_is_consistent():
         g = kind.default_gains()
         assert type(g) is kind.gains_cls
         assert registry.kind_of(g) == name
-        if name in BUILT_IN:  # the built-ins run on the scalar fast path; a user's may not
-            assert isinstance(kind.fast, registry.FastPath), name
+        if name in BUILT_IN:  # the built-ins' steps are elementwise; a user's may not be
+            assert kind.elementwise, name
         assert registry.resolve(name) is kind and hash(kind) == hash(registry.resolve(name))
         assert kind.knows in registry.KNOWLEDGE
 

@@ -19,7 +19,16 @@ import pytest
 from tolerances import assert_metrics_close
 
 import anfc_jax as anfc
-from anfc_jax.controllers import CtmIGains, PidForceGains, ctm_i, pid_force, registry
+from anfc_jax.controllers import (
+    CTM_I,
+    PID_FORCE,
+    CtmIGains,
+    PidForceGains,
+    ctm_i,
+    pid_force,
+    registry,
+    step_once,
+)
 from anfc_jax.controllers.base import Measurement, Reference
 from anfc_jax.gains_io import load_gains, save_gains
 from anfc_jax.tune.params import tunable_fields
@@ -216,8 +225,8 @@ def test_laws_against_the_matrix_forms():
     def steps_and_matrices(x):
         q = anfc.inverse_kinematics(arm, x)
         meas = Measurement(q=tuple(q), qd=qd, f_e=12.0)
-        pid = pid_force.flat_step(pid_force.flat_init(arm, g), meas, ref, g, DT, arm)
-        cti = ctm_i.flat_step(ctm_i.flat_init(arm, gi), meas, ref, gi, DT, arm)
+        pid = step_once(PID_FORCE.controller, pid_force.init(arm, g), meas, ref, g, DT, arm)
+        cti = step_once(CTM_I.controller, ctm_i.init(arm, gi), meas, ref, gi, DT, arm)
         mats = (anfc.jacobian(arm, q), anfc.gravity(arm, q), anfc.mass_matrix(arm, q),
                 anfc.joint_friction(arm, qd))  # fmt: skip
         return pid, cti, mats

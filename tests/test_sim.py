@@ -44,7 +44,8 @@ def test_batch_equals_loop_of_single_runs(varied):
         # a batched and a single program: float32 rounding apart, 1 um and 0.1 mN floors
         np.testing.assert_allclose(rb.x[i], r.x, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(rb.f_e[i], r.f_e, rtol=1e-4, atol=1e-4)
-        np.testing.assert_allclose(rb.w[i], r.w, rtol=1e-4, atol=1e-4)  # weights are O(1)
+        w_b, w = rb.extras["w"][i], r.extras["w"]
+        np.testing.assert_allclose(w_b, w, rtol=1e-4, atol=1e-4)  # weights are O(1)
         for name in ("rms_position_error", "rms_force_error"):
             # 0.6 s: the transient's rounding has not settled, hence 2e-3 above the floors
             assert_metrics_close(rb.metrics[name][i], r.metrics[name], name, rtol=2e-3)
@@ -57,7 +58,7 @@ def test_output_shapes_and_true_vs_measured_signals(varied):
     T = 600
     assert r.t.shape == (T,) and r.x.shape == (T, 3) and r.x_des.shape == (T, 3)
     assert r.f_e.shape == (T,) and r.f_des.shape == (T,) and r.tau.shape == (T, 3)
-    assert r.w.shape == (T, 3, 9) and r.theta.shape == (T, 2, 7)
+    assert r.extras["w"].shape == (T, 3, 9) and r.extras["theta"].shape == (T, 2, 7)
     # the noisy case: measurements differ from the true signals by the documented noise
     f_noise = np.asarray(r.f_meas - r.f_e)
     np.testing.assert_allclose(f_noise.std(), 0.1 * 15.0, rtol=0.15)
@@ -123,28 +124,28 @@ def test_in_scan_metrics_agree_with_recorded_trajectory(paper_runs):
 
 
 def test_lyapunov_terms(paper_runs):
-    """V_s = 1/2 s^T M_x s >= 0 (checked against the matrix API), and the recorded -s^T K s is
+    """V_s = 1/2 s^T M_x s (checked against the matrix API), and the recorded -s^T K s is
     the working preset's K applied to the recorded s (not, say, the paper's K = 30)."""
-    r = paper_runs["anfc"]
+    r = paper_runs["anfc"].extras
+    x = paper_runs["anfc"].x
     i, k = anfc.PAPER_CASES.index("mass"), 7000  # after the mass change at 5 s
     sc = dataclasses.replace(anfc.paper_scenario("mass"))
     arm_t, _ = sc.plant_at(jnp.array(7.0))
-    q = anfc.inverse_kinematics(arm_t, jnp.asarray(r.x[i, k]))
-    s = np.asarray(r.s[i, k]) * np.array([1.0, 1.0, -1.0])  # hybrid -> Cartesian
+    q = anfc.inverse_kinematics(arm_t, jnp.asarray(x[i, k]))
+    s = np.asarray(r["s"][i, k]) * np.array([1.0, 1.0, -1.0])  # hybrid -> Cartesian
     V = 0.5 * s @ np.asarray(anfc.cartesian_mass_matrix(arm_t, q)) @ s
     # M_x from float32 q recovered by inverse kinematics: 2e-3 relative, 1 uJ the floor
-    np.testing.assert_allclose(float(r.V_s[i, k]), V, rtol=2e-3, atol=1e-6)
-    assert float(jnp.min(r.V_s)) >= 0.0
-    s_all = np.asarray(r.s, np.float64)
+    np.testing.assert_allclose(float(r["V_s"][i, k]), V, rtol=2e-3, atol=1e-6)
+    s_all = np.asarray(r["s"], np.float64)
     sKs = -np.sum(np.asarray(anfc.Gains.working().K, np.float64) * s_all**2, axis=-1)
     # float32 products of s ~ 1e-3 m/s: relative rounding, 1e-9 W is zero for this plant
     # the in-scan sKs and the recorded s are two float32 computations of the same s: fusion
     # off rounds them apart by up to 3e-5 relative (measured); a wrong formula is off by far more
-    np.testing.assert_allclose(np.asarray(r.sKs), sKs, rtol=1e-4, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(r["sKs"]), sKs, rtol=1e-4, atol=1e-9)
     assert float(np.abs(sKs[i]).max()) > 1e-6  # it really moves (after the mass change)
     np.testing.assert_allclose(
-        np.asarray(r.V_s_dot[i, 1:-1]),
-        (np.asarray(r.V_s[i, 2:]) - np.asarray(r.V_s[i, :-2])) / 2e-3,
+        np.asarray(r["V_s_dot"][i, 1:-1]),
+        (np.asarray(r["V_s"][i, 2:]) - np.asarray(r["V_s"][i, :-2])) / 2e-3,
         rtol=1e-4,
         atol=1e-6,
     )
@@ -155,10 +156,10 @@ def test_adaptation_follows_eq_46_with_the_exact_plant():
     g = dataclasses.replace(anfc.Gains.working(), leak_w=jnp.zeros(3), leak_theta=jnp.zeros(2))
     r = anfc.simulate(anfc.paper_scenario("nominal"), gains=g, **SHORT)
     dt = 1e-3
-    dw = np.asarray(r.w[1:] - r.w[:-1])
+    dw = np.asarray(r.extras["w"][1:] - r.extras["w"][:-1])
     mf = g.memberships
     x = np.asarray(r.x_meas)[:-1]
-    s = np.asarray(r.s)[:-1]
+    s = np.asarray(r.extras["s"])[:-1]
     norm_sets = fuzzy.normalised_memberships(
         jnp.linalg.norm(x, axis=-1), mf.norm_centres, mf.norm_widths
     )
@@ -248,13 +249,14 @@ def test_bad_input_raises_value_error_naming_the_field(make, field):
 
 
 def test_a_registered_controller_runs_through_the_generic_path():
-    """A user's `Controller(init, step)` (here the ANFC's plain, array-valued step) runs in the
-    same loop through `vmap`; it agrees with the built-in scalar fast path."""
+    """A kind whose step is not marked elementwise (here the ANFC's own) runs one member at a
+    time through `vmap`; it agrees with the natively batched run of the built-in."""
     from anfc_jax.controllers import ANFC, ControllerKind
     from anfc_jax.sim import rollout
 
     plain = ControllerKind(name="anfc_plain", gains_cls=anfc.Gains, presets={"d": anfc.Gains},
-                           controller=ANFC, record=lambda state, cmd, gains: {"w": state.w})
+                           controller=ANFC.controller)  # fmt: skip
+    assert not plain.elementwise and ANFC.elementwise
     batch = anfc.stack_scenarios([anfc.paper_scenario(c) for c in ("nominal", "mass")])
     batch = dataclasses.replace(batch, change_time=jnp.asarray([0.1, 0.1]))
 

@@ -1,7 +1,8 @@
-"""Controllers: each a `ControllerKind` value (gains, presets, `Controller(init, step)`, an
-optional fast path), registered by name; `resolve` turns a name, an import string or an entry
-point into the kind (see `anfc_jax.controllers.registry`). A gains class is a
-`pytree_dataclass` (a frozen dataclass whose fields are array leaves)."""
+"""Controllers: each a `ControllerKind` value (gains, presets, its `Controller(init, step,
+prepare)`), registered by name; `resolve` turns a name, an import string or an entry point into
+the kind (see `anfc_jax.controllers.registry`). The interface, and the rule a step's result
+follows, is `anfc_jax.controllers.base`. A gains class is a `pytree_dataclass` (a frozen
+dataclass whose fields are array leaves). `ANFC`, `CTM`, ... are the built-in kinds."""
 
 from anfc_jax._pytree import pytree_dataclass
 from anfc_jax.controllers import anfc as _anfc
@@ -12,12 +13,21 @@ from anfc_jax.controllers import pid_force as _pid_force
 from anfc_jax.controllers import registry
 from anfc_jax.controllers import slotine_li as _slotine_li
 from anfc_jax.controllers.anfc import ANFC, AnfcState, Gains, Memberships, StiffnessEstimator
-from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, SurfaceFrame
+from anfc_jax.controllers.base import (
+    Command,
+    Controller,
+    Measurement,
+    Reference,
+    StepContext,
+    SurfaceFrame,
+    TipKinematics,
+    step_once,
+)
 from anfc_jax.controllers.ctm import CTM, CtmGains
 from anfc_jax.controllers.ctm_i import CTM_I, CtmIGains
 from anfc_jax.controllers.impedance import IMPEDANCE, ImpedanceGains
 from anfc_jax.controllers.pid_force import PID_FORCE, PidForceGains
-from anfc_jax.controllers.registry import ControllerKind, FastPath, Recorder, register, resolve
+from anfc_jax.controllers.registry import ControllerKind, register, resolve
 from anfc_jax.controllers.slotine_li import SLOTINE_LI, SlotineLiGains
 
 for _module in (_anfc, _ctm, _pid_force, _ctm_i, _impedance, _slotine_li):
@@ -34,7 +44,6 @@ __all__ = [
     "ControllerKind",
     "CtmGains",
     "CtmIGains",
-    "FastPath",
     "Gains",
     "IMPEDANCE",
     "ImpedanceGains",
@@ -42,13 +51,15 @@ __all__ = [
     "Memberships",
     "PID_FORCE",
     "PidForceGains",
-    "Recorder",
     "Reference",
     "SLOTINE_LI",
     "SlotineLiGains",
+    "StepContext",
     "StiffnessEstimator",
     "SurfaceFrame",
+    "TipKinematics",
     "pytree_dataclass",
     "register",
     "resolve",
+    "step_once",
 ]

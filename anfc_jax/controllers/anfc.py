@@ -18,7 +18,6 @@ own adaptive weights w (subcontrollers) and theta (friction subcompensators).
 
 from __future__ import annotations
 
-import sys
 from typing import NamedTuple
 
 import jax
@@ -32,15 +31,8 @@ from anfc_jax._pytree import (
     check_range,
     pytree_dataclass,
 )
-from anfc_jax.arm import (
-    ArmParams,
-    jacobian_transpose_apply,
-    kinematics,
-    smooth_sign,
-    tip_position,
-    tip_velocity,
-)
-from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+from anfc_jax.arm import ArmParams, jacobian_transpose_apply, smooth_sign
+from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, StepContext
 from anfc_jax.controllers.registry import ControllerKind
 from anfc_jax.surface import stiffness_estimate
 
@@ -218,83 +210,33 @@ class Gains:
         )
 
 
-@pytree_dataclass
-class AnfcState:
-    """Controller state: adaptive weights, the stiffness estimate and the known geometry.
-
-    Attributes:
-      w: subcontroller weights (N), (3, 9). theta: subcompensator weights, (2, 7).
-      k_hat: stiffness estimate (N/m). l2, l3: link lengths (m) for the Jacobian.
-    """
-
-    w: Array
-    theta: Array
-    k_hat: Array
-    l2: Array
-    l3: Array
-
-
-def init(model: ArmParams, gains: Gains) -> AnfcState:
-    """Initial ANFC state: w(0), theta(0), k_hat(0); keeps only the arm's link lengths."""
-    return AnfcState(
-        w=jnp.asarray(gains.w0),
-        theta=jnp.asarray(gains.theta0),
-        k_hat=jnp.asarray(gains.estimator.k0),
-        l2=model.l2,
-        l3=model.l3,
-    )
-
-
-def step(
-    state: AnfcState, meas: Measurement, ref: Reference, gains: Gains, dt: Array
-) -> tuple[Command, AnfcState]:
-    """One control period: stiffness estimate, sliding vector, fuzzy control, adaptation."""
-    geometry = ArmParams(l2=state.l2, l3=state.l3)
-    n_w, n_t = state.w.shape[-1], state.theta.shape[-1]
-    flat = FlatState(
-        w=tuple(state.w[i, j] for i in range(3) for j in range(n_w)),
-        theta=tuple(state.theta[i, j] for i in range(2) for j in range(n_t)),
-        k_hat=state.k_hat,
-    )
-    cmd, flat = flat_step(flat, meas, ref, gains, dt, geometry)
-    w, theta = flat_weights(flat, n_w, n_t)
-    return cmd, AnfcState(w=w, theta=theta, k_hat=flat.k_hat, l2=state.l2, l3=state.l3)
-
-
-ANFC = Controller(init=init, step=step)
-
-
-# ------------------------------------------------------------------ the fast path (internal)
-#
-# `step` above is the public, array-shaped interface. The closed loop (`sim.rollout`) carries the
-# weights as one scalar per weight instead (`FlatState`), so that for a stacked batch each is one
-# (B,) array and the whole step is elementwise over the batch, which XLA fuses into a few loop
-# kernels (multi-output fusion on CPU: see `anfc_jax.xla_flags`). `step` wraps the same
-# `flat_step`.
-
-
-class FlatState(NamedTuple):
-    """ANFC state as scalars: w row-major (channel, rule), theta row-major (channel, set)."""
+class AnfcState(NamedTuple):
+    """ANFC state, one scalar per weight (a (B,) array each in a stacked batch), so that the
+    whole step is elementwise and XLA fuses it into a few loop kernels (multi-output fusion on
+    CPU: see `anfc_jax.xla_flags`): w the subcontroller weights (N) row-major (channel, rule),
+    theta the subcompensator weights row-major (channel, set), k_hat the stiffness estimate
+    (N/m). `weights` gives w and theta as arrays."""
 
     w: tuple[Array, ...]
     theta: tuple[Array, ...]
     k_hat: Array
 
 
-def flat_init(model: ArmParams, gains: Gains) -> FlatState:
-    """`init` in the scalar layout."""
+def init(model: ArmParams, gains: Gains) -> AnfcState:
+    """Initial ANFC state: w(0), theta(0), k_hat(0). The ANFC uses no model: only the link
+    lengths of the nominal arm the loop passes each step, for the Jacobian."""
     w0, th0 = jnp.asarray(gains.w0), jnp.asarray(gains.theta0)
-    return FlatState(
+    return AnfcState(
         w=tuple(w0[i, j] for i in range(3) for j in range(w0.shape[1])),
         theta=tuple(th0[i, j] for i in range(2) for j in range(th0.shape[1])),
         k_hat=jnp.asarray(gains.estimator.k0),
     )
 
 
-def flat_weights(flat: FlatState, n_w: int, n_t: int) -> tuple[Array, Array]:
-    """(w, theta) as arrays of shape (3, n_w) and (2, n_t)."""
-    w = jnp.stack(flat.w, axis=-1).reshape(jnp.shape(flat.k_hat) + (3, n_w))
-    theta = jnp.stack(flat.theta, axis=-1).reshape(jnp.shape(flat.k_hat) + (2, n_t))
+def weights(state: AnfcState, n_w: int, n_t: int) -> tuple[Array, Array]:
+    """(w, theta) as arrays of shape (..., 3, n_w) and (..., 2, n_t)."""
+    w = jnp.stack(state.w, axis=-1).reshape(jnp.shape(state.k_hat) + (3, n_w))
+    theta = jnp.stack(state.theta, axis=-1).reshape(jnp.shape(state.k_hat) + (2, n_t))
     return w, theta
 
 
@@ -303,7 +245,7 @@ def _dot(weights: tuple[Array, ...], firing: tuple[Array, ...]) -> Array:
 
 
 class Prepared(NamedTuple):
-    """What `flat_step` needs of the gains beyond the gains themselves, computed once per
+    """What `step` needs of the gains beyond the gains themselves, computed once per
     rollout, outside the time loop (measured: computing them in every step cost 10-25% of the
     throughput, benchmarks/RESULTS.md): the prepared fuzzy sets (`fuzzy.scalar_sets`: scales,
     clip ranges) of ||x||, each s_i, and xdot_1, xdot_2, and the low-pass factor of eq. (10)."""
@@ -325,23 +267,15 @@ def prepare(gains: Gains, dt: Array) -> Prepared:
     )
 
 
-def flat_step(
-    flat: FlatState,
-    meas: Measurement,
-    ref: Reference,
-    gains: Gains,
-    dt: Array,
-    geometry: ArmParams,
-    pre: tuple | None = None,
-    c: Prepared | None = None,
-) -> tuple[Command, FlatState]:
-    """One control period on scalars; `pre` = (kinematics, x, xdot) of `meas` and `c` =
-    `prepare(gains, dt)` if the caller has them."""
-    c = prepare(gains, dt) if c is None else c
-    if pre is None:
-        kin = kinematics(geometry, *meas.q)
-        pre = (kin, tip_position(kin), tip_velocity(geometry, kin, *meas.qd))
-    kin, (x1, x2, x3), (v1, v2, v3) = pre
+def step(
+    flat: AnfcState, meas: Measurement, ref: Reference, gains: Gains, ctx: StepContext
+) -> tuple[Command, AnfcState]:
+    """One control period: stiffness estimate, sliding vector, fuzzy control, adaptation.
+    Records "s" (m/s, hybrid coordinates), "k_hat" (N/m), "f_s_hat" (N, x1 and x2), the
+    weights "w" (3, 9) and "theta" (2, 7) before the step, and the Lyapunov term
+    "sKs" = -s^T K s (W)."""
+    c, dt, geometry = ctx.constants, ctx.dt, ctx.model
+    kin, (x1, x2, x3), (v1, v2, v3) = ctx.tip
     f_e, est = meas.f_e, gains.estimator
     # the surface frame: None is the flat surface, x3 up, penetration -x3; else the
     # hybrid coordinates are (t1, t2, -n) of the nominal frame at the measured tip
@@ -427,27 +361,23 @@ def flat_step(
         kept = 1.0 - leak
         for j in range(n_v):
             theta_new.append(kept * theta[i][j] + (g * e_v[i][0][j] + leak * theta0[i, j]))
-    new = FlatState(w=tuple(w_new), theta=tuple(theta_new), k_hat=k_hat)
-    return Command(tau=tau, s=s, k_hat=k_hat, f_s_hat=f_s_hat), new
-
-
-def record(flat: FlatState, cmd: Command, gains: Gains) -> dict[str, Array]:
-    """What the ANFC records beyond the generic series: its adaptive weights w (3, 9) and
-    theta (2, 7) before the step, and the Lyapunov term sKs = -s^T K s (W) of the step."""
-    w, theta = flat_weights(flat, np.shape(gains.w0)[-1], np.shape(gains.theta0)[-1])
+    new = AnfcState(w=tuple(w_new), theta=tuple(theta_new), k_hat=k_hat)
+    w_before, theta_before = weights(flat, np.shape(gains.w0)[-1], np.shape(gains.theta0)[-1])
     k = gains.K
-    sks = -(k[0] * cmd.s[0] * cmd.s[0] + k[1] * cmd.s[1] * cmd.s[1] + k[2] * cmd.s[2] * cmd.s[2])
-    return {"w": w, "theta": theta, "sKs": sks}
+    sks = -(k[0] * s[0] * s[0] + k[1] * s[1] * s[1] + k[2] * s[2] * s[2])
+    record = {"s": jnp.stack(s, axis=-1), "k_hat": k_hat, "f_s_hat": jnp.stack(f_s_hat, axis=-1),
+              "w": w_before, "theta": theta_before, "sKs": sks}  # fmt: skip
+    return Command(tau=tau, record=record), new
 
 
-KIND = ControllerKind(
+ANFC = ControllerKind(
     name="anfc",
     gains_cls=Gains,
     presets={"working": Gains.working, "paper": Gains.paper, "robust": Gains.robust},
-    fast=sys.modules[__name__],
-    controller=ANFC,
+    controller=Controller(init=init, step=step, prepare=prepare),
+    elementwise=True,
     knows="none",
     supports_surface_frame=True,
     summary="the paper's adaptive neuro-fuzzy controller (model-free, adaptive)",
-    record=record,
 )
+KIND = ANFC

@@ -14,8 +14,6 @@ inverse away from the singularities, damped near them by `dls_threshold` and `dl
 
 from __future__ import annotations
 
-import sys
-
 import jax
 import jax.numpy as jnp
 
@@ -31,12 +29,16 @@ from anfc_jax.arm import (
     jacobian_inverse_apply,
     jacobian_transpose_apply,
     joint_friction_terms,
-    kinematics,
     mass_entries,
-    tip_position,
-    tip_velocity,
 )
-from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, Vec3
+from anfc_jax.controllers.base import (
+    Command,
+    Controller,
+    Measurement,
+    Reference,
+    StepContext,
+    Vec3,
+)
 from anfc_jax.controllers.registry import ControllerKind
 
 Array = jax.Array
@@ -69,71 +71,28 @@ class CtmGains:
         check_range("CtmGains", "dls_damping", self.dls_damping, 0.0, 1.0)
 
 
-def init(model: ArmParams, gains: CtmGains) -> ArmParams:
-    """The computed-torque state is its nominal model; it never changes."""
-    return model
-
-
-def step(
-    model: ArmParams, meas: Measurement, ref: Reference, gains: CtmGains, dt: Array
-) -> tuple[Command, ArmParams]:
-    """Computed torque on the nominal model, with the measured contact force cancelled."""
-    cmd, _ = flat_step((), meas, ref, gains, dt, model)
-    return cmd, model
-
-
-CTM = Controller(init=init, step=step)
-
-
-# ------------------------------------------------------------------ the fast path (internal)
-# The same interface as `anfc.flat_*`: the closed loop carries no state for computed torque
-# (its nominal model is a constant of the rollout) and passes the plant's kinematics when the
-# measured angles are the true ones.
-
-
-def prepare(gains: CtmGains, dt: Array) -> None:
-    """Nothing to precompute."""
-    return None
-
-
-def flat_init(model: ArmParams, gains: CtmGains) -> tuple:
-    """No state."""
+def init(model: ArmParams, gains: CtmGains) -> tuple:
+    """No state: the nominal model is the loop's (`StepContext.model`)."""
     return ()
 
 
-
-def flat_step(
-    flat: tuple,
-    meas: Measurement,
-    ref: Reference,
-    gains: CtmGains,
-    dt: Array,
-    model: ArmParams,
-    pre: tuple | None = None,
-    c: None = None,
+def step(
+    state: tuple, meas: Measurement, ref: Reference, gains: CtmGains, ctx: StepContext
 ) -> tuple[Command, tuple]:
-    """`step` on the nominal `model`; `pre` = (kinematics, x, xdot) of `meas` if known.
+    """Computed torque on the nominal model, with the measured contact force cancelled.
 
     With a surface frame (`Reference.frame`) the channels are those of the frame:
     `_torque_in_frame`."""
+    model, (kin, x, v) = ctx.model, ctx.tip
     if getattr(ref, "frame", None) is not None:
-        if pre is None:
-            kin = kinematics(model, *meas.q)
-            pre = (kin, tip_position(kin), tip_velocity(model, kin, *meas.qd))
-        return _torque_in_frame(meas, ref, gains, model, *pre)
-    if pre is None:
-        kin = kinematics(model, *meas.q)
-        x1, x2, _ = tip_position(kin)
-        v1, v2, v3 = tip_velocity(model, kin, *meas.qd)
-    else:
-        kin, (x1, x2, _), (v1, v2, v3) = pre
-    return _torque(meas, ref, gains, model, kin, x1, x2, v1, v2, v3)
+        return _torque_in_frame(meas, ref, gains, model, kin, x, v)
+    return _torque(meas, ref, gains, model, kin, x[0], x[1], *v)
 
 
 def _torque(meas, ref, gains, model, kin, x1, x2, v1, v2, v3):  # noqa: ANN001, ANN202
     a = hybrid_acceleration(meas, ref, gains, x1, x2, v1, v2, v3)
     tau = computed_torque(meas, model, kin, a, gains.dls_threshold, gains.dls_damping)
-    return command(meas, ref, gains, tau, v1, v2, v3), ()
+    return Command(tau=tau, record={"s": velocity_error(ref, v1, v2, v3)}), ()
 
 
 def hybrid_acceleration(
@@ -179,16 +138,11 @@ def computed_torque(
     )
 
 
-def command(
-    meas: Measurement, ref: Reference, gains: CtmGains, tau: Vec3, v1: Array, v2: Array,
-    v3: Array,
-) -> Command:  # fmt: skip
-    """The `Command` of torques tau with computed torque's diagnostics (velocity errors as s,
-    k_nominal as the stiffness estimate, no friction estimate)."""
-    zero = jnp.zeros_like(meas.f_e)
-    s = (ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3)
-    k_nom = jnp.broadcast_to(jnp.asarray(gains.k_nominal), jnp.shape(zero))
-    return Command(tau=tau, s=s, k_hat=k_nom, f_s_hat=(zero, zero))
+def velocity_error(ref: Reference, v1: Array, v2: Array, v3: Array) -> Array:
+    """The velocity error in hybrid coordinates, (xd_d1 - xdot_1, xd_d2 - xdot_2, xdot_3)
+    (m/s, stacked last): what computed torque records as "s" (its energy on the true arm is
+    the recorded "V_s")."""
+    return jnp.stack((ref.xd_d[0] - v1, ref.xd_d[1] - v2, v3), axis=-1)
 
 
 def _torque_in_frame(meas, ref, gains, model, kin, x, v):  # noqa: ANN001, ANN202
@@ -197,7 +151,8 @@ def _torque_in_frame(meas, ref, gains, model, kin, x, v):  # noqa: ANN001, ANN20
     (`SurfaceFrame.x_d`), a_i = xdd_d.t_i + Kd_i (xd_d - xdot).t_i + Kp_i (x_d - x).t_i
     (i = 1, 2); the normal one a_n = xdd_d.n + Kp_3 e3 - Kd_3 xdot.n with the same e3, the
     desired point's normal acceleration (the surface's curvature) as feed-forward; the measured
-    force is cancelled along the nominal normal, -J^T (f_e n)."""
+    force is cancelled along the nominal normal, -J^T (f_e n). Records the velocity error in
+    the frame as "s"."""
     fr, kp, kd = ref.frame, gains.Kp, gains.Kd
 
     def dot(a, b):  # noqa: ANN001, ANN202
@@ -215,18 +170,18 @@ def _torque_in_frame(meas, ref, gains, model, kin, x, v):  # noqa: ANN001, ANN20
                            gains.dls_damping)  # fmt: skip
     contact = jacobian_transpose_apply(model, kin, *(-meas.f_e * fr.normal[i] for i in range(3)))
     tau = tuple(free[i] + contact[i] for i in range(3))
-    s = (dot(dv, fr.t1), dot(dv, fr.t2), v_n)
-    k_nom = jnp.broadcast_to(jnp.asarray(gains.k_nominal), jnp.shape(zero))
-    return Command(tau=tau, s=s, k_hat=k_nom, f_s_hat=(zero, zero)), ()
+    s = jnp.stack((dot(dv, fr.t1), dot(dv, fr.t2), v_n), axis=-1)
+    return Command(tau=tau, record={"s": s}), ()
 
 
-KIND = ControllerKind(
+CTM = ControllerKind(
     name="ctm",
     gains_cls=CtmGains,
     presets={"default": CtmGains},
-    fast=sys.modules[__name__],
-    controller=CTM,
+    controller=Controller(init=init, step=step),
+    elementwise=True,
     knows="nominal model",
     supports_surface_frame=True,
     summary="the paper's computed-torque baseline (nominal model, no integral action)",
 )
+KIND = CTM

@@ -28,27 +28,19 @@ friction D) and a nominal stiffness k_nominal; no surface-friction model.
 
 from __future__ import annotations
 
-import sys
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from anfc_jax._pytree import as_array_fields, broadcast_channels, check_range, pytree_dataclass
-from anfc_jax.arm import (
-    DLS_DAMPING,
-    DLS_THRESHOLD,
-    ArmParams,
-    kinematics,
-    tip_position,
-    tip_velocity,
-)
-from anfc_jax.controllers.base import Command, Measurement, Reference, carrying_nominal_model
+from anfc_jax.arm import DLS_DAMPING, DLS_THRESHOLD, ArmParams
+from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, StepContext
 from anfc_jax.controllers.ctm import (
-    command,
     computed_torque,
     hybrid_acceleration,
     hybrid_force_error,
+    velocity_error,
 )
 from anfc_jax.controllers.registry import ControllerKind
 
@@ -104,37 +96,19 @@ class CtmIState(NamedTuple):
     z3: Array
 
 
-# ------------------------------------------------------------------ the fast path (internal)
-
-
-def prepare(gains: CtmIGains, dt: Array) -> None:
-    """Nothing to precompute."""
-    return None
-
-
-def flat_init(model: ArmParams, gains: CtmIGains) -> CtmIState:
+def init(model: ArmParams, gains: CtmIGains) -> CtmIState:
     """Zero integrals."""
     zero = jnp.zeros_like(jnp.asarray(model.l2))
     return CtmIState(z1=zero, z2=zero, z3=zero)
 
 
-
-def flat_step(
-    flat: CtmIState,
-    meas: Measurement,
-    ref: Reference,
-    gains: CtmIGains,
-    dt: Array,
-    model: ArmParams,
-    pre: tuple | None = None,
-    c: None = None,
+def step(
+    flat: CtmIState, meas: Measurement, ref: Reference, gains: CtmIGains, ctx: StepContext
 ) -> tuple[Command, CtmIState]:
-    """One control period (module docstring) on the nominal `model`; `pre` = (kinematics, x,
-    xdot) of `meas` if known."""
-    if pre is None:
-        kin = kinematics(model, *meas.q)
-        pre = (kin, tip_position(kin), tip_velocity(model, kin, *meas.qd))
-    kin, (x1, x2, _), (v1, v2, v3) = pre
+    """One control period (module docstring) on the nominal model; records the velocity error
+    as "s" (`ctm.velocity_error`)."""
+    model, dt = ctx.model, ctx.dt
+    kin, (x1, x2, _), (v1, v2, v3) = ctx.tip
     e = (ref.x_d[0] - x1, ref.x_d[1] - x2, hybrid_force_error(meas, ref, gains))
     # the clamp keeps each z finite for any finite error (anti-windup); NaN passes to tau
     lim = gains.integral_limit
@@ -145,17 +119,16 @@ def flat_step(
     a_pd = hybrid_acceleration(meas, ref, gains, x1, x2, v1, v2, v3)
     a = tuple(a_pd[i] + z[i] for i in range(3))
     tau = computed_torque(meas, model, kin, a, gains.dls_threshold, gains.dls_damping)
-    return command(meas, ref, gains, tau, v1, v2, v3), CtmIState(*z)
+    return Command(tau=tau, record={"s": velocity_error(ref, v1, v2, v3)}), CtmIState(*z)
 
 
-CTM_I = carrying_nominal_model(flat_init, flat_step)
-
-KIND = ControllerKind(
+CTM_I = ControllerKind(
     name="ctm_i",
     gains_cls=CtmIGains,
     presets=PRESETS,
-    fast=sys.modules[__name__],
-    controller=CTM_I,
+    controller=Controller(init=init, step=step),
+    elementwise=True,
     knows="nominal model",
     summary="computed torque with a clamped integral on each channel (the baseline made fair)",
 )
+KIND = CTM_I

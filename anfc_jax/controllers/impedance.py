@@ -39,8 +39,6 @@ Finiteness: z is clamped and its update is finite whenever the measured force is
 
 from __future__ import annotations
 
-import sys
-
 import jax
 import jax.numpy as jnp
 
@@ -53,12 +51,9 @@ from anfc_jax.arm import (
     jacobian_inverse_apply,
     jacobian_transpose_apply,
     joint_friction_terms,
-    kinematics,
     mass_entries,
-    tip_position,
-    tip_velocity,
 )
-from anfc_jax.controllers.base import Command, Measurement, Reference, carrying_nominal_model
+from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, StepContext
 from anfc_jax.controllers.registry import ControllerKind
 
 Array = jax.Array
@@ -99,37 +94,18 @@ def pure_impedance() -> ImpedanceGains:
     return ImpedanceGains(k_i=0.0)
 
 
-# ------------------------------------------------------------------ the fast path (internal)
-
-
-def prepare(gains: ImpedanceGains, dt: Array) -> None:
-    """Nothing to precompute."""
-    return None
-
-
-def flat_init(model: ArmParams, gains: ImpedanceGains) -> tuple:
+def init(model: ArmParams, gains: ImpedanceGains) -> tuple:
     """(z,) = (0,): the reference starts at the nominal feed-forward."""
     return (jnp.zeros_like(model.l2),)
 
 
-
-def flat_step(
-    flat: tuple,
-    meas: Measurement,
-    ref: Reference,
-    gains: ImpedanceGains,
-    dt: Array,
-    model: ArmParams,
-    pre: tuple | None = None,
-    c: None = None,
+def step(
+    flat: tuple, meas: Measurement, ref: Reference, gains: ImpedanceGains, ctx: StepContext
 ) -> tuple[Command, tuple]:
-    """One step on the nominal `model`; `pre` = (kinematics, x, xdot) of `meas` if known."""
-    if pre is None:
-        kin = kinematics(model, *meas.q)
-        x = tip_position(kin)
-        v = tip_velocity(model, kin, *meas.qd)
-    else:
-        kin, x, v = pre
+    """One step on the nominal model (module docstring); records the velocity error
+    (xd_d1 - xdot_1, xd_d2 - xdot_2, xdot_3) as "s" (m/s)."""
+    model, dt = ctx.model, ctx.dt
+    kin, x, v = ctx.tip
     (z,) = flat
     K, B = gains.K, gains.B
     x3_r = -ref.f_d * (1.0 / gains.k_nominal + 1.0 / K[2]) + z
@@ -151,20 +127,17 @@ def flat_step(
     tau = tuple(inertial[i] + cq[i] + gq[i] + dq[i] + jf[i] for i in range(3))
     # the outer force loop: integral of the force error, clamped (anti-windup)
     z_new = jnp.clip(z + dt * gains.k_i * (meas.f_e - ref.f_d), -gains.depth_max, gains.depth_max)
-    zero = jnp.zeros_like(meas.f_e)
-    s = (ref.xd_d[0] - v[0], ref.xd_d[1] - v[1], v[2])
-    k_nom = jnp.broadcast_to(jnp.asarray(gains.k_nominal), jnp.shape(zero))
-    return Command(tau=tau, s=s, k_hat=k_nom, f_s_hat=(zero, zero)), (z_new,)
+    s = jnp.stack((ref.xd_d[0] - v[0], ref.xd_d[1] - v[1], v[2]), axis=-1)
+    return Command(tau=tau, record={"s": s}), (z_new,)
 
 
-IMPEDANCE = carrying_nominal_model(flat_init, flat_step)
-
-KIND = ControllerKind(
+IMPEDANCE = ControllerKind(
     name="impedance",
     gains_cls=ImpedanceGains,
     presets={"default": ImpedanceGains, "pure_impedance": pure_impedance},
-    fast=sys.modules[__name__],
-    controller=IMPEDANCE,
+    controller=Controller(init=init, step=step),
+    elementwise=True,
     knows="nominal model",
     summary="Cartesian impedance (natural inertia) with an integral force loop on the reference",
 )
+KIND = IMPEDANCE

@@ -23,14 +23,13 @@ step (elementwise, against the hundreds of operations of the step).
 
 Assumptions (`knows="nominal model"`): the nominal link lengths (the Jacobian) and the nominal
 gravity vector G (masses, lengths, g) only; no inertia, Coriolis, joint friction or surface
-model, and no stiffness estimate (`Command.k_hat` reports 0). Joint friction is *not*
+model, and no stiffness estimate. Joint friction is *not*
 compensated (our choice: the industrial scheme compensates gravity only; the PD absorbs it).
 The force sensor is assumed (the measured f_e); the surface normal is known to be x3.
 """
 
 from __future__ import annotations
 
-import sys
 from typing import NamedTuple
 
 import jax
@@ -44,15 +43,8 @@ from anfc_jax._pytree import (
     concrete,
     pytree_dataclass,
 )
-from anfc_jax.arm import (
-    ArmParams,
-    gravity_terms,
-    jacobian_transpose_apply,
-    kinematics,
-    tip_position,
-    tip_velocity,
-)
-from anfc_jax.controllers.base import Command, Measurement, Reference, carrying_nominal_model
+from anfc_jax.arm import ArmParams, gravity_terms, jacobian_transpose_apply
+from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, StepContext
 from anfc_jax.controllers.registry import ControllerKind
 
 Array = jax.Array
@@ -118,39 +110,20 @@ class PidForceState(NamedTuple):
     started: Array
 
 
-# ------------------------------------------------------------------ the fast path (internal)
-# The interface of `anfc.flat_*` (see `controllers.ctm`): the nominal model is a constant of the
-# rollout, the state is `PidForceState`.
-
-
-def prepare(gains: PidForceGains, dt: Array) -> None:
-    """Nothing to precompute."""
-    return None
-
-
-def flat_init(model: ArmParams, gains: PidForceGains) -> PidForceState:
+def init(model: ArmParams, gains: PidForceGains) -> PidForceState:
     """Zero integral, no torque yet."""
     zero = jnp.zeros_like(jnp.asarray(model.l2))
     return PidForceState(z=zero, tau1=zero, tau2=zero, tau3=zero, started=zero)
 
 
-
-def flat_step(
-    flat: PidForceState,
-    meas: Measurement,
-    ref: Reference,
-    gains: PidForceGains,
-    dt: Array,
-    model: ArmParams,
-    pre: tuple | None = None,
-    c: None = None,
-) -> tuple[Command, PidForceState]:
-    """One control period (module docstring) on the nominal `model`; `pre` = (kinematics, x,
-    xdot) of `meas` if known."""
-    if pre is None:
-        kin = kinematics(model, *meas.q)
-        pre = (kin, tip_position(kin), tip_velocity(model, kin, *meas.qd))
-    kin, (x1, x2, _), (v1, v2, v3) = pre
+def step(
+    flat: PidForceState, meas: Measurement, ref: Reference, gains: PidForceGains,
+    ctx: StepContext,
+) -> tuple[Command, PidForceState]:  # fmt: skip
+    """One control period (module docstring) on the nominal model; records the velocity error
+    (xd_d1 - xdot_1, xd_d2 - xdot_2, xdot_3) as "s" (m/s)."""
+    model, dt = ctx.model, ctx.dt
+    kin, (x1, x2, _), (v1, v2, v3) = ctx.tip
     kp, kd = gains.Kp, gains.Kd
     ed = (ref.xd_d[0] - v1, ref.xd_d[1] - v2)
     f1 = kp[0] * (ref.x_d[0] - x1) + kd[0] * ed[0]
@@ -166,20 +139,18 @@ def flat_step(
     lim = tuple(jnp.where(flat.started > 0, gains.tau_rate_max[i] * dt, jnp.inf) for i in range(3))
     prev = (flat.tau1, flat.tau2, flat.tau3)
     tau = tuple(jnp.clip(tau_c[i], prev[i] - lim[i], prev[i] + lim[i]) for i in range(3))
-    zero = jnp.zeros_like(meas.f_e)
-    cmd = Command(tau=tau, s=(ed[0], ed[1], v3), k_hat=zero, f_s_hat=(zero, zero))
     one = jnp.ones_like(flat.started)
+    cmd = Command(tau=tau, record={"s": jnp.stack((ed[0], ed[1], v3), axis=-1)})
     return cmd, PidForceState(z=z, tau1=tau[0], tau2=tau[1], tau3=tau[2], started=one)
 
 
-PID_FORCE = carrying_nominal_model(flat_init, flat_step)
-
-KIND = ControllerKind(
+PID_FORCE = ControllerKind(
     name="pid_force",
     gains_cls=PidForceGains,
     presets=PRESETS,
-    fast=sys.modules[__name__],
-    controller=PID_FORCE,
+    controller=Controller(init=init, step=step),
+    elementwise=True,
     knows="nominal model",
     summary="hybrid PD position + PI force, J^T with nominal gravity (optional torque-rate limit)",
 )
+KIND = PID_FORCE

@@ -1,13 +1,13 @@
 """Controllers as values: `ControllerKind`, the one registry of names, and `resolve`.
 
 A `ControllerKind` is everything the closed loop and the tools need to know about a controller:
-its gains class, its named presets (the first is the default), the plain `Controller(init,
-step)` pair, optionally a scalar fast path (`FastPath`: `prepare`, `flat_init`, `flat_step`; see
-`controllers.anfc`), what it records beyond the generic series (`record`), what model it
-assumes, and whether it works in a non-flat surface's frame. The object itself is what travels
-through `simulate`, `simulate_batch`, `rollout`, sweeps, tuning and the worst-case search: jit
-and the compile caches key on it (by identity in one process, by `ControllerKind.fingerprint`
-across processes), never on its name.
+its gains class, its named presets (the first is the default), its `Controller(init, step,
+prepare)` (`controllers.base`: the one interface, with the rule every step's result follows),
+whether that step is elementwise over a stacked batch, what model it assumes, and whether it
+works in a non-flat surface's frame. The object itself is what travels through `simulate`,
+`simulate_batch`, `rollout`, sweeps, tuning and the worst-case search: jit and the compile
+caches key on it (by identity in one process, by `ControllerKind.fingerprint` across
+processes), never on its name.
 
 Defining one from outside the package::
 
@@ -17,8 +17,10 @@ Defining one from outside the package::
                                  presets={"default": MyGains},
                                  controller=Controller(init=my_init, step=my_step)))
 
-Without a fast path the loop calls `step` directly (a stacked batch through `vmap`, slower).
-Names resolve to the object once, where a command line or a config is read (`resolve`):
+A step that is not elementwise (`ControllerKind.elementwise` False, the default) runs one
+member at a time through `vmap` in a stacked batch (slower than the built-ins, which are
+elementwise). Names resolve to the object once, where a command line or a config is read
+(`resolve`):
 
 - a registered name ("anfc", "ctm", ... or one `register`ed by the user);
 - an import string "package.module:attribute" (the attribute a `ControllerKind`);
@@ -41,43 +43,15 @@ import json
 import os
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 
-from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
+from anfc_jax.controllers.base import Controller
 
 KNOWLEDGE = ("none", "nominal model", "model structure")
 ENTRY_POINT_GROUP = "anfc_jax.controllers"
 BUILTIN_ONLY_ENV = "ANFC_BUILTIN_CONTROLLERS_ONLY"
-
-
-@runtime_checkable
-class FastPath(Protocol):
-    """The optional scalar fast path of a controller (a module or any object with these).
-
-    The loop carries `flat_init`'s state; for a stacked batch every scalar leaf is a (B,) array
-    and the step must be elementwise over it (no `vmap`). `flat_step` must return the same
-    `Command` as the plain `Controller.step`.
-    """
-
-    def prepare(self, gains: Any, dt: Any) -> Any:
-        """Gain-derived constants, computed once per rollout outside the time loop."""
-
-    def flat_init(self, model: Any, gains: Any) -> Any:
-        """The initial state (the nominal model `model` is a constant the loop passes in)."""
-
-    def flat_step(self, state: Any, meas: Measurement, ref: Reference, gains: Any, dt: Any,
-                  model: Any, pre: tuple | None = None, c: Any = None
-                  ) -> tuple[Command, Any]:  # fmt: skip
-        """One control period; `pre` = (kinematics, x, xdot) of `meas` if known, `c` =
-        `prepare(gains, dt)`."""
-
-
-# record(state, command, gains) -> {series name: value at this step}: what a controller
-# records beyond the generic series (the ANFC: its adaptive weights "w", "theta" and the
-# Lyapunov term "sKs"); `state` is the state the loop carries (the fast path's if any).
-Recorder = Callable[[Any, Command, Any], dict[str, Any]]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -88,27 +62,25 @@ class ControllerKind:
       name: its name ("anfc", "ctm", ...): how a command line or a config refers to it.
       gains_cls: its gains class (a `pytree_dataclass`: its array fields are the gains).
       presets: named constructors of gains; the first is the default.
-      controller: the plain `Controller(init, step)` pair.
-      fast: the scalar fast path (`FastPath`), or None: the loop then runs `controller`.
+      controller: its `Controller(init, step, prepare)` (`controllers.base`).
+      elementwise: whether `controller.step` is elementwise over a stacked batch (every
+        per-member scalar a (B,) array, no reduction across members): the loop then runs it
+        once on the whole batch, else once per member through `vmap`.
       knows: what it assumes about the plant: "none", "nominal model" or "model structure".
       summary: one line for --help and the docs.
       supports_surface_frame: whether its step works in the nominal surface frame it is given
         (`controllers.base.SurfaceFrame` in `Reference.frame`); the simulator refuses a
         non-flat surface for a controller without it.
-      record: the `Recorder` of its own series (None: nothing beyond the generic ones);
-        "w", "theta" and "sKs" fill those fields of `anfc_jax.sim.Trajectory`, other names
-        its extras dict.
     """
 
     name: str
     gains_cls: type
     presets: dict[str, Callable[[], Any]]
     controller: Controller
-    fast: FastPath | None = None
+    elementwise: bool = False
     knows: str = "none"
     summary: str = ""
     supports_surface_frame: bool = False
-    record: Recorder | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name or ":" in self.name:
@@ -117,12 +89,15 @@ class ControllerKind:
             raise ValueError(f"controller kind {self.name!r} needs at least one preset")
         if self.knows not in KNOWLEDGE:
             raise ValueError(f"controller kind {self.name!r}: knows must be one of {KNOWLEDGE}")
-        if not (callable(getattr(self.controller, "init", None))
-                and callable(getattr(self.controller, "step", None))):  # fmt: skip
-            raise ValueError(f"controller kind {self.name!r}: controller needs init and step")
-        if self.fast is not None and not isinstance(self.fast, FastPath):
+        if not isinstance(self.controller, Controller):
             raise ValueError(
-                f"controller kind {self.name!r}: fast must have prepare, flat_init and flat_step"
+                f"controller kind {self.name!r}: controller must be a Controller(init, step, "
+                f"prepare), got {type(self.controller).__name__}"
+            )
+        if not all(callable(f) for f in self.controller):
+            raise ValueError(
+                f"controller kind {self.name!r}: controller's init, step and prepare must be "
+                "callable"
             )
 
     def __repr__(self) -> str:
@@ -186,16 +161,14 @@ class ControllerKind:
         without source, a closure over an object whose repr is its address): such a kind is
         never cached across processes. Within a process jit keys on the object itself."""
         h = hashlib.sha256(self.name.encode())
-        parts: list[Any] = [self.gains_cls, self.controller.init, self.controller.step,
-                            self.record, *self.presets.values()]  # fmt: skip
-        if self.fast is not None:
-            parts += [self.fast.prepare, self.fast.flat_init, self.fast.flat_step]
+        parts: list[Any] = [self.gains_cls, *self.controller, *self.presets.values()]
         for part in parts:
             token = _code_token(part)
             if token is None:
                 return None
             h.update(token.encode())
-        h.update(repr((self.knows, self.supports_surface_frame, tuple(self.presets))).encode())
+        h.update(repr((self.knows, self.supports_surface_frame, self.elementwise,
+                       tuple(self.presets))).encode())  # fmt: skip
         return h.hexdigest()
 
 
@@ -279,14 +252,14 @@ def available(allow_plugins: bool | None = None) -> tuple[str, ...]:
     return names() + tuple(n for n in plugin_names(allow_plugins) if n not in _KINDS)
 
 
-def resolve(controller: str | ControllerKind, allow_plugins: bool | None = None
+def resolve(controller: str | ControllerKind | Controller, allow_plugins: bool | None = None
             ) -> ControllerKind:  # fmt: skip
     """The `ControllerKind` a name, an import string or a kind stands for (module docstring).
 
     Args:
-      controller: a `ControllerKind` (returned as it is), a registered name, a
-        "package.module:attribute" import string, or the name of an installed entry point of
-        group ``anfc_jax.controllers``.
+      controller: a `ControllerKind` (returned as it is), the `Controller` of a registered
+        kind (its kind), a registered name, a "package.module:attribute" import string, or the
+        name of an installed entry point of group ``anfc_jax.controllers``.
       allow_plugins: False refuses import strings and entry points, and the names of kinds an
         earlier call loaded from one (built-in kinds and those the caller's own code registered
         only); None (default) allows them unless ANFC_BUILTIN_CONTROLLERS_ONLY=1.
@@ -296,6 +269,15 @@ def resolve(controller: str | ControllerKind, allow_plugins: bool | None = None
     """
     if isinstance(controller, ControllerKind):
         return controller
+    if isinstance(controller, Controller):
+        for kind in _KINDS.values():
+            if kind.controller is controller:
+                return kind
+        raise ValueError(
+            "controller = a Controller that no registered kind holds: allowed a ControllerKind "
+            "(ControllerKind(name=..., gains_cls=..., presets=..., controller=...)), a name or "
+            "'module:attribute'"
+        )
     if not isinstance(controller, str):
         raise ValueError(
             f"controller = {controller!r}: allowed a ControllerKind, a name or 'module:attribute'"

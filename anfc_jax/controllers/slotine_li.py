@@ -48,8 +48,6 @@ the nominal Coulomb width, and k_nominal to put the force error in metres.
 
 from __future__ import annotations
 
-import sys
-
 import jax
 import jax.numpy as jnp
 
@@ -61,11 +59,8 @@ from anfc_jax.arm import (
     jacobian_dot_qd,
     jacobian_inverse_apply,
     jacobian_transpose_apply,
-    kinematics,
-    tip_position,
-    tip_velocity,
 )
-from anfc_jax.controllers.base import Command, Measurement, Reference, carrying_nominal_model
+from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, StepContext
 from anfc_jax.controllers.registry import ControllerKind
 
 Array = jax.Array
@@ -121,15 +116,7 @@ def fixed_parameters() -> SlotineLiGains:
     return SlotineLiGains(Gamma=(0.0,) * regressor.N_PARAMS)
 
 
-# ------------------------------------------------------------------ the fast path (internal)
-
-
-def prepare(gains: SlotineLiGains, dt: Array) -> None:
-    """Nothing to precompute."""
-    return None
-
-
-def flat_init(model: ArmParams, gains: SlotineLiGains) -> tuple:
+def init(model: ArmParams, gains: SlotineLiGains) -> tuple:
     """(a_hat, I): a_hat the nominal parameters (a tuple of 12 scalars), I = 0 (m s)."""
     return tuple(regressor.parameters(model)), jnp.zeros_like(model.l2)
 
@@ -167,23 +154,13 @@ def adaptive_law(
     return tau_model, s_q, a_new
 
 
-def flat_step(
-    flat: tuple,
-    meas: Measurement,
-    ref: Reference,
-    gains: SlotineLiGains,
-    dt: Array,
-    model: ArmParams,
-    pre: tuple | None = None,
-    c: None = None,
+def step(
+    flat: tuple, meas: Measurement, ref: Reference, gains: SlotineLiGains, ctx: StepContext
 ) -> tuple[Command, tuple]:
-    """One step; `model` is the nominal arm, `pre` = (kinematics, x, xdot) of `meas` if known."""
-    if pre is None:
-        kin = kinematics(model, *meas.q)
-        x = tip_position(kin)
-        v = tip_velocity(model, kin, *meas.qd)
-    else:
-        kin, x, v = pre
+    """One step on the nominal model; records its sliding vector "s" (m/s: -s_x1, -s_x2,
+    s_x3, the hybrid coordinates' signs)."""
+    model, dt = ctx.model, ctx.dt
+    kin, x, v = ctx.tip
     a_hat, i_f = flat
     lam, K = gains.Lambda, gains.K
     e_f = (meas.f_e - ref.f_d) / gains.k_nominal
@@ -209,20 +186,17 @@ def flat_step(
         model, kin, -K[0] * s_x[0], -K[1] * s_x[1], -K[2] * s_x[2] - meas.f_e
     )
     tau = tuple(tau_model[i] + fb[i] for i in range(3))
-    zero = jnp.zeros_like(meas.f_e)
-    k_nom = jnp.broadcast_to(jnp.asarray(gains.k_nominal), jnp.shape(zero))
-    s = (-s_x[0], -s_x[1], s_x[2])  # the record's sign convention (ctm: xd_d - xdot, xdot_3)
-    return Command(tau=tau, s=s, k_hat=k_nom, f_s_hat=(zero, zero)), (a_new, i_new)
+    s = jnp.stack((-s_x[0], -s_x[1], s_x[2]), axis=-1)  # x3 up: the hybrid third channel is -x3
+    return Command(tau=tau, record={"s": s}), (a_new, i_new)
 
 
-SLOTINE_LI = carrying_nominal_model(flat_init, flat_step)
-
-KIND = ControllerKind(
+SLOTINE_LI = ControllerKind(
     name="slotine_li",
     gains_cls=SlotineLiGains,
     presets={"default": SlotineLiGains, "fixed_parameters": fixed_parameters},
-    fast=sys.modules[__name__],
-    controller=SLOTINE_LI,
+    controller=Controller(init=init, step=step),
+    elementwise=True,
     knows="model structure",
     summary="Slotine-Li adaptive control (12-parameter regressor) with a PI force channel",
 )
+KIND = SLOTINE_LI

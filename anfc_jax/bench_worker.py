@@ -87,15 +87,16 @@ def _timed(fn: Any, repeats: int) -> tuple[float, float, list[float]]:
     return statistics.median(walls), statistics.median(cpus), walls
 
 
-def _rollout_fn(controller: str, integrator: str, steps: int, noisy: bool = False, **kw: Any):
+def _rollout_fn(controller: str, integrator: str, steps: int, noisy: bool = False,
+                remat: str = "none"):  # fmt: skip
     """The closed loop on a stacked batch as `simulate_batch` runs it: natively batched, in
     tiles (`batching.default_tile`), spread over every device."""
     from anfc_jax import sim
     from anfc_jax.batching import default_tile
 
-    kw.setdefault("tile", default_tile())
-    return functools.partial(sim.rollout_sharded, controller=controller, n_steps=steps,
-                             integrator=integrator, record=False, noisy=noisy, **kw)  # fmt: skip
+    spec = sim.LoopSpec(controller, steps, integrator=integrator, noisy=noisy,
+                        checkpoint=sim.Checkpoint(remat=remat), tile=default_tile())  # fmt: skip
+    return functools.partial(sim.rollout_sharded, spec=spec)
 
 
 def throughput(spec: dict[str, Any]) -> list[dict[str, Any]]:

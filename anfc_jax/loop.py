@@ -1,14 +1,19 @@
-"""The closed loop as one `lax.scan`: sense, control, integrate, check, measure, record.
+"""The closed loop as one `lax.scan` of named stages: contact, sense, control, actuate,
+integrate, check, observe.
 
-`rollout` is the pure loop (jit, vmap and grad it); `simulate` and `simulate_batch`
-(`anfc_jax.sim`) are its checked, cached entry points. Beside the in-scan metrics
-(`anfc_jax.metrics`) it carries, on request, the differentiable loss terms tuning uses
-(`LOSS_TERMS`) and the recorded series (`Trajectory`). `remat` and `segment_steps` choose what
-reverse mode stores (`scan_steps`).
+`rollout(sc, gains, key, dt, transient, spec)` is the pure loop (jit, vmap and grad it);
+`simulate` and `simulate_batch` (`anfc_jax.sim`) are its checked, cached entry points. `spec`
+is a `LoopSpec`, a frozen (hashable, static) value: the controller, the number of steps, the
+integrator (`plant.SemiImplicitEuler`, `plant.RK4`), what reverse mode stores (`Checkpoint`),
+noise, tiling, and the observers beside the in-scan metrics (`anfc_jax.metrics`): the
+differentiable loss terms tuning uses (`LossTerms`, `LOSS_TERMS`) and the recorded series
+(`Recorder`, `Trajectory`). Names are accepted where a spec is built (`integrator="rk4"`,
+`controller="anfc"`), as configs and the command line give them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, NamedTuple
 
@@ -35,11 +40,13 @@ from anfc_jax.paths import reference
 from anfc_jax.plant import (
     RUNAWAY,
     Contact,
+    Integrator,
     PlantState,
+    SemiImplicitEuler,
+    as_integrator,
     cartesian_energy,
     contact,
     initial_state,
-    integrate,
     runaway_check,
 )
 from anfc_jax.scenario import Scenario, batch_size
@@ -65,13 +72,14 @@ RUNAWAY_MEASURE = "runaway_measure"
 
 
 class Carry(NamedTuple):
-    """The scan's carry: the plant, the controller's state, the metrics, the loss-term sums
-    (empty without `loss_terms`) and the sensor/actuator chain (None with ideal ones)."""
+    """The scan's carry: the plant, the controller's state, the metrics, the observers' carries
+    (one per observer of the `LoopSpec`) and the sensor/actuator chain (None with ideal
+    ones)."""
 
     plant: PlantState
     cstate: Any
     acc: MetricsAccumulator
-    loss: tuple
+    observed: tuple
     chain: ChainState | None
 
 
@@ -164,103 +172,209 @@ def first_command(kind: ControllerKind, ctrl: Controller, sc: Scenario, gains: A
     return conform_torques(zeros, dtype)
 
 
-def scan_steps(step: Any, carry0: Carry, n_steps: int, remat: str, segment_steps: int,
-               truncate: bool) -> tuple[Carry, Any]:  # fmt: skip
-    """`lax.scan` of `step` over n_steps, flat or in (checkpointed, truncated) segments."""
-    if remat in ("step", "nested"):
-        step = jax.checkpoint(step)
-    if not ((remat in ("segment", "nested") or truncate) and n_steps > segment_steps):
-        return jax.lax.scan(step, carry0, jnp.arange(n_steps))
+@dataclasses.dataclass(frozen=True)
+class Checkpoint:
+    """What reverse mode stores (the values are the same whatever it is).
 
-    def segment(carry, start, length):
-        if truncate:  # truncated backpropagation: the plant, controller and chain state cut
-            cut = jax.lax.stop_gradient
-            carry = carry._replace(plant=cut(carry.plant), cstate=cut(carry.cstate),
-                                   chain=cut(carry.chain))  # fmt: skip
-        return jax.lax.scan(step, carry, start + jnp.arange(length))
+    remat: "none" (every step's residuals: memory linear in the steps), "step"
+      (`jax.checkpoint` on each step: only the carry per step, still linear), "segment"
+      (`jax.checkpoint` on segments of `segment_steps` steps: the carry at segment boundaries
+      plus one segment's residuals, O(T / S + S)) or "nested" (both: the carry at segment
+      boundaries, and while a segment is differentiated only its steps' carries, each step
+      recomputed in turn).
+    segment_steps: steps per segment (>= 1).
+    truncate: cut the plant, controller and chain state from the gradient at the start of
+      every segment (truncated backpropagation through time).
+    """
 
-    # an outer scan over (checkpointed) segments of an inner scan, then the remainder
-    seg = int(segment_steps)
-    n_seg, tail = divmod(n_steps, seg)
-    outer = functools.partial(segment, length=seg)
-    if remat in ("segment", "nested"):
-        outer = jax.checkpoint(outer)
-    carry, records = jax.lax.scan(outer, carry0, jnp.arange(n_seg) * seg)
-    if records is not None:  # (n_seg, seg, ...) -> (n_seg * seg, ...)
-        records = jax.tree_util.tree_map(lambda r: r.reshape((-1,) + r.shape[2:]), records)
-    if tail:
-        carry, rest = segment(carry, n_seg * seg, tail)
-        if records is not None:
-            records = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), records, rest)
-    return carry, records
+    remat: str = "segment"
+    segment_steps: int = 100
+    truncate: bool = False
+
+    def __post_init__(self) -> None:
+        if self.remat not in REMATS:
+            raise ValueError(f"remat {self.remat!r} is unknown: allowed {', '.join(REMATS)}")
+        if int(self.segment_steps) < 1:
+            raise ValueError(
+                f"segment_steps = {self.segment_steps} is out of range: allowed >= 1"
+            )
+
+    def scan(self, step: Any, carry0: Carry, n_steps: int) -> tuple[Carry, Any]:
+        """`lax.scan` of `step` over n_steps, flat or in (checkpointed, truncated) segments."""
+        remat, truncate = self.remat, self.truncate
+        if remat in ("step", "nested"):
+            step = jax.checkpoint(step)
+        seg = int(self.segment_steps)
+        if not ((remat in ("segment", "nested") or truncate) and n_steps > seg):
+            return jax.lax.scan(step, carry0, jnp.arange(n_steps))
+
+        def segment(carry, start, length):
+            if truncate:  # truncated backpropagation: the plant, controller and chain state cut
+                cut = jax.lax.stop_gradient
+                carry = carry._replace(plant=cut(carry.plant), cstate=cut(carry.cstate),
+                                       chain=cut(carry.chain))  # fmt: skip
+            return jax.lax.scan(step, carry, start + jnp.arange(length))
+
+        # an outer scan over (checkpointed) segments of an inner scan, then the remainder
+        n_seg, tail = divmod(n_steps, seg)
+        outer = functools.partial(segment, length=seg)
+        if remat in ("segment", "nested"):
+            outer = jax.checkpoint(outer)
+        carry, records = jax.lax.scan(outer, carry0, jnp.arange(n_seg) * seg)
+        if records is not None:  # (n_seg, seg, ...) -> (n_seg * seg, ...)
+            records = jax.tree_util.tree_map(lambda r: r.reshape((-1,) + r.shape[2:]), records)
+        if tail:
+            carry, rest = segment(carry, n_seg * seg, tail)
+            if records is not None:
+                records = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), records,
+                                                 rest)  # fmt: skip
+        return carry, records
 
 
-def rollout(
-    sc: Scenario,
-    gains: Any,
-    key: Array,
-    dt: Array,
-    transient: Array,
-    *,
-    controller: ControllerKind | str,
-    n_steps: int,
-    integrator: str,
-    record: bool,
-    noisy: bool,
-    remat: str = "none",
-    segment_steps: int = 100,
-    loss_terms: bool = False,
-    truncate: bool = False,
-    tile: int | None = None,
-) -> tuple[dict[str, Array], dict[str, Array] | None]:
-    """The closed loop over n_steps (pure; jit/vmap/grad it). Returns (metrics, records).
+NO_CHECKPOINT = Checkpoint(remat="none")
 
-    Each step: `chain.sense` (or the scenario's sensor/actuator chain, `chain.make_chain`), the
-    controller's step (its fast path if it has one, `frame.driver`), `plant.integrate`,
-    `plant.runaway_check` (the state is frozen from a divergence on), the in-scan metrics and,
-    optionally, the loss terms and the recorded series. `controller` is a `ControllerKind`
-    (a name is resolved first, `controllers.resolve`).
 
-    `remat` sets what reverse mode stores: "none" (every step's residuals: memory linear in
-    n_steps), "step" (`jax.checkpoint` on each step: only the carry per step, still linear) or
-    "segment" (`jax.checkpoint` on segments of `segment_steps` steps: the carry at segment
-    boundaries plus one segment's residuals, O(n_steps / S + S)) or "nested" (both: the carry
-    at segment boundaries, and while a segment is differentiated only its steps' carries, each
-    step recomputed in turn: O(n_steps / S + S) carries, no step's residuals beyond one). The
-    values are the same.
+class StepView(NamedTuple):
+    """What an observer sees of one step: time t (s), the applied command `cmd` (its tau the
+    torque the plant received), the contact at the step's start `con`, the sensors' `reading`,
+    the reference, the plant and surface at t, the new plant state, the metrics after the step
+    (`acc.alive`), the peak of the checked torque, the squared position error (m^2) and the
+    force error (N); and the rollout's constants: the metrics window's start (s), the
+    controller and the batch shape."""
 
-    For gradient-based tuning (`anfc_jax.tune.closed_loop_metrics`): `loss_terms=True` adds the
-    differentiable loss terms `LOSS_TERMS` to the metrics (means over the metrics window; the
-    error metrics themselves then carry no gradient: their sqrt has an infinite derivative at
-    zero error); `truncate=True` cuts the plant and controller state from the gradient at the
-    start of every segment of `segment_steps` steps (truncated backpropagation through time).
+    t: Array
+    cmd: Command
+    con: Contact
+    reading: Reading
+    ref: Reference
+    arm_t: ArmParams
+    surf_t: SurfaceParams
+    plant: PlantState
+    acc: MetricsAccumulator
+    tau_checked: Array
+    pos_sq: Array
+    force_err: Array
+    transient: Array
+    kind: ControllerKind
+    bshape: tuple
+
+
+@dataclasses.dataclass(frozen=True)
+class LossTerms:
+    """The observer of the differentiable loss terms `LOSS_TERMS` and `RUNAWAY_MEASURE`
+    (means over the metrics window; the error metrics themselves then carry no gradient: their
+    sqrt has an infinite derivative at zero error)."""
+
+    carries_gradient = True
+
+    def init(self, dtype: Any) -> tuple:
+        return (jnp.zeros((), dtype),) * (len(LOSS_TERMS) + 1)
+
+    def observe(self, loss: tuple, v: StepView) -> tuple[tuple, None]:
+        counted = v.acc.alive & (v.t >= v.transient)  # the metrics' window
+        new = loss_step(loss[:-1], counted, v.pos_sq, v.force_err, v.cmd.tau, v.con.height(),
+                        v.surf_t.stiffness)  # fmt: skip
+        runaway = runaway_step(loss[-1], v.acc.alive, v.plant.qd, v.con.height(), v.tau_checked)
+        return new + (runaway,), None
+
+    def finish(self, loss: tuple, metrics: dict[str, Array], acc: MetricsAccumulator,
+               n_steps: int) -> dict[str, Array]:  # fmt: skip
+        n_window = jnp.maximum(acc.n_window, 1.0)
+        for name, total in zip(LOSS_TERMS, loss[:-1], strict=True):
+            metrics[name] = total / n_window
+        metrics[RUNAWAY_MEASURE] = loss[-1] / n_steps
+        return metrics
+
+
+@dataclasses.dataclass(frozen=True)
+class Recorder:
+    """The observer of the recorded series (`record_step`): the rollout's records."""
+
+    carries_gradient = False
+
+    def init(self, dtype: Any) -> tuple:
+        return ()
+
+    def observe(self, state: tuple, v: StepView) -> tuple[tuple, dict[str, Array]]:
+        return state, record_step(v.kind, v.cmd, v.con, v.reading, v.ref, v.arm_t, v.surf_t,
+                                  v.acc.alive, v.bshape)  # fmt: skip
+
+    def finish(self, state: tuple, metrics: dict[str, Array], acc: MetricsAccumulator,
+               n_steps: int) -> dict[str, Array]:  # fmt: skip
+        return metrics
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopSpec:
+    """The static part of a rollout, as one frozen (hashable) value.
+
+    Attributes:
+      controller: a `ControllerKind` (a name or what `controllers.resolve` accepts is
+        resolved when the spec is built).
+      n_steps: steps of dt (>= 1).
+      integrator: a `plant.Integrator` (`SemiImplicitEuler()`, `RK4()`) or its name.
+      noisy: whether the scenario's Gaussian sensor noise is drawn.
+      record: record the series (`Recorder`): `rollout` then returns them.
+      loss_terms: add the differentiable loss terms (`LossTerms`) to the metrics.
+      checkpoint: what reverse mode stores (`Checkpoint`; default `NO_CHECKPOINT`).
+      tile: a stacked batch of more members runs as tiles of that many (`batching.tiled`).
+    """
+
+    controller: ControllerKind
+    n_steps: int
+    integrator: Integrator = SemiImplicitEuler()
+    noisy: bool = False
+    record: bool = False
+    loss_terms: bool = False
+    checkpoint: Checkpoint = NO_CHECKPOINT
+    tile: int | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "controller", resolve(self.controller))
+        object.__setattr__(self, "integrator", as_integrator(self.integrator))
+        if not isinstance(self.checkpoint, Checkpoint):
+            raise ValueError(f"checkpoint = {self.checkpoint!r}: allowed a Checkpoint")
+        if int(self.n_steps) < 1:
+            raise ValueError(f"n_steps = {self.n_steps} is out of range: allowed >= 1")
+
+    @property
+    def observers(self) -> tuple:
+        """The observers beside the metrics, in carry order."""
+        return ((LossTerms(),) if self.loss_terms else ()) + ((Recorder(),) if self.record else ())
+
+
+def rollout(sc: Scenario, gains: Any, key: Array, dt: Array, transient: Array, spec: LoopSpec
+            ) -> tuple[dict[str, Array], dict[str, Array] | None]:  # fmt: skip
+    """The closed loop of `spec` (a `LoopSpec`) over its n_steps (pure; jit/vmap/grad it).
+    Returns (metrics, records); records is None unless `spec.record`.
+
+    Each step (module docstring): the plant at t and its `plant.contact`; `chain.sense` and the
+    controller's step (or the scenario's sensor/actuator chain, `chain.make_chain`, which
+    also actuates); the integrator; `plant.runaway_check` (the state is frozen from a
+    divergence on); the in-scan metrics and the observers (`LossTerms`, `Recorder`). Before
+    the scan the controller's step is evaluated abstractly and held to the rule of
+    `controllers.base` (`first_command`).
 
     A stacked scenario (leading batch axis B on every field) runs natively batched for a
-    controller with a fast path: every per-scenario scalar is then a (B,) array, every
-    per-scenario vector (3, B) (the batch moved last), so the same elementwise code runs without
-    `vmap` (which would re-trace the whole step through its batching rules); a controller
-    without one runs through `vmap`. `key` is then shared (shape (2,)) or one per scenario
-    ((B, 2)). Outputs have the batch axis first either way. `tile` (a stacked batch of more
-    members only) runs the batch as a sequence of tiles of that many members (`lax.map`), each
-    through the whole horizon, so that one tile's per-step intermediates stay in a CPU core's
-    cache (`batching.default_tile`); the results are the same.
+    controller whose step is elementwise (`ControllerKind.elementwise`): every per-scenario
+    scalar is then a (B,) array, every per-scenario vector (3, B) (the batch moved last), so
+    the same elementwise code runs without `vmap` (which would re-trace the whole step through
+    its batching rules); any other controller runs through `vmap`. `key` is then shared (shape
+    (2,)) or one per scenario ((B, 2)). Outputs have the batch axis first either way. With
+    `spec.tile`, a stacked batch of more members runs as a sequence of tiles of that many
+    members (`lax.map`), each through the whole horizon, so that one tile's per-step
+    intermediates stay in a CPU core's cache (`batching.default_tile`); the results are the
+    same.
     """
-    kind = resolve(controller)
-    statics = dict(controller=kind, n_steps=n_steps, integrator=integrator, record=record,
-                   noisy=noisy, remat=remat, segment_steps=segment_steps,
-                   loss_terms=loss_terms, truncate=truncate)  # fmt: skip
-    if tile is not None and batch_size(sc) is not None and batch_size(sc) > tile:
-        return tiled(functools.partial(rollout, **statics), int(tile), sc, gains, key, dt,
-                     transient)  # fmt: skip
-    if remat not in REMATS:
-        raise ValueError(f"remat {remat!r} is unknown: allowed {', '.join(REMATS)}")
-    if int(segment_steps) < 1:
-        raise ValueError(f"segment_steps = {segment_steps} is out of range: allowed >= 1")
+    kind, n_steps = spec.controller, int(spec.n_steps)
+    if spec.tile is not None and batch_size(sc) is not None and batch_size(sc) > spec.tile:
+        return tiled(functools.partial(rollout, spec=dataclasses.replace(spec, tile=None)),
+                     int(spec.tile), sc, gains, key, dt, transient)  # fmt: skip
     check_surface_frame(kind, sc.surface)
     bshape = () if batch_size(sc) is None else (batch_size(sc),)
     if bshape and not kind.elementwise:  # one member at a time, vmapped
         key_axis = 0 if jnp.ndim(key) == 2 else None
-        fn = functools.partial(rollout, **statics)
+        fn = functools.partial(rollout, spec=spec)
         return jax.vmap(fn, in_axes=(0, None, key_axis, None, None))(sc, gains, key, dt, transient)
     ctrl = kind.controller
     if bshape:
@@ -274,81 +388,79 @@ def rollout(
             return tree
         return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, bshape), tree)
 
-    loss0 = batched((jnp.zeros((), dtype),) * (len(LOSS_TERMS) + 1)) if loss_terms else ()
+    observers = spec.observers
     cstate0 = batched(ctrl.init(sc.arm, gains))
     prepared = ctrl.prepare(gains, dt)  # gain-derived constants, once, outside the loop
     cmd0 = first_command(kind, ctrl, sc, gains, dt, cstate0, prepared, bshape, dtype)
     ctrl = ctrl._replace(step=_conformed(ctrl.step, dtype))  # torques in the float dtype
     chain_step, chain0 = None, None
     if not (sc.sensors.ideal and sc.actuators.ideal):  # real sensors and actuators
-        chain_step, chain0 = make_chain(sc, ctrl, gains, dt, key, noisy, record, bshape, dtype,
-                                        cmd0)  # fmt: skip
-    carry0 = Carry(batched(initial_state(sc)), cstate0, batched(init_metrics(dtype)), loss0,
-                   chain0)  # fmt: skip
+        chain_step, chain0 = make_chain(sc, ctrl, gains, dt, key, spec.noisy, spec.record,
+                                        bshape, dtype, cmd0)  # fmt: skip
+    carry0 = Carry(batched(initial_state(sc)), cstate0, batched(init_metrics(dtype)),
+                   tuple(batched(o.init(dtype)) for o in observers), chain0)  # fmt: skip
+    gradient_in_observers = any(o.carries_gradient for o in observers)
 
     def keep_if(keep, new, old):
         return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), new, old)
 
-    def step(carry: Carry, i: Array) -> tuple[Carry, dict[str, Array] | None]:
-        plant, cstate, acc = carry.plant, carry.cstate, carry.acc
-        t = i.astype(dtype) * dt
-        arm_t, surf_t = sc.plant_at(t)
-        con = contact(arm_t, surf_t, plant.q, plant.qd)
-        sensed = sense(sc, plant, con, key, i, noisy) if chain_step is None else None
-        ref = reference(sc, t)  # the circle's `circle_reference` by default (anfc_jax.paths)
-        if sensed is not None:
-            meas, pre = sensed
-            cmd, cstate_new = ctrl.step(cstate, meas, ref, gains,
-                                        StepContext(dt, sc.arm, pre, prepared))  # fmt: skip
-            tau, reading, chain_new = cmd.tau, Reading(pre.x, meas.f_e), None
-        else:  # the torque the plant receives, `tau`, may differ from the command
-            cmd, cstate_new, tau, reading, chain_new = chain_step(carry.chain, cstate, plant,
-                                                                  con, ref, i)  # fmt: skip
-        plant_new = integrate(integrator, arm_t, surf_t, plant, tau, dt, con)
+    def control(carry, con, ref, i):  # sense, control and (with a chain) actuate
+        if chain_step is not None:  # the torque the plant receives, `tau`, may differ
+            return chain_step(carry.chain, carry.cstate, carry.plant, con, ref, i)
+        meas, tip = sense(sc, carry.plant, con, key, i, spec.noisy)
+        cmd, cstate = ctrl.step(carry.cstate, meas, ref, gains,
+                                StepContext(dt, sc.arm, tip, prepared))  # fmt: skip
+        return cmd, cstate, cmd.tau, Reading(tip.x, meas.f_e), None
 
-        ok, tau_max = runaway_check(cmd.tau, plant_new.qd, con.height())
-        tau_checked = tau_max
-        if chain_step is not None:  # the runaway check on the command, the peak on the applied
-            tau_max = functools.reduce(jnp.maximum, [jnp.abs(a) for a in tau])
-            cmd = cmd._replace(tau=tau)
+    def check(cmd, tau, plant, cstate, con):  # runaway on the command, the peak on the applied
+        ok, tau_max = runaway_check(cmd.tau, plant.qd, con.height())
+        tau_applied = tau_max
+        if chain_step is not None:
+            tau_applied = functools.reduce(jnp.maximum, [jnp.abs(a) for a in tau])
         if not kind.elementwise:  # a vmapped controller's state may go non-finite on its own
-            leaves = jax.tree_util.tree_leaves((plant_new, cstate_new))
+            leaves = jax.tree_util.tree_leaves((plant, cstate))
             ok = ok & functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a)) for a in leaves])
-        keep = ok & acc.alive  # freeze the state from the divergence on
-        plant_next = keep_if(keep, plant_new, plant)
-        cstate_next = keep_if(keep, cstate_new, cstate)
-        chain_next = None if chain_step is None else keep_if(keep, chain_new, carry.chain)
+        return ok, tau_applied, tau_max
 
-        pos_sq = position_error_sq(surf_t, con, ref)
-        force_err = con.f_e - ref.f_d
-        if loss_terms:  # the loss terms carry the gradient, the metrics none
+    def measure(acc, t, surf_t, con, ref, ok, tau_max):  # the metrics; the errors observed
+        pos_sq, force_err = position_error_sq(surf_t, con, ref), con.f_e - ref.f_d
+        pos_sq_m, force_err_m = pos_sq, force_err
+        if gradient_in_observers:  # the loss terms carry the gradient, the metrics none
             pos_sq_m, force_err_m = jax.lax.stop_gradient((pos_sq, force_err))
-        else:
-            pos_sq_m, force_err_m = pos_sq, force_err
-        acc_new = update_metrics(acc, t, transient, jnp.sqrt(pos_sq_m), force_err_m,
-                                 con.f_e > 0, tau_max, ok)  # fmt: skip
-        loss = carry.loss
-        if loss_terms:
-            counted = acc_new.alive & (t >= transient)  # the metrics' window
-            loss = loss_step(loss[:-1], counted, pos_sq, force_err, cmd.tau, con.height(),
-                             surf_t.stiffness)  # fmt: skip
-            loss = loss + (runaway_step(carry.loss[-1], acc_new.alive, plant_new.qd,
-                                        con.height(), tau_checked),)  # fmt: skip
-        out = None
-        if record:
-            out = record_step(kind, cmd, con, reading, ref, arm_t, surf_t, acc_new.alive,
-                              bshape)  # fmt: skip
-        return Carry(plant_next, cstate_next, acc_new, loss, chain_next), out
+        acc = update_metrics(acc, t, transient, jnp.sqrt(pos_sq_m), force_err_m, con.f_e > 0,
+                             tau_max, ok)  # fmt: skip
+        return acc, pos_sq, force_err
 
-    carry, records = scan_steps(step, carry0, n_steps, remat, segment_steps, truncate)
+    def observe(observed, view):  # each observer's new carry; the records, if any
+        new, records = [], None
+        for o, c in zip(observers, observed, strict=True):
+            c, out = o.observe(c, view)
+            new.append(c)
+            records = out if out is not None else records
+        return tuple(new), records
+
+    def step(carry: Carry, i: Array) -> tuple[Carry, dict[str, Array] | None]:
+        t = i.astype(dtype) * dt
+        arm_t, surf_t = sc.plant_at(t)  # the plant and surface as changed by t
+        con = contact(arm_t, surf_t, carry.plant.q, carry.plant.qd)
+        ref = reference(sc, t)  # the circle's `circle_reference` by default (anfc_jax.paths)
+        cmd, cstate, tau, reading, chain = control(carry, con, ref, i)
+        plant = spec.integrator.step(arm_t, surf_t, carry.plant, tau, dt, con)
+        ok, tau_max, tau_checked = check(cmd, tau, plant, cstate, con)
+        keep = ok & carry.acc.alive  # freeze the state from the divergence on
+        new = keep_if(keep, (plant, cstate, chain), (carry.plant, carry.cstate, carry.chain))
+        acc, pos_sq, force_err = measure(carry.acc, t, surf_t, con, ref, ok, tau_max)
+        view = StepView(t, cmd._replace(tau=tau), con, reading, ref, arm_t, surf_t, plant, acc,
+                        tau_checked, pos_sq, force_err, transient, kind, bshape)  # fmt: skip
+        observed, records = observe(carry.observed, view)
+        return Carry(new[0], new[1], acc, observed, new[2]), records
+
+    carry, records = spec.checkpoint.scan(step, carry0, n_steps)
     if bshape and records is not None:  # (T, B, ...) -> (B, T, ...)
         records = jax.tree_util.tree_map(lambda r: jnp.moveaxis(r, 0, 1), records)
     metrics = finalize_metrics(carry.acc)
-    n_window = jnp.maximum(carry.acc.n_window, 1.0)
-    for name, total in zip(LOSS_TERMS if loss_terms else (), carry.loss[:-1], strict=True):
-        metrics[name] = total / n_window
-    if loss_terms:
-        metrics[RUNAWAY_MEASURE] = carry.loss[-1] / n_steps
+    for o, c in zip(observers, carry.observed, strict=True):
+        metrics = o.finish(c, metrics, carry.acc, n_steps)
     return metrics, records
 
 
@@ -360,20 +472,20 @@ def _conformed(step: Any, dtype: Any) -> Any:
     return conformed
 
 
-def rollout_sharded(
-    sc: Scenario, gains: Any, key: Array, dt: Array, transient: Array, **statics: Any
-) -> tuple[dict[str, Array], dict[str, Array] | None]:
+def rollout_sharded(sc: Scenario, gains: Any, key: Array, dt: Array, transient: Array,
+                    spec: LoopSpec
+                    ) -> tuple[dict[str, Array], dict[str, Array] | None]:  # fmt: skip
     """`rollout` of a stacked batch spread over every local device: each device runs its
     contiguous slice of the members (`shard_map`; no communication). The batch size must be a
     multiple of the device count (`batching.shard_batch` pads it). One device: `rollout`."""
     devices = jax.local_devices()
     if len(devices) < 2:
-        return rollout(sc, gains, key, dt, transient, **statics)
+        return rollout(sc, gains, key, dt, transient, spec)
     mesh = Mesh(np.array(devices), ("batch",))
     rows, rep = PartitionSpec("batch"), PartitionSpec()
 
     def local(sc, gains, key, dt, transient):
-        return rollout(sc, gains, key, dt, transient, **statics)
+        return rollout(sc, gains, key, dt, transient, spec)
 
     key_spec = rows if jnp.ndim(key) == 2 else rep
     fn = jax.shard_map(local, mesh=mesh, in_specs=(rows, rep, key_spec, rep, rep),

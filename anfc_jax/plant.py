@@ -1,16 +1,19 @@
 """The plant: the arm on the surface, its contact forces and one integration step.
 
 `contact` evaluates the tip's kinematics and the surface's normal force (eq. 8) and friction
-(eq. 9) at a state; `integrate` advances the arm one step under torques held over it
-(semi-implicit Euler with the joint friction taken implicitly, or RK4 with the contact
-re-evaluated at every stage). Everything is written on scalars, so that for a stacked batch
-every value is a (B,) array and the step is elementwise over the batch.
+(eq. 9) at a state; an integrator (`SemiImplicitEuler`, `RK4`: values, named by
+`INTEGRATORS` at the command-line and config boundary, `as_integrator`) advances the arm one
+step under torques held over it (semi-implicit Euler with the joint friction taken implicitly,
+or RK4 with the contact re-evaluated at every stage); `integrate` is the same by name or value.
+Everything is written on scalars, so that for a stacked batch every value is a (B,) array and
+the step is elementwise over the batch.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -46,7 +49,6 @@ from anfc_jax.surface import (
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]
 
-INTEGRATORS = ("semi_implicit_euler", "rk4")
 # Runaway limits that flag a divergence (besides any non-finite value).
 RUNAWAY = {"joint_rate": 200.0, "penetration": 0.2, "torque": 1.0e5}
 
@@ -123,29 +125,52 @@ def _axpy(a: Array, x: Vec3, y: Vec3) -> Vec3:
     return tuple(yi + a * xi for xi, yi in zip(x, y, strict=True))
 
 
-def integrate(
-    integrator: str,
-    arm: ArmParams,
-    surface: SurfaceParams,
-    state: PlantState,
-    tau: Vec3,
-    dt: Array,
-    con: Contact | None = None,
-) -> PlantState:
-    """One step of the plant with torques held constant (zero-order hold); `con`, if given, is
-    `contact(arm, surface, state.q, state.qd)`, already computed by the caller."""
-    q, qd = state.q, state.qd
-
-    def acc(q, qd, con=None, implicit_dt=None):
+def _acc_fn(arm: ArmParams, surface: SurfaceParams, tau: Vec3):  # noqa: ANN202
+    def acc(q, qd, con=None, implicit_dt=None):  # noqa: ANN001, ANN202
         con = contact(arm, surface, q, qd) if con is None else con
         return _acceleration(arm, con, qd, tau, implicit_dt)
 
-    if integrator == "semi_implicit_euler":
+    return acc
+
+
+class Integrator(Protocol):
+    """One step of the plant: `step(arm, surface, state, tau, dt, con) -> PlantState` with
+    torques held constant (zero-order hold); `con` is `contact(arm, surface, state.q,
+    state.qd)`, already computed by the caller. `name` is its name in configs."""
+
+    name: ClassVar[str]
+
+    def step(self, arm: ArmParams, surface: SurfaceParams, state: PlantState, tau: Vec3,
+             dt: Array, con: Contact) -> PlantState: ...  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class SemiImplicitEuler:
+    """Semi-implicit Euler: the rates from the accelerations at the step's start, the joint
+    friction linearly implicit, then the angles from the new rates."""
+
+    name: ClassVar[str] = "semi_implicit_euler"
+
+    def step(self, arm: ArmParams, surface: SurfaceParams, state: PlantState, tau: Vec3,
+             dt: Array, con: Contact) -> PlantState:  # fmt: skip
+        q, qd = state.q, state.qd
+        acc = _acc_fn(arm, surface, tau)
         # joint friction linearly implicit: the smoothed Coulomb term is a stiff damper on the
         # light elbow that explicit Euler cannot hold at dt = 1 ms (NOTES point 5)
         qd_new = _axpy(dt, acc(q, qd, con, implicit_dt=dt), qd)
         return PlantState(q=_axpy(dt, qd_new, q), qd=qd_new)
-    if integrator == "rk4":
+
+
+@dataclasses.dataclass(frozen=True)
+class RK4:
+    """Classical fourth-order Runge-Kutta, the contact re-evaluated at every stage."""
+
+    name: ClassVar[str] = "rk4"
+
+    def step(self, arm: ArmParams, surface: SurfaceParams, state: PlantState, tau: Vec3,
+             dt: Array, con: Contact) -> PlantState:  # fmt: skip
+        q, qd = state.q, state.qd
+        acc = _acc_fn(arm, surface, tau)
         a1 = acc(q, qd, con)
         q2, qd2 = _axpy(dt / 2, qd, q), _axpy(dt / 2, a1, qd)
         a2 = acc(q2, qd2)
@@ -156,7 +181,42 @@ def integrate(
         q_new = tuple(q[i] + dt / 6 * (qd[i] + 2 * qd2[i] + 2 * qd3[i] + qd4[i]) for i in range(3))
         qd_new = tuple(qd[i] + dt / 6 * (a1[i] + 2 * a2[i] + 2 * a3[i] + a4[i]) for i in range(3))
         return PlantState(q=q_new, qd=qd_new)
-    raise ValueError(f"integrator {integrator!r} is unknown: allowed {', '.join(INTEGRATORS)}")
+
+
+INTEGRATOR_TYPES: dict[str, type] = {c.name: c for c in (SemiImplicitEuler, RK4)}
+INTEGRATORS = tuple(INTEGRATOR_TYPES)  # the names configs and the command line accept
+
+
+def as_integrator(integrator: str | Integrator) -> Integrator:
+    """The integrator a name (`INTEGRATORS`) stands for, or the integrator itself."""
+    if isinstance(integrator, str):
+        if integrator not in INTEGRATOR_TYPES:
+            raise ValueError(
+                f"integrator {integrator!r} is unknown: allowed {', '.join(INTEGRATORS)}"
+            )
+        return INTEGRATOR_TYPES[integrator]()
+    if not callable(getattr(integrator, "step", None)):
+        raise ValueError(
+            f"integrator = {integrator!r}: allowed {', '.join(INTEGRATORS)} or an object with "
+            "a step(arm, surface, state, tau, dt, con) method"
+        )
+    return integrator
+
+
+def integrate(
+    integrator: str | Integrator,
+    arm: ArmParams,
+    surface: SurfaceParams,
+    state: PlantState,
+    tau: Vec3,
+    dt: Array,
+    con: Contact | None = None,
+) -> PlantState:
+    """One step of the plant by `integrator` (a name or an `Integrator`) with torques held
+    constant (zero-order hold); `con`, if given, is `contact(arm, surface, state.q, state.qd)`,
+    already computed by the caller."""
+    con = contact(arm, surface, state.q, state.qd) if con is None else con
+    return as_integrator(integrator).step(arm, surface, state, tau, dt, con)
 
 
 def initial_state(sc: Scenario) -> PlantState:

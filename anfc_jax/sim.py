@@ -29,7 +29,7 @@ from anfc_jax.chain import sense
 from anfc_jax.controllers.registry import ControllerKind, resolve
 from anfc_jax.frame import desired_point, surface_frame
 from anfc_jax.keys import prepare_run
-from anfc_jax.loop import LOSS_TERMS, REMATS, rollout, rollout_sharded
+from anfc_jax.loop import LOSS_TERMS, REMATS, Checkpoint, LoopSpec, rollout, rollout_sharded
 from anfc_jax.plant import (
     INTEGRATORS,
     RUNAWAY,
@@ -53,6 +53,8 @@ __all__ = [
     "DTYPES",
     "INTEGRATORS",
     "LOSS_TERMS",
+    "Checkpoint",
+    "LoopSpec",
     "REMATS",
     "RUNAWAY",
     "Contact",
@@ -160,10 +162,9 @@ def _run(sc, gains, key, dt, transient, *, controller, n_steps, integrator, reco
     sc, gains = cast_floats(sc, dt_), cast_floats(gains, dt_)
     dt, transient = jnp.asarray(dt, dt_), jnp.asarray(transient, dt_)
     run = rollout_sharded if batch_size(sc) is not None else rollout
-    metrics, records = run(
-        sc, gains, key, dt, transient, controller=controller, n_steps=n_steps,
-        integrator=integrator, record=record, noisy=noisy, tile=default_tile(),
-    )  # fmt: skip
+    spec = LoopSpec(controller, n_steps, integrator=integrator, noisy=noisy, record=record,
+                    tile=default_tile())  # fmt: skip
+    metrics, records = run(sc, gains, key, dt, transient, spec)
     if records is None:
         return metrics, None, None
     return metrics, records, _derived(records, dt, n_steps)

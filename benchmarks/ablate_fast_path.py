@@ -113,10 +113,7 @@ def worker(spec: dict) -> dict:
     args = (sc, gains, jax.random.PRNGKey(0), jnp.float32(1e-3), jnp.float32(0.5))
 
     def fn(sc, gains, key, dt, transient):
-        return sim.rollout(
-            sc, gains, key, dt, transient, controller=ctrl, n_steps=steps,
-            integrator="semi_implicit_euler", record=False, noisy=False,
-        )[0]  # fmt: skip
+        return sim.rollout(sc, gains, key, dt, transient, sim.LoopSpec(ctrl, steps))[0]
 
     mesh = Mesh(np.array(jax.devices()[:n_dev]), ("batch",))
     shard, repl = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())

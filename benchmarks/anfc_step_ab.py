@@ -1,7 +1,8 @@
 """The ANFC's step of this tree against another tree's, side by side in one process.
 
-The other tree's `controllers.anfc.flat_step` is compiled from its source into this tree's
-module namespace (so everything else, the plant, the loop, the loss, is this tree's), and the
+The other tree's `controllers.anfc.step` is compiled from its source into this tree's module
+namespace (so everything else, the plant, the loop, the loss, is this tree's) and run as a copy
+of this tree's ANFC kind with that step (both trees must share the `Controller` interface); the
 closed loop runs each in turn: the tuning step's `batch_value_and_grad` of
 sweeps/tune_rivals_anfc.toml (ANFC, noisy plants, CVaR 0.8, float32, nested remat) and the forward
 `simulate_batch` of the same plants, on the library's default devices. Both programs of both
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import json
 import platform
 import time
@@ -45,27 +47,26 @@ def main(argv: list[str] | None = None) -> int:
 
     src = (args.tree / "anfc_jax" / "controllers" / "anfc.py").read_text()
     node = next(n for n in ast.parse(src).body
-                if isinstance(n, ast.FunctionDef) and n.name == "flat_step")  # fmt: skip
+                if isinstance(n, ast.FunctionDef) and n.name == "step")  # fmt: skip
     namespace = dict(vars(anfc_mod))
     code = "from __future__ import annotations\n" + ast.get_source_segment(src, node)
     exec(compile(code, str(args.tree / "anfc_jax/controllers/anfc.py"), "exec"), namespace)
-    steps = {"this": anfc_mod.flat_step, "other": namespace["flat_step"]}
+    other = dataclasses.replace(anfc.ANFC, name="anfc_other_tree",
+                                controller=anfc.ANFC.controller._replace(step=namespace["step"]))
+    steps = {"this": anfc.ANFC, "other": other}
 
     prob = tuning_problem(args.batch, args.horizon)
     u_r, base_r, gains, kw = prob.u_r, prob.base_r, prob.gains, prob.kw
     sc, keys, transient = prob.plants.scenarios, prob.plants.keys, prob.transient
 
     grads, forwards, loops = {}, {}, {}
-    for name, fn in steps.items():
-        anfc_mod.flat_step = fn  # read when the loop is traced
-        try:
-            grads[name] = jax.jit(lambda a, b, c, d: tl._batch_value_and_grad(
-                a, b, c, d, **kw)).lower(u_r, base_r, sc, keys).compile()  # fmt: skip
-            forwards[name] = jax.jit(lambda s_, g_, k_: anfc.simulate_batch(
-                s_, "anfc", g_, duration=args.horizon, key=k_, record=False,
-                transient=transient).metrics).lower(sc, gains, keys).compile()  # fmt: skip
-        finally:
-            anfc_mod.flat_step = steps["this"]
+    for name, kind in steps.items():
+        kw_k = {**kw, "sim": dataclasses.replace(kw["sim"], controller=kind)}
+        grads[name] = jax.jit(lambda a, b, c, d, kw_k=kw_k: tl._batch_value_and_grad(
+            a, b, c, d, **kw_k)).lower(u_r, base_r, sc, keys).compile()  # fmt: skip
+        forwards[name] = jax.jit(lambda s_, g_, k_, kind=kind: anfc.simulate_batch(
+            s_, kind, g_, duration=args.horizon, key=k_, record=False,
+            transient=transient).metrics).lower(sc, gains, keys).compile()  # fmt: skip
         loops[name] = [r for r in census(grads[name].as_text()) if r["innermost"]]
 
     outs = {n: jax.block_until_ready(g(u_r, base_r, sc, keys)) for n, g in grads.items()}

@@ -126,12 +126,8 @@ def main(argv: list[str] | None = None) -> int:
             k,
             jnp.asarray(prob.sim.dt, jnp.float32),
             jnp.asarray(prob.transient, jnp.float32),
-            controller="anfc",
-            n_steps=prob.sim.n_steps,
-            integrator=prob.sim.integrator,
-            record=False,
-            noisy=prob.plants.noisy,
-            tile=512,
+            loop.LoopSpec("anfc", prob.sim.n_steps, integrator=prob.sim.integrator,
+                          noisy=prob.plants.noisy, tile=512),
         )[0]
     )
     sc, keys = prob.plants.scenarios, prob.plants.keys

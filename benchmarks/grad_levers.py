@@ -37,13 +37,14 @@ from pathlib import Path
 
 
 def policy_scan_steps(policy, prevent_cse: bool):
-    """`loop.scan_steps` with `jax.checkpoint(policy=..., prevent_cse=...)` on the segments."""
+    """`loop.Checkpoint.scan` with `jax.checkpoint(policy=..., prevent_cse=...)` on the
+    segments."""
     import jax
     import jax.numpy as jnp
 
-    def scan_steps(step, carry0, n_steps, remat, segment_steps, truncate):
-        assert remat == "segment" and not truncate and n_steps > segment_steps
-        seg = int(segment_steps)
+    def scan_steps(self, step, carry0, n_steps):
+        assert self.remat == "segment" and not self.truncate and n_steps > self.segment_steps
+        seg = int(self.segment_steps)
         n_seg, tail = divmod(n_steps, seg)
 
         def segment(carry, start, length):
@@ -194,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
         rows_spec = [r for r in rows_spec if r[0] in args.only or r[0] == "default"]
 
     forward()  # compile the forward once
-    original, original_per_plant = loop.scan_steps, tl.per_plant_value_and_grad
+    original, original_per_plant = loop.Checkpoint.scan, tl.per_plant_value_and_grad
     rows, g0 = [], None
     for lever, grad, override, what in rows_spec:
         kw = dict(space=cfg.space, loss=cfg.loss, sim=sim, grad=grad)
@@ -213,13 +214,13 @@ def main(argv: list[str] | None = None) -> int:
         if override == "native":
             tl.per_plant_value_and_grad = native_per_plant_value_and_grad
         else:
-            loop.scan_steps = override or original
+            loop.Checkpoint.scan = override or original
         try:
             t0 = time.perf_counter()
             compiled = jax.jit(program).lower(u_r, base_r, sc, keys).compile()
             compile_s = time.perf_counter() - t0
         finally:
-            loop.scan_steps, tl.per_plant_value_and_grad = original, original_per_plant
+            loop.Checkpoint.scan, tl.per_plant_value_and_grad = original, original_per_plant
         mem = compiled.memory_analysis()
         temp = getattr(mem, "temp_size_in_bytes", None) if mem is not None else None
 

@@ -23,6 +23,7 @@ from anfc_jax.controllers import (
     resolve,
 )
 from anfc_jax.controllers.base import Measurement, Reference
+from anfc_jax.sim import LoopSpec
 
 DUR = 0.05
 
@@ -183,18 +184,7 @@ def test_jit_keys_on_the_object_not_the_name():
 
     def metrics(kind):  # noqa: ANN001, ANN202
         m, _ = jax.jit(
-            lambda s: anfc.rollout(
-                s,
-                g,
-                key,
-                1e-3,
-                0.0,
-                controller=kind,
-                n_steps=20,
-                integrator="rk4",
-                record=False,
-                noisy=False,
-            )
+            lambda s: anfc.rollout(s, g, key, 1e-3, 0.0, LoopSpec(kind, 20, integrator="rk4"))
         )(sc)
         return float(m["peak_torque"])
 

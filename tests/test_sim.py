@@ -174,25 +174,14 @@ def test_adaptation_follows_eq_46_with_the_exact_plant():
 
 
 def test_gradient_with_respect_to_gains():
-    from anfc_jax.sim import rollout
+    from anfc_jax.sim import Checkpoint, LoopSpec, rollout
 
     sc = anfc.paper_scenario("mass")
 
     def loss(g, remat="none"):
-        m, _ = rollout(
-            sc,
-            g,
-            jax.random.PRNGKey(0),
-            1e-3,
-            0.1,
-            controller="anfc",
-            n_steps=300,
-            integrator="semi_implicit_euler",
-            record=False,
-            noisy=False,
-            remat=remat,
-            segment_steps=64,  # 4 checkpointed segments and a 44-step remainder
-        )
+        # 4 checkpointed segments of 64 steps and a 44-step remainder
+        spec = LoopSpec("anfc", 300, checkpoint=Checkpoint(remat, segment_steps=64))
+        m, _ = rollout(sc, g, jax.random.PRNGKey(0), 1e-3, 0.1, spec)
         return m["rms_position_error"] ** 2 + 1e-4 * m["rms_force_error"] ** 2
 
     vg = jax.jit(jax.value_and_grad(loss))
@@ -252,7 +241,7 @@ def test_a_registered_controller_runs_through_the_generic_path():
     """A kind whose step is not marked elementwise (here the ANFC's own) runs one member at a
     time through `vmap`; it agrees with the natively batched run of the built-in."""
     from anfc_jax.controllers import ANFC, ControllerKind
-    from anfc_jax.sim import rollout
+    from anfc_jax.sim import LoopSpec, rollout
 
     plain = ControllerKind(name="anfc_plain", gains_cls=anfc.Gains, presets={"d": anfc.Gains},
                            controller=ANFC.controller)  # fmt: skip
@@ -263,8 +252,7 @@ def test_a_registered_controller_runs_through_the_generic_path():
     def run(controller):
         m, rec = jax.jit(
             lambda sc: rollout(sc, anfc.Gains.working(), jax.random.PRNGKey(0), 1e-3, 0.05,
-                               controller=controller, n_steps=250,
-                               integrator="semi_implicit_euler", record=True, noisy=False)
+                               LoopSpec(controller, 250, record=True))
         )(batch)  # fmt: skip
         return m, rec
 

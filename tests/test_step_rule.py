@@ -104,3 +104,28 @@ def test_every_exported_controller_value_resolves_to_its_kind():
     stray = Controller(init=CTM.controller.init, step=CTM.controller.step)
     with pytest.raises(ValueError, match="a Controller that no registered kind holds: allowed"):
         resolve(stray)
+
+
+def test_the_loop_specification_is_a_frozen_value_that_takes_names_at_the_boundary():
+    from anfc_jax.loop import NO_CHECKPOINT, Checkpoint, LoopSpec
+    from anfc_jax.plant import RK4, SemiImplicitEuler
+
+    spec = LoopSpec("anfc", 300, integrator="rk4", checkpoint=Checkpoint(segment_steps=64))
+    assert spec.controller is anfc.ANFC and spec.integrator == RK4()
+    assert spec == LoopSpec(anfc.ANFC, 300, integrator=RK4(), checkpoint=Checkpoint("segment", 64))
+    assert hash(spec) == hash(LoopSpec(anfc.ANFC, 300, integrator=RK4(),
+                                       checkpoint=Checkpoint(segment_steps=64)))  # fmt: skip
+    assert LoopSpec("ctm", 10).integrator == SemiImplicitEuler()
+    assert LoopSpec("ctm", 10).checkpoint is NO_CHECKPOINT and not LoopSpec("ctm", 10).observers
+    assert spec != LoopSpec("anfc", 300, integrator="rk4")  # another checkpoint: another program
+    with pytest.raises(ValueError, match="integrator 'euler' is unknown: allowed "
+                                         "semi_implicit_euler, rk4"):  # fmt: skip
+        LoopSpec("anfc", 10, integrator="euler")
+    with pytest.raises(ValueError, match="remat 'all' is unknown: allowed none, step, segment"):
+        Checkpoint(remat="all")
+    with pytest.raises(ValueError, match="segment_steps = 0 is out of range: allowed >= 1"):
+        Checkpoint(segment_steps=0)
+    with pytest.raises(ValueError, match="n_steps = 0 is out of range: allowed >= 1"):
+        LoopSpec("anfc", 0)
+    with pytest.raises(ValueError, match="controller 'no_such' is unknown"):
+        LoopSpec("no_such", 10)

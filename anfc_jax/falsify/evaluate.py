@@ -31,7 +31,7 @@ from anfc_jax.falsify.box import Box
 from anfc_jax.falsify.objective import Spec, spec_margin
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.scenario import Scenario
-from anfc_jax.sim import rollout
+from anfc_jax.sim import Checkpoint, LoopSpec, rollout
 
 AXIS = "batch"
 _PROGRAMS: dict[Any, Any] = {}
@@ -54,10 +54,9 @@ def _row(
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     kind, n_steps, integrator, noisy = statics
     sc = set_fields(base, box.values_jax(u, scale))
-    m, _ = rollout(
-        sc, gains, key, dt, transient, controller=kind, n_steps=n_steps, integrator=integrator,
-        record=False, noisy=noisy, remat=remat, loss_terms=loss_terms,
-    )  # fmt: skip
+    spec = LoopSpec(kind, n_steps, integrator=integrator, noisy=noisy, loss_terms=loss_terms,
+                    checkpoint=Checkpoint(remat=remat))  # fmt: skip
+    m, _ = rollout(sc, gains, key, dt, transient, spec)
     rho = spec_margin(m, spec, differentiable=loss_terms)
     return rho, {k: m[k] for k in METRIC_NAMES}
 

@@ -36,7 +36,7 @@ from anfc_jax import __version__
 from anfc_jax._pytree import cast_floats
 from anfc_jax.experiment import progress
 from anfc_jax.metrics import METRIC_NAMES
-from anfc_jax.sim import rollout
+from anfc_jax.sim import LoopSpec, rollout
 from anfc_jax.sweep.config import SweepConfig, load_config
 from anfc_jax.sweep.report import write_report
 from anfc_jax.sweep.store import (
@@ -93,8 +93,8 @@ def _compile_runner(
     def local(sc, gains, keys, dt, transient):
         # natively batched, `tile` rows at a time: every tile is the same compiled loop, so a
         # row does not depend on the chunk size or the device count
-        m, _ = rollout(sc, gains, keys, dt, transient, controller=kind, n_steps=cfg.n_steps,
-                       integrator=cfg.integrator, record=False, noisy=noisy, tile=tile)  # fmt: skip
+        spec = LoopSpec(kind, cfg.n_steps, integrator=cfg.integrator, noisy=noisy, tile=tile)
+        m, _ = rollout(sc, gains, keys, dt, transient, spec)
         return m
 
     row, rep = P(AXIS), P()

@@ -39,7 +39,7 @@ import numpy as np
 from anfc_jax._pytree import cast_floats
 from anfc_jax.experiment import set_fields
 from anfc_jax.metrics import METRIC_NAMES
-from anfc_jax.sim import rollout
+from anfc_jax.sim import Checkpoint, LoopSpec, rollout
 from anfc_jax.sweep.space import ParameterSpace
 
 __all__ = [
@@ -610,11 +610,9 @@ def _program(kind: str, n_steps: int, integrator: str, noisy: bool, names: tuple
 
     def run(x, sc, gains, keys, dt, transient):
         def obj(x):
-            m, _ = rollout(
-                _with_factors(sc, names, x), gains, keys, dt, transient, controller=kind,
-                n_steps=n_steps, integrator=integrator, record=False, noisy=noisy,
-                remat="segment", segment_steps=100, loss_terms=True,
-            )  # fmt: skip
+            spec = LoopSpec(kind, n_steps, integrator=integrator, noisy=noisy, loss_terms=True,
+                            checkpoint=Checkpoint(remat="segment", segment_steps=100))  # fmt: skip
+            m, _ = rollout(_with_factors(sc, names, x), gains, keys, dt, transient, spec)
             # log10 of the RMS error: 0.5 log10 of its mean square (finite before divergence)
             y = jnp.stack([0.5 * jnp.log10(m[s]) for s in smooth], axis=-1)
             return y, m

@@ -28,7 +28,7 @@ from typing import Any
 import jax
 
 from anfc_jax.scenario import Scenario
-from anfc_jax.sim import LOSS_TERMS, REMATS, rollout
+from anfc_jax.sim import LOSS_TERMS, REMATS, Checkpoint, LoopSpec, rollout
 
 Array = jax.Array
 
@@ -57,9 +57,7 @@ def closed_loop_metrics(
     ``mean_square_contact_gap`` (N^2), each a mean over the steps with t >= transient before any
     divergence (finite even when the run diverged: check ``diverged``).
     """
-    metrics, _ = rollout(
-        sc, gains, key, dt, transient, controller=controller, n_steps=n_steps,
-        integrator=integrator, record=False, noisy=noisy, remat=remat,
-        segment_steps=segment_steps, loss_terms=True, truncate=truncate,
-    )  # fmt: skip
+    spec = LoopSpec(controller, n_steps, integrator=integrator, noisy=noisy, loss_terms=True,
+                    checkpoint=Checkpoint(remat, segment_steps, truncate))  # fmt: skip
+    metrics, _ = rollout(sc, gains, key, dt, transient, spec)
     return metrics

@@ -22,7 +22,7 @@ import numpy as np
 
 from anfc_jax._pytree import cast_floats
 from anfc_jax.plots import file_subplots
-from anfc_jax.sim import rollout
+from anfc_jax.sim import LoopSpec, rollout
 from anfc_jax.tune.loss import LossSpec, SimSpec, tracking_cost
 from anfc_jax.tune.plants import paper_batch, plant_batch
 
@@ -38,18 +38,8 @@ def batch_metrics(gains: Any, sc: Any, keys: Array, *, sim: SimSpec) -> dict[str
     """Exact metrics of every plant of a stacked scenario, (B, 2) keys (vmapped sim.rollout)."""
 
     def one(s: Any, k: Array) -> dict[str, Array]:
-        m, _ = rollout(
-            s,
-            gains,
-            k,
-            sim.dt,
-            sim.transient,
-            controller=sim.controller,
-            n_steps=sim.n_steps,
-            integrator=sim.integrator,
-            record=False,
-            noisy=sim.noisy,
-        )
+        spec = LoopSpec(sim.controller, sim.n_steps, integrator=sim.integrator, noisy=sim.noisy)
+        m, _ = rollout(s, gains, k, sim.dt, sim.transient, spec)
         return m
 
     return jax.vmap(one)(sc, keys)

@@ -2,7 +2,7 @@
 
 Each panel function draws on a given Axes from a single (unbatched) `Trajectory`;
 `scenario_figure` puts them together in one PNG per scenario and controller. The panels of a
-controller's own diagnostics read them from `Trajectory.extras` by name ("f_s_hat", "w",
+controller's own diagnostics read them from the `Trajectory` extras by name ("f_s_hat", "w",
 "k_hat", "V_s_dot", "sKs": what the ANFC records) and say so on a controller that records none.
 """
 
@@ -17,7 +17,7 @@ from anfc_jax.sim import Trajectory
 
 
 def _np(traj: Trajectory) -> dict[str, Any]:
-    """The series as numpy arrays, the controller's (`Trajectory.extras`) beside the generic
+    """The series as numpy arrays, the controller's (the `Trajectory` extras) beside the generic
     ones; a name the controller does not record reads None."""
     out: dict[str, Any] = {"f_s_hat": None, "w": None, "k_hat": None, "V_s_dot": None,
                            "sKs": None}  # fmt: skip

@@ -142,7 +142,7 @@ def resolve_reference(ref: str, modname: str) -> tuple[bool, bool]:
     if head == PACKAGE:
         roots.append(importlib.import_module(PACKAGE))
     roots.append(getattr(module, head, _MISSING))
-    # a sibling or ancestor-level module name: `sim.RUNAWAY`, `controllers.anfc.flat_step`
+    # a sibling or ancestor-level module name: `sim.RUNAWAY`, `controllers.anfc.step`
     parts = modname.split(".")
     for i in range(len(parts), 0, -1):
         roots.append(_lookup(".".join(parts[:i] + [head])))

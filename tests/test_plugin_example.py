@@ -175,8 +175,8 @@ def test_both_routes_resolve_to_the_one_object(plugin):
 
 
 def test_simulate_runs_the_plain_step_and_matches_pid_force(plugin):
-    """Its default gains and law are pid_force's (rate limit off): the plain init/step path
-    must give pid_force's fast-path torques to float32 rounding."""
+    """Its default gains and law are pid_force's (rate limit off): its vmapped matrix-form step
+    must give pid_force's elementwise torques to float32 rounding."""
     _, _, kind = plugin
     sc = anfc.paper_scenario("nominal")
     r = anfc.simulate(sc, ENTRY_POINT, duration=DUR)

@@ -110,8 +110,9 @@ class StepContext(NamedTuple):
 class Command(NamedTuple):
     """A step's output: joint torques tau (N m, three arrays) and `record`, the controller's own
     diagnostics by name (arrays of the member's shape, or with trailing axes), which the
-    recorder puts in `Trajectory.extras` (a diagnostic named "s", a sliding vector in the
-    hybrid coordinates, also gets its energy "V_s" and rate "V_s_dot" there: `anfc_jax.loop`).
+    recorder puts in the extras of `anfc_jax.sim.Trajectory` (a diagnostic named "s", a sliding
+    vector in the hybrid coordinates, also gets its energy "V_s" and rate "V_s_dot" there:
+    `anfc_jax.loop`).
     Unrecorded diagnostics cost nothing: the compiler drops what no output uses."""
 
     tau: Vec3

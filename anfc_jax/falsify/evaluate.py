@@ -54,9 +54,9 @@ def _row(
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     kind, n_steps, integrator, noisy = statics
     sc = set_fields(base, box.values_jax(u, scale))
-    spec = LoopSpec(kind, n_steps, integrator=integrator, noisy=noisy, loss_terms=loss_terms,
-                    checkpoint=Checkpoint(remat=remat))  # fmt: skip
-    m, _ = rollout(sc, gains, key, dt, transient, spec)
+    loop_spec = LoopSpec(kind, n_steps, integrator=integrator, noisy=noisy, loss_terms=loss_terms,
+                         checkpoint=Checkpoint(remat=remat))  # fmt: skip
+    m, _ = rollout(sc, gains, key, dt, transient, loop_spec)
     rho = spec_margin(m, spec, differentiable=loss_terms)
     return rho, {k: m[k] for k in METRIC_NAMES}
 

@@ -610,9 +610,10 @@ def _program(kind: str, n_steps: int, integrator: str, noisy: bool, names: tuple
 
     def run(x, sc, gains, keys, dt, transient):
         def obj(x):
-            spec = LoopSpec(kind, n_steps, integrator=integrator, noisy=noisy, loss_terms=True,
-                            checkpoint=Checkpoint(remat="segment", segment_steps=100))  # fmt: skip
-            m, _ = rollout(_with_factors(sc, names, x), gains, keys, dt, transient, spec)
+            checkpoint = Checkpoint(remat="segment", segment_steps=100)
+            loop_spec = LoopSpec(kind, n_steps, integrator=integrator, noisy=noisy,
+                                 loss_terms=True, checkpoint=checkpoint)  # fmt: skip
+            m, _ = rollout(_with_factors(sc, names, x), gains, keys, dt, transient, loop_spec)
             # log10 of the RMS error: 0.5 log10 of its mean square (finite before divergence)
             y = jnp.stack([0.5 * jnp.log10(m[s]) for s in smooth], axis=-1)
             return y, m

@@ -1,7 +1,7 @@
 """The closed loop of `anfc_jax.sim.rollout` with the loss terms and gradient controls tuning needs.
 
-`closed_loop_metrics` runs the simulator's own loop (`sim.rollout`, with the controllers'
-scalar fast path) and chooses what reverse mode stores:
+`closed_loop_metrics` runs the simulator's own loop (`sim.rollout` with a `sim.LoopSpec` whose
+`sim.Checkpoint` is built from these names) and chooses what reverse mode stores:
 - ``remat="none"``: every step's residuals, O(T) memory;
 - ``remat="step"``: `jax.checkpoint` on the step, so only the per-step carry is stored;
 - ``remat="segment"``: `jax.checkpoint` on each segment of S steps, so only the carry at

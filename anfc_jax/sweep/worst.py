@@ -20,7 +20,7 @@ import numpy as np
 from anfc_jax._pytree import cast_floats
 from anfc_jax.atomic import atomic_file
 from anfc_jax.metrics import METRIC_NAMES
-from anfc_jax.sim import rollout
+from anfc_jax.sim import LoopSpec, rollout
 from anfc_jax.sweep.config import SweepConfig
 
 
@@ -38,14 +38,8 @@ _RECORDERS: dict[Any, Any] = {}
 def _recorder(kind: str, n_steps: int, integrator: str, noisy: bool) -> Any:
     key = (kind, n_steps, integrator, noisy)
     if key not in _RECORDERS:
-        one = functools.partial(
-            rollout,
-            controller=kind,
-            n_steps=n_steps,
-            integrator=integrator,
-            record=True,
-            noisy=noisy,
-        )
+        spec = LoopSpec(kind, n_steps, integrator=integrator, noisy=noisy, record=True)
+        one = functools.partial(rollout, spec=spec)
         _RECORDERS[key] = jax.jit(jax.vmap(one, in_axes=(0, None, 0, None, None)))
     return _RECORDERS[key]
 

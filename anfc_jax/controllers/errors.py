@@ -101,11 +101,8 @@ def _unwrap(fn: Any) -> Any:
 
 def _roles(kind: ControllerKind) -> dict[str, Any]:
     """{role: function} of the kind's own functions (what a user would call them)."""
-    roles: dict[str, Any] = {"init": kind.controller.init, "step": kind.controller.step}
-    if kind.fast is not None:
-        for name in ("prepare", "flat_init", "flat_step"):
-            roles[name] = getattr(kind.fast, name, None)
-    roles["record"] = kind.record
+    ctrl = kind.controller
+    roles: dict[str, Any] = {"init": ctrl.init, "step": ctrl.step, "prepare": ctrl.prepare}
     for name, preset in kind.presets.items():
         roles[f"preset {name!r}"] = preset
     return {role: _unwrap(fn) for role, fn in roles.items() if fn is not None}

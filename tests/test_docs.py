@@ -195,6 +195,8 @@ def test_controller_example_runs(monkeypatch):
     exec(compile(block, "docs/controllers.md", "exec"), ns)  # noqa: S102 (our own docs)
     assert registry.get("my_pd") is ns["MY_PD"]
     assert ns["traj"].tau.shape == (50, 3) and not bool(ns["traj"].metrics["diverged"])
+    z = np.asarray(ns["traj"].extras["force_integral"])  # the record, by name: ki * sum(e_f dt)
+    assert z.shape == (50,) and z[0] == 0 and np.all(np.isfinite(z)) and np.any(z != 0)
 
 
 V0 = json.loads((ROOT / "tests" / "data" / "paper_metrics_v0.json").read_text())

@@ -5,7 +5,7 @@ traces and lowers the whole unrolled closed-loop step (about 1.3 s for the paper
 2.7 s for the tuning gradient, `anfc_jax.tune.loss.batch_value_and_grad`) before it can load the
 compiled executable. This cache keeps the lowered program itself, serialised with
 `jax.export`, keyed on everything that determines it: the static arguments (by content,
-`_static_token`: a controller by the content hash of its code, `ControllerKind.fingerprint`;
+`_static_token`: a controller by the content hash of its code, `anfc_jax.fingerprint`;
 the tuning loss's frozen settings field by field), the argument tree,
 every leaf's shape, dtype and device count, the backend, 64-bit mode, XLA:CPU multi-output
 fusion on or off (`anfc_jax.xla_flags`), and the contents of this package's source files and
@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax import xla_flags
+from anfc_jax import fingerprint, xla_flags
 
 _DIR: Path | None = None
 _LOADED: dict[str, Callable[..., Any]] = {}
@@ -65,12 +65,7 @@ def counts() -> dict[str, int]:
 
 @functools.lru_cache(maxsize=1)
 def _source_digest() -> str:
-    h = hashlib.sha256(jax.__version__.encode())
-    root = Path(__file__).resolve().parent
-    for path in sorted(root.rglob("*.py")):
-        h.update(str(path.relative_to(root)).encode())
-        h.update(path.read_bytes())
-    return h.hexdigest()
+    return hashlib.sha256(f"{jax.__version__} {fingerprint.package_digest()}".encode()).hexdigest()
 
 
 @functools.lru_cache(maxsize=1)

@@ -122,6 +122,43 @@ def test_two_controller_objects_never_share_a_compiled_program(tmp_path, monkeyp
     np.testing.assert_allclose(eb, tb, rtol=1e-6)
 
 
+_PD = pd_force()
+
+
+def table_kind(name: str, table: np.ndarray) -> ControllerKind:
+    """pd_force with its torques scaled by the middle element of `table` (a closure over a
+    large array: its repr elides that element)."""
+
+    def step(state, meas, ref, gains, dt):  # noqa: ANN001, ANN202
+        cmd, new = _PD.step(state, meas, ref, gains, dt)
+        return cmd._replace(tau=jax.tree_util.tree_map(lambda t: t * table[2500], cmd.tau)), new
+
+    return ControllerKind(name=name, gains_cls=PdGains, presets={"default": PdGains},
+                          controller=Controller(init=_PD.init, step=step))  # fmt: skip
+
+
+def test_the_export_cache_never_serves_one_kinds_program_to_another(tmp_path, monkeypatch):
+    """Two kinds of one name whose steps close over 5000-element tables that differ in one
+    element: the second, in a process with nothing in memory, gets its own program."""
+    table = np.ones(5000)
+    other = table.copy()
+    other[2500] = 2.0
+    assert repr(table) == repr(other)
+    a, b = table_kind("test_pd_table", table), table_kind("test_pd_table", other)
+    sc = anfc.paper_scenario("nominal")
+    monkeypatch.setattr(export_cache, "_LOADED", {})
+    export_cache.enable(tmp_path)
+    try:
+        ta = anfc.simulate(sc, a, duration=DUR).tau
+        monkeypatch.setattr(export_cache, "_LOADED", {})  # a new process
+        tb = anfc.simulate(sc, b, duration=DUR).tau
+    finally:
+        export_cache.enable(None)
+    assert len(list(tmp_path.glob("*.jaxexport"))) == 2
+    assert float(jnp.max(jnp.abs(tb[0] - 2.0 * ta[0]))) < 1e-4  # b's law at the first step
+    assert float(jnp.max(jnp.abs(ta - tb))) > 1e-3
+
+
 def test_import_strings_resolve_and_the_built_in_switch_refuses_them(tmp_path, monkeypatch):
     (tmp_path / "my_pd_plugin.py").write_text(
         textwrap.dedent("""

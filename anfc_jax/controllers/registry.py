@@ -40,10 +40,8 @@ taken, by <kind> of module M from <where it came from>".
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib
 import importlib.metadata
-import inspect
 import json
 import re
 import traceback
@@ -191,42 +189,14 @@ class ControllerKind:
         return dataclasses.replace(base, **kwargs)
 
     def fingerprint(self) -> str | None:
-        """A content hash of the code that defines this controller, stable across processes
-        (the export cache's key), or None when some part has no stable content (a callable
-        without source, a closure over an object whose repr is its address): such a kind is
-        never cached across processes. Within a process jit keys on the object itself."""
-        h = hashlib.sha256(self.name.encode())
-        parts: list[Any] = [self.gains_cls, self.controller.init, self.controller.step,
-                            self.record, *self.presets.values()]  # fmt: skip
-        if self.fast is not None:
-            parts += [self.fast.prepare, self.fast.flat_init, self.fast.flat_step]
-        for part in parts:
-            token = _code_token(part)
-            if token is None:
-                return None
-            h.update(token.encode())
-        h.update(repr((self.knows, self.supports_surface_frame, tuple(self.presets))).encode())
-        return h.hexdigest()
+        """A content hash of everything that decides the program this controller traces to,
+        stable across processes (the export cache's key), or None when some part has no stable
+        content: such a kind is never cached across processes. Within a process jit keys on the
+        object itself. The rule (what is hashed, what makes a kind uncacheable, what it cannot
+        see): `anfc_jax.fingerprint`."""
+        from anfc_jax.fingerprint import fingerprint
 
-
-def _code_token(obj: Any) -> str | None:
-    """The source of the module that defines obj, its qualified name and the reprs of its
-    closure cells and defaults; None if any of these is not stable content."""
-    if obj is None:
-        return "None"
-    fn = getattr(obj, "__func__", obj)
-    try:
-        source = Path(inspect.getsourcefile(fn) or "").read_bytes()
-    except (OSError, TypeError):
-        return None
-    extra = [getattr(fn, "__qualname__", "")]
-    for cell in getattr(fn, "__closure__", None) or ():
-        extra.append(repr(cell.cell_contents))
-    extra.append(repr(getattr(fn, "__defaults__", None)))
-    text = "\n".join(extra)
-    if " at 0x" in text:
-        return None
-    return hashlib.sha256(source).hexdigest() + text
+        return fingerprint(self)
 
 
 _KINDS: dict[str, ControllerKind] = {}

@@ -37,13 +37,14 @@ own functions and classes (a plug-in's package), and any module whose file lies 
 Python installation's standard library and site-packages (a local helper package on the path).
 
 What makes a kind uncacheable (None):
-- a function of the walked code without a source file (a lambda from ``exec``, code typed at the
-  interactive prompt);
+- a function without a source file that is not a library's named function (a lambda from
+  ``exec``, code typed at the interactive prompt);
 - a value without stable content: an object of any other type (a plain instance whose repr is its
-  address, an open file, a lock, a traced array);
-- the walked code naming ``os.environ``, ``os.environb``, ``os.getenv`` or ``os.getenvb`` (a read
-  of the environment, which a static walk cannot see the result of), or holding one of them as a
-  value.
+  address, an open file, a lock, a traced array, an object array);
+- a read of the environment, whose result no static walk can see: the walked code naming
+  ``environ``, ``environb``, ``getenv`` or ``getenvb`` (``os.environ[...]``, ``os.getenv(...)``,
+  ``from os import environ``; conservatively, an attribute of that name of anything), or a value
+  that is one of them (a closure over ``os.environ``).
 
 What it cannot see (the rule's blind spots): the environment read any other way (through a
 library, ``os.popen``, a file); files the code reads while tracing (a path is hashed by its text,
@@ -182,12 +183,18 @@ def _walked_packages(kind: Any) -> frozenset[str]:
             for x in v.values():
                 add(x, depth - 1)
 
-    fields = dataclasses.fields(kind) if dataclasses.is_dataclass(kind) else ()
-    for f in fields:
-        add(getattr(kind, f.name), 2)
+    for _, v in _fields(kind):
+        add(v, 2)
     tops.discard("")
     tops.discard("builtins")
     return frozenset(tops)
+
+
+def _fields(kind: Any) -> list[tuple[str, Any]]:
+    """The kind's fields (a dataclass's, else its instance attributes by name)."""
+    if dataclasses.is_dataclass(kind):
+        return [(f.name, getattr(kind, f.name)) for f in dataclasses.fields(kind)]
+    return sorted(vars(kind).items())
 
 
 def _qualname(obj: Any) -> str:
@@ -244,8 +251,8 @@ class _Walker:
         self.active[id(kind)] = self.visits
         self.visits += 1
         parts = [f"kind:{_qualname(type(kind))}"]
-        for f in dataclasses.fields(kind):
-            parts.append(f"{f.name}={self.at(f.name, getattr(kind, f.name))}")
+        for name, v in _fields(kind):
+            parts.append(f"{name}={self.at(name, v)}")
         h = hashlib.sha256("\n".join(parts).encode())
         for name, digest in sorted(self.sources.items()):
             h.update(f"\nsource {name} {digest}".encode())
@@ -306,7 +313,7 @@ class _Walker:
         if any(v is e for e in _ENV_OBJECTS):
             raise self.fail("reads the environment (os.environ / os.getenv): not cacheable")
         if isinstance(v, enum.Enum):
-            return f"enum:{_qualname(type(v))}.{v.name}"
+            return f"enum:{self.at('type', type(v))}.{v.name}"
         if isinstance(v, np.ndarray | np.generic):
             return self.array(np.asarray(v))
         if isinstance(v, np.dtype):

@@ -91,14 +91,24 @@ def test_arrays_differing_in_one_of_5000_elements_give_different_fingerprints(ar
     assert len({fp.fingerprint(k) for k in (ka, kc, kd)}) == 3
 
 
-def _write_package(root: Path, helper: str) -> None:
+_HELPER_MODULES = (
+    "fp_helper_pkg.control", "fp_helper_pkg.helper", "fp_helper_pkg", "fp_helper_mod",
+)
+
+
+def _write_package(root: Path, helper: str, where: str) -> None:
+    """fp_helper_pkg.control's step calls `helper.scale`, the helper either a module of its
+    package (fp_helper_pkg.helper) or a top-level module of its own beside it (fp_helper_mod)."""
     pkg = root / "fp_helper_pkg"
     pkg.mkdir(exist_ok=True)
     (pkg / "__init__.py").write_text("")
-    (pkg / "helper.py").write_text(textwrap.dedent(helper))
-    (pkg / "control.py").write_text(textwrap.dedent("""
+    path = pkg / "helper.py" if where == "package" else root / "fp_helper_mod.py"
+    path.write_text(textwrap.dedent(helper))
+    imported = "from fp_helper_pkg import helper" if where == "package" else (
+        "import fp_helper_mod as helper")  # fmt: skip
+    (pkg / "control.py").write_text(textwrap.dedent(f"""
         from anfc_jax.controllers import CTM
-        from fp_helper_pkg import helper
+        {imported}
 
         def step(state, meas, ref, gains, dt):
             return CTM.step(state, meas, ref, gains, helper.scale(dt))
@@ -106,14 +116,16 @@ def _write_package(root: Path, helper: str) -> None:
 
 
 def _import_kind() -> ControllerKind:
-    for name in ("fp_helper_pkg.control", "fp_helper_pkg.helper", "fp_helper_pkg"):
+    for name in _HELPER_MODULES:
         sys.modules.pop(name, None)
     importlib.invalidate_caches()
     control = importlib.import_module("fp_helper_pkg.control")
     return _kind(control.step, "fp_helper")
 
 
-def test_a_changed_helper_module_or_constant_changes_the_fingerprint(tmp_path, monkeypatch):
+@pytest.mark.parametrize("where", ["package", "beside it"])
+def test_a_changed_helper_module_or_constant_changes_the_fingerprint(tmp_path, monkeypatch,
+                                                                     where):  # fmt: skip
     """The step's own module is unchanged throughout: only what it reaches changes."""
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setattr(sys, "dont_write_bytecode", True)
@@ -123,24 +135,24 @@ def test_a_changed_helper_module_or_constant_changes_the_fingerprint(tmp_path, m
         def scale(x):
             return x * GAIN
     """
-    _write_package(tmp_path, base)
+    _write_package(tmp_path, base, where)
     first = fp.fingerprint(_import_kind())
     assert first is not None and fp.fingerprint(_import_kind()) == first  # re-import alone
 
-    _write_package(tmp_path, base.replace("x * GAIN", "x * GAIN * GAIN"))  # the helper's code
+    _write_package(tmp_path, base.replace("x * GAIN", "x * GAIN * GAIN"), where)  # its code
     changed_code = fp.fingerprint(_import_kind())
 
-    _write_package(tmp_path, base.replace("2.0", "3.0"))  # the helper's constant, in source
+    _write_package(tmp_path, base.replace("2.0", "3.0"), where)  # its constant, in source
     changed_constant = fp.fingerprint(_import_kind())
 
-    _write_package(tmp_path, base)
+    _write_package(tmp_path, base, where)
     kind = _import_kind()
     assert fp.fingerprint(kind) == first
-    sys.modules["fp_helper_pkg.helper"].GAIN = 5.0  # the constant, changed at run time
+    sys.modules[kind.controller.step.__globals__["helper"].__name__].GAIN = 5.0  # at run time
     changed_at_run_time = fp.fingerprint(_kind(kind.controller.step, "fp_helper"))
     assert fp.fingerprint(kind) == first  # memoised: once per kind object
     assert len({first, changed_code, changed_constant, changed_at_run_time}) == 4
-    for name in ("fp_helper_pkg.control", "fp_helper_pkg.helper", "fp_helper_pkg"):
+    for name in _HELPER_MODULES:
         sys.modules.pop(name, None)
 
 

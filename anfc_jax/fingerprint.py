@@ -29,12 +29,15 @@ What is hashed:
   arguments, keywords), bound methods (function and the object), a wrapper with ``__wrapped__``
   (a jitted function: the function it wraps), paths and dtypes by their text;
 - code outside the walked code (NumPy, JAX, the standard library, any installed package) by its
-  qualified name only (a function a library made at run time by its closure's contents too):
+  qualified name only (a function a library made at run time, ``jax.vmap(f)``, by its closure's
+  contents too, a bare ``object()`` in it being the library's sentinel):
   their versions are the environment's, and the export cache keys on JAX's version.
 
 The walked code: the modules of this package, of the top-level packages that define the kind's
-own functions and classes (a plug-in's package), and any module whose file lies outside the
-Python installation's standard library and site-packages (a local helper package on the path).
+own functions and classes (a plug-in's package; never the standard library, NumPy, SciPy, JAX or
+optax, even for a kind whose ``record`` is ``jnp.sum``), and any module whose file lies outside
+the Python installation's standard library and site-packages (a local helper package on the
+path).
 
 What makes a kind uncacheable (None):
 - a function without a source file that is not a library's named function (a lambda from
@@ -78,6 +81,18 @@ import numpy as np
 ENV_NAMES = frozenset({"environ", "environb", "getenv", "getenvb"})
 _ENV_OBJECTS = tuple(getattr(os, n) for n in sorted(ENV_NAMES) if hasattr(os, n))
 _OWN_PACKAGE = __name__.partition(".")[0]
+# Never walked even when a kind's field is one of their functions (`record=jnp.sum`): the
+# standard library and the numerical libraries this package is built on count by name.
+_NEVER_WALKED = frozenset(sys.stdlib_module_names) | {
+    "",
+    "jax",
+    "jaxlib",
+    "numpy",
+    "scipy",
+    "optax",
+    "ml_dtypes",
+    "opt_einsum",
+}
 # A compound value's token longer than this is replaced by its digest (bounded memory).
 _SHORT = 256
 
@@ -160,6 +175,19 @@ def _is_user_file(filename: str) -> bool:
     return not any(path.is_relative_to(d) for d in _library_dirs())
 
 
+@functools.lru_cache(maxsize=4096)
+def _defined_in(module_name: Any, filename: str) -> bool:
+    """Whether code of that file belongs to that module's top-level package (or is a user
+    file): false for a library's wrapper that copied another function's ``__module__``."""
+    if _is_user_file(filename):
+        return True
+    top = sys.modules.get(_top(module_name))
+    places = list(getattr(top, "__path__", None) or [getattr(top, "__file__", None)])
+    path = Path(filename).resolve()
+    return any(p is not None and (path == Path(p).resolve() or path.is_relative_to(
+        Path(p).resolve())) for p in places)  # fmt: skip
+
+
 def _top(module_name: Any) -> str:
     return module_name.partition(".")[0] if isinstance(module_name, str) else ""
 
@@ -172,6 +200,8 @@ def _walked_packages(kind: Any) -> frozenset[str]:
         v = getattr(v, "__func__", v)
         if isinstance(v, functools.partial):
             v = v.func
+        if not isinstance(v, types.FunctionType | type | types.ModuleType):
+            v = getattr(v, "__wrapped__", v)  # a jitted function: the one it wraps
         if isinstance(v, types.ModuleType):
             tops.add(_top(v.__name__))
         elif isinstance(v, types.FunctionType | type):
@@ -185,9 +215,7 @@ def _walked_packages(kind: Any) -> frozenset[str]:
 
     for _, v in _fields(kind):
         add(v, 2)
-    tops.discard("")
-    tops.discard("builtins")
-    return frozenset(tops)
+    return frozenset(tops - _NEVER_WALKED)
 
 
 def _fields(kind: Any) -> list[tuple[str, Any]]:
@@ -437,12 +465,15 @@ class _Walker:
     def function(self, fn: types.FunctionType) -> str:
         code = fn.__code__
         name = _qualname(fn)
-        if not self.walks_module(fn.__module__, code.co_filename):
+        walked = self.walks_module(fn.__module__, code.co_filename) and _defined_in(
+            fn.__module__, code.co_filename
+        )  # not a library's wrapper that copied a walked function's __module__ (jax.vmap)
+        if not walked:
             if _named(fn):
                 return f"ref:{name}"
             if not Path(code.co_filename).is_file():
                 raise self.fail(f"{name} has no source file ({code.co_filename})")
-            return _short(f"libfn:{name}", self.cells(fn))  # a library's run-time closure
+            return _short(f"libfn:{name}", self.cells(fn, library=True))  # made at run time
         if not Path(code.co_filename).is_file():
             raise self.fail(f"{name} has no source file ({code.co_filename})")
         self.add_source(fn.__module__, code.co_filename)
@@ -466,13 +497,18 @@ class _Walker:
                 parts.append(f"{n}={self.at(f'{name}: global {n}', v)}")
         return _short(f"fn:{name}", ";".join(parts))
 
-    def cells(self, fn: types.FunctionType) -> str:
+    def cells(self, fn: types.FunctionType, library: bool = False) -> str:
+        """Closure cells, defaults and keyword defaults by value; in a library's closure a bare
+        ``object()`` is a sentinel (it has no contents, the library compares it by identity)."""
         parts = []
         for var, cell in zip(fn.__code__.co_freevars, fn.__closure__ or (), strict=True):
             try:
                 contents = cell.cell_contents
             except ValueError:  # a cell not yet filled (a recursive inner function)
                 parts.append(f"{var}=<empty>")
+                continue
+            if library and type(contents) is object:
+                parts.append(f"{var}=<sentinel>")
                 continue
             parts.append(f"{var}={self.at(f'{_qualname(fn)}: closure {var}', contents)}")
         parts.append(f"defaults={self.at(f'{_qualname(fn)}: defaults', fn.__defaults__)}")

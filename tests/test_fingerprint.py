@@ -14,6 +14,7 @@ import textwrap
 from pathlib import Path
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -73,8 +74,9 @@ def _in_namedtuple(table):  # noqa: ANN001, ANN202
 @pytest.mark.parametrize(
     "make",
     [_closure, _default, lambda t: functools.partial(_scaled, table=t),
-     lambda t: _Holder(t).step, _in_namedtuple],
-    ids=["closure", "default", "partial", "bound method", "namedtuple"],
+     lambda t: _Holder(t).step, _in_namedtuple, lambda t: jax.jit(_closure(t)),
+     lambda t: jax.vmap(_closure(t))],
+    ids=["closure", "default", "partial", "bound method", "namedtuple", "jitted", "vmapped"],
 )  # fmt: skip
 def test_arrays_differing_in_one_of_5000_elements_give_different_fingerprints(array, make):
     a = np.linspace(0.0, 1.0, 5000, dtype=np.float32)
@@ -244,14 +246,17 @@ def test_the_same_kind_has_the_same_fingerprint_in_a_fresh_process(tmp_path, mon
     mod = _module(tmp_path, monkeypatch, "fp_twice", """
         import functools
 
+        import jax
+        import jax.numpy as jnp
         import numpy as np
 
         from anfc_jax.controllers import CTM, Controller, ControllerKind, CtmGains
 
         TABLE = {"gain": np.arange(5000.0), "names": frozenset({"a", "b", "c"})}
+        _batched = jax.vmap(lambda x: x * TABLE["gain"][-1])
 
         def _step(state, meas, ref, gains, dt, scale):
-            return CTM.step(state, meas, ref, gains, dt * scale * TABLE["gain"][-1])
+            return CTM.step(state, meas, ref, gains, dt * scale * jnp.sum(_batched(dt)))
 
         KIND = ControllerKind(name="fp_twice", gains_cls=CtmGains,
                               presets={"default": CtmGains},

@@ -271,3 +271,11 @@ def test_the_same_kind_has_the_same_fingerprint_in_a_fresh_process(tmp_path, mon
                          capture_output=True, text=True, timeout=120)  # fmt: skip
     assert json.loads(out.stdout.strip().splitlines()[-1]) == here
     sys.modules.pop("fp_twice", None)
+
+
+def test_a_library_function_as_a_field_counts_by_name_and_is_not_walked():
+    plain = _kind(CTM.step)
+    summed = dataclasses.replace(plain, record=jnp.sum)
+    maxed = dataclasses.replace(plain, record=jnp.max)
+    prints = [fp.fingerprint(k) for k in (plain, summed, maxed)]
+    assert None not in prints and len(set(prints)) == 3

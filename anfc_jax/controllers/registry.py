@@ -54,6 +54,7 @@ import numpy as np
 from anfc_jax import switches
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference
 from anfc_jax.controllers.errors import ControllerError, describe, module_of, note_route, route_of
+from anfc_jax.fingerprint import fingerprint as _fingerprint
 
 KNOWLEDGE = ("none", "nominal model", "model structure")
 ENTRY_POINT_GROUP = "anfc_jax.controllers"
@@ -194,9 +195,7 @@ class ControllerKind:
         content: such a kind is never cached across processes. Within a process jit keys on the
         object itself. The rule (what is hashed, what makes a kind uncacheable, what it cannot
         see): `anfc_jax.fingerprint`."""
-        from anfc_jax.fingerprint import fingerprint
-
-        return fingerprint(self)
+        return _fingerprint(self)
 
 
 _KINDS: dict[str, ControllerKind] = {}

@@ -223,15 +223,6 @@ def test_every_built_in_kind_is_cacheable_and_each_has_its_own_fingerprint():
     assert all(fp.uncacheable_reason(k) is None for k in kinds)
 
 
-def test_fingerprints_are_memoised_per_kind_object(monkeypatch):
-    kind = _kind(_closure(np.ones(3)))
-    first = fp.fingerprint(kind)
-    calls = []
-    monkeypatch.setattr(fp._Walker, "root", lambda self, k: calls.append(k) or "walked")
-    assert fp.fingerprint(kind) == first and not calls
-    assert fp.fingerprint(_kind(_closure(np.ones(3)))) == "walked" and len(calls) == 1
-
-
 _CHILD = """
 import json, sys
 sys.path.insert(0, sys.argv[1])

@@ -30,7 +30,7 @@ process. The library functions behind the commands claim their directories too
 (`anfc_jax.sweep.run_sweep`, `anfc_jax.tune.run_tuning`, `anfc_jax.falsify.find_worst`,
 `anfc_jax.compare.run_compare`, `anfc_jax.study.run_paper_study`), except those of
 ``--margin`` and ``--probability`` (`anfc_jax.falsify.robustness_margin` and
-`anfc_jax.falsify.rare.failure_probability`): there the command claims it.
+`anfc_jax.falsify.probability.failure_probability`): there the command claims it.
 
 The kinds are an open set: a new command adds its `Kind` to `KINDS` (one `add_kind` call)
 and calls `claim` with its name.

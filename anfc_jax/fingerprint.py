@@ -16,7 +16,8 @@ What is hashed:
 - the source of every module of the walked code that is reached, byte for byte; this package
   (``anfc_jax``) is versioned by its own sources, all of its ``.py`` files hashed once per process
   (`package_digest`), so a built-in controller changes its fingerprint with any edit of the
-  package;
+  package; its functions and classes then count by name (a closure it made by the values it
+  holds);
 - classes of the walked code: module, name, bases, the methods written in their source and their
   class-level constants by value (methods a decorator generates, a dataclass's ``__init__``, are
   determined by the hashed source and skipped);
@@ -465,6 +466,11 @@ class _Walker:
     def function(self, fn: types.FunctionType) -> str:
         code = fn.__code__
         name = _qualname(fn)
+        if _top(fn.__module__) == _OWN_PACKAGE and _defined_in(fn.__module__, code.co_filename):
+            # this package's code counts by name: its sources are hashed whole; a closure it
+            # made still counts by the values it holds (a user's array, a user's function)
+            self.add_source(fn.__module__, code.co_filename)
+            return _short(f"own:{name}", self.cells(fn))
         walked = self.walks_module(fn.__module__, code.co_filename) and _defined_in(
             fn.__module__, code.co_filename
         )  # not a library's wrapper that copied a walked function's __module__ (jax.vmap)
@@ -561,6 +567,8 @@ class _Walker:
         if not self.walks_module(c.__module__, filename):
             return f"cls:{_qualname(c)}"
         self.add_source(c.__module__, filename)
+        if _top(c.__module__) == _OWN_PACKAGE:
+            return f"cls:{_qualname(c)}"  # this package's classes: by name, sources hashed whole
         parts = [",".join(self.at(f"{c.__qualname__} base", b) for b in c.__bases__)]
         for n, raw in sorted(vars(c).items()):
             if n.startswith("_abc_"):

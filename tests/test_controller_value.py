@@ -128,8 +128,8 @@ def table_kind(name: str, table: np.ndarray) -> ControllerKind:
     """pd_force with its torques scaled by the middle element of `table` (a closure over a
     large array: its repr elides that element)."""
 
-    def step(state, meas, ref, gains, dt):  # noqa: ANN001, ANN202
-        cmd, new = _PD.step(state, meas, ref, gains, dt)
+    def step(state, meas, ref, gains, ctx):  # noqa: ANN001, ANN202
+        cmd, new = _PD.step(state, meas, ref, gains, ctx)
         return cmd._replace(tau=jax.tree_util.tree_map(lambda t: t * table[2500], cmd.tau)), new
 
     return ControllerKind(name=name, gains_cls=PdGains, presets={"default": PdGains},

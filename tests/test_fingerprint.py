@@ -25,35 +25,37 @@ from anfc_jax.controllers import CTM, Controller, ControllerKind, CtmGains, regi
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _kind(step, name: str = "fp_test", init=CTM.init) -> ControllerKind:  # noqa: ANN001
+def _kind(step, name: str = "fp_test", init=CTM.controller.init) -> ControllerKind:  # noqa: ANN001
     return ControllerKind(name=name, gains_cls=CtmGains, presets={"default": CtmGains},
                           controller=Controller(init=init, step=step))  # fmt: skip
 
 
 def _closure(table):  # noqa: ANN001, ANN202
-    def step(state, meas, ref, gains, dt):  # noqa: ANN001, ANN202
-        return CTM.step(state, meas, ref, gains, dt * table[-1])
+    def step(state, meas, ref, gains, ctx):  # noqa: ANN001, ANN202
+        return CTM.controller.step(state, meas, ref, gains, ctx._replace(dt=ctx.dt * table[-1]))
 
     return step
 
 
 def _default(table):  # noqa: ANN001, ANN202
-    def step(state, meas, ref, gains, dt, table=table):  # noqa: ANN001, ANN202
-        return CTM.step(state, meas, ref, gains, dt * table[-1])
+    def step(state, meas, ref, gains, ctx, table=table):  # noqa: ANN001, ANN202
+        return CTM.controller.step(state, meas, ref, gains, ctx._replace(dt=ctx.dt * table[-1]))
 
     return step
 
 
-def _scaled(state, meas, ref, gains, dt, table):  # noqa: ANN001, ANN202
-    return CTM.step(state, meas, ref, gains, dt * table[-1])
+def _scaled(state, meas, ref, gains, ctx, table):  # noqa: ANN001, ANN202
+    return CTM.controller.step(state, meas, ref, gains, ctx._replace(dt=ctx.dt * table[-1]))
 
 
 @dataclasses.dataclass(frozen=True)
 class _Holder:
     table: object
 
-    def step(self, state, meas, ref, gains, dt):  # noqa: ANN001, ANN201
-        return CTM.step(state, meas, ref, gains, dt * self.table[-1])
+    def step(self, state, meas, ref, gains, ctx):  # noqa: ANN001, ANN201
+        return CTM.controller.step(
+            state, meas, ref, gains, ctx._replace(dt=ctx.dt * self.table[-1])
+        )
 
 
 class _Pair(NamedTuple):
@@ -64,8 +66,10 @@ class _Pair(NamedTuple):
 def _in_namedtuple(table):  # noqa: ANN001, ANN202
     pair = _Pair(table, "x")
 
-    def step(state, meas, ref, gains, dt):  # noqa: ANN001, ANN202
-        return CTM.step(state, meas, ref, gains, dt * pair.table[-1])
+    def step(state, meas, ref, gains, ctx):  # noqa: ANN001, ANN202
+        return CTM.controller.step(
+            state, meas, ref, gains, ctx._replace(dt=ctx.dt * pair.table[-1])
+        )
 
     return step
 
@@ -94,7 +98,10 @@ def test_arrays_differing_in_one_of_5000_elements_give_different_fingerprints(ar
 
 
 _HELPER_MODULES = (
-    "fp_helper_pkg.control", "fp_helper_pkg.helper", "fp_helper_pkg", "fp_helper_mod",
+    "fp_helper_pkg.control",
+    "fp_helper_pkg.helper",
+    "fp_helper_pkg",
+    "fp_helper_mod",
 )
 
 
@@ -108,13 +115,16 @@ def _write_package(root: Path, helper: str, where: str) -> None:
     path.write_text(textwrap.dedent(helper))
     imported = "from fp_helper_pkg import helper" if where == "package" else (
         "import fp_helper_mod as helper")  # fmt: skip
-    (pkg / "control.py").write_text(textwrap.dedent(f"""
+    (pkg / "control.py").write_text(
+        textwrap.dedent(f"""
         from anfc_jax.controllers import CTM
         {imported}
 
-        def step(state, meas, ref, gains, dt):
-            return CTM.step(state, meas, ref, gains, helper.scale(dt))
-    """))
+        def step(state, meas, ref, gains, ctx):
+            ctx = ctx._replace(dt=helper.scale(ctx.dt))
+            return CTM.controller.step(state, meas, ref, gains, ctx)
+    """)
+    )
 
 
 def _import_kind() -> ControllerKind:
@@ -173,7 +183,11 @@ def _module(tmp_path: Path, monkeypatch, name: str, source: str):  # noqa: ANN00
     ids=["os.environ", "os.getenv", "in code it reaches"],
 )  # fmt: skip
 def test_a_step_reading_the_environment_is_uncacheable(tmp_path, monkeypatch, body, names):
-    mod = _module(tmp_path, monkeypatch, "fp_env_step", f"""
+    mod = _module(
+        tmp_path,
+        monkeypatch,
+        "fp_env_step",
+        f"""
         import os
 
         from anfc_jax.controllers import CTM
@@ -181,9 +195,11 @@ def test_a_step_reading_the_environment_is_uncacheable(tmp_path, monkeypatch, bo
         def reads_env():
             return os.environ["FP_GAIN"]
 
-        def step(state, meas, ref, gains, dt):
-            return CTM.step(state, meas, ref, gains, dt * float({body}))
-    """)
+        def step(state, meas, ref, gains, ctx):
+            ctx = ctx._replace(dt=ctx.dt * float({body}))
+            return CTM.controller.step(state, meas, ref, gains, ctx)
+    """,
+    )
     kind = _kind(mod.step, "fp_env")
     assert fp.fingerprint(kind) is None and kind.fingerprint() is None
     reason = fp.uncacheable_reason(kind)
@@ -197,7 +213,7 @@ def test_a_value_without_stable_content_makes_the_kind_uncacheable(tmp_path):
         pass
 
     ns: dict = {}
-    exec("def step(state, meas, ref, gains, dt):\n    return None", ns)  # noqa: S102
+    exec("def step(state, meas, ref, gains, ctx):\n    return None", ns)  # noqa: S102
     with open(tmp_path / "f.txt", "w") as handle:
         cases = {
             "a builtins.object object has no stable content": _closure(object()),
@@ -234,7 +250,11 @@ print(json.dumps([registry.get("anfc").fingerprint(), fp_twice.KIND.fingerprint(
 
 
 def test_the_same_kind_has_the_same_fingerprint_in_a_fresh_process(tmp_path, monkeypatch):
-    mod = _module(tmp_path, monkeypatch, "fp_twice", """
+    mod = _module(
+        tmp_path,
+        monkeypatch,
+        "fp_twice",
+        """
         import functools
 
         import jax
@@ -246,14 +266,16 @@ def test_the_same_kind_has_the_same_fingerprint_in_a_fresh_process(tmp_path, mon
         TABLE = {"gain": np.arange(5000.0), "names": frozenset({"a", "b", "c"})}
         _batched = jax.vmap(lambda x: x * TABLE["gain"][-1])
 
-        def _step(state, meas, ref, gains, dt, scale):
-            return CTM.step(state, meas, ref, gains, dt * scale * jnp.sum(_batched(dt)))
+        def _step(state, meas, ref, gains, ctx, scale):
+            ctx = ctx._replace(dt=ctx.dt * scale * jnp.sum(_batched(ctx.dt)))
+            return CTM.controller.step(state, meas, ref, gains, ctx)
 
         KIND = ControllerKind(name="fp_twice", gains_cls=CtmGains,
                               presets={"default": CtmGains},
-                              controller=Controller(init=CTM.init,
+                              controller=Controller(init=CTM.controller.init,
                                                     step=functools.partial(_step, scale=2.0)))
-    """)
+    """,
+    )
     here = [registry.get("anfc").fingerprint(), mod.KIND.fingerprint()]
     assert None not in here
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONHASHSEED": "12345",
@@ -265,8 +287,9 @@ def test_the_same_kind_has_the_same_fingerprint_in_a_fresh_process(tmp_path, mon
 
 
 def test_a_library_function_as_a_field_counts_by_name_and_is_not_walked():
-    plain = _kind(CTM.step)
-    summed = dataclasses.replace(plain, record=jnp.sum)
-    maxed = dataclasses.replace(plain, record=jnp.max)
+    plain = _kind(CTM.controller.step)
+    # a library function in a field (never called here): counted by its name, never walked
+    summed = dataclasses.replace(plain, controller=plain.controller._replace(prepare=jnp.sum))
+    maxed = dataclasses.replace(plain, controller=plain.controller._replace(prepare=jnp.max))
     prints = [fp.fingerprint(k) for k in (plain, summed, maxed)]
     assert None not in prints and len(set(prints)) == 3

@@ -398,7 +398,7 @@ ONE_LINE = [
     ),
     (
         [SMOKE_SWEEP, "--set", "transient=1.0"],
-        "anfc sweep: error: config.transient = 1.0 is out of range: allowed 0 <= transient "
+        "anfc sweep: error: config.transient = 1 is out of range: allowed 0 <= transient "
         "< config.duration = 1 s (the metrics start there)",
     ),
     (

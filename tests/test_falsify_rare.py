@@ -242,7 +242,7 @@ def test_subset_simulation_agrees_with_openturns():
     [
         # each of these used to hang (1.0, 0.7), return a probability (-0.5), divide by zero
         # (p0 = 0, n = 0) or return None everywhere (runs = 0)
-        ({"n": 1, "p0": 1.0}, "p0 = 1.0 is out of range: allowed a number in (0, 1)"),
+        ({"n": 1, "p0": 1.0}, "p0 = 1 is out of range: allowed a number in (0, 1)"),
         ({"n": 1, "p0": 0.7}, "n * p0 = 0.7 (n = 1, p0 = 0.7) must be at least 1: each level "
                               "needs a seed (a usable estimate needs n * p0 >= 10)"),
         ({"p0": -0.5}, "p0 = -0.5 is out of range: allowed a number in (0, 1)"),

@@ -163,7 +163,7 @@ def test_a_method_table_overrides_the_shared_key_for_that_method_alone():
         load_config(raw)
     assert str(e.value) == "config.falsify.cmaes.sigmaa is unknown: allowed sigma, popsize"
     raw["falsify"]["cmaes"] = {"sigma": 2.0}
-    with pytest.raises(ValueError, match=r"config.falsify.cmaes.sigma = 2.0 is out of range"):
+    with pytest.raises(ValueError, match=r"config.falsify.cmaes.sigma = 2 is out of range"):
         load_config(raw)
     del raw["falsify"]["cmaes"]
     raw["falsify"]["cmaess"] = {"sigma": 0.2}

@@ -47,12 +47,12 @@ MODULES = {
             pass
 
         KIND = ControllerKind(name="pe_ok", gains_cls=OkGains, presets={"default": OkGains},
-                              controller=CTM)
+                              controller=CTM.controller)
         # another kind of a taken name: pe_ok's, the built-in ctm's
         OTHER = ControllerKind(name="pe_ok", gains_cls=OtherGains,
-                               presets={"default": OtherGains}, controller=CTM)
+                               presets={"default": OtherGains}, controller=CTM.controller)
         TAKEN = ControllerKind(name="ctm", gains_cls=OtherGains,
-                               presets={"default": OtherGains}, controller=CTM)
+                               presets={"default": OtherGains}, controller=CTM.controller)
         NOT_A_KIND = 42
     """,
     "pe_ok": """
@@ -67,7 +67,8 @@ MODULES = {
     "anfc_pe_invalid": """
         from anfc_jax.controllers import CTM, ControllerKind, CtmGains
 
-        KIND = ControllerKind(name="pe_invalid", gains_cls=CtmGains, presets={}, controller=CTM)
+        KIND = ControllerKind(name="pe_invalid", gains_cls=CtmGains, presets={},
+                              controller=CTM.controller)
     """,
     "anfc_pe_badstep": """
         from anfc_jax.controllers import CTM, Controller, ControllerKind, CtmGains
@@ -77,7 +78,7 @@ MODULES = {
         class BadGains(CtmGains):
             pass
 
-        def step(state, meas, ref, gains, dt):
+        def step(state, meas, ref, gains, ctx):
             return force_in_newtons(meas), state
 
         def force_in_newtons(meas):
@@ -85,7 +86,7 @@ MODULES = {
 
         KIND = ControllerKind(name="pe_bad_step", gains_cls=BadGains,
                               presets={"default": BadGains},
-                              controller=Controller(init=CTM.init, step=step))
+                              controller=Controller(init=CTM.controller.init, step=step))
     """,
 }
 # the line of anfc_pe_badstep/__init__.py that raises

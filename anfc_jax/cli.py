@@ -21,6 +21,7 @@ SUBCOMMAND_MODULES = (
     "anfc_jax.falsify.cli",
     "anfc_jax.bench",
     "anfc_jax.compare.cli",
+    "anfc_jax.identify.cli",
 )
 
 

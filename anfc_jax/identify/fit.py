@@ -33,6 +33,8 @@ A fit whose residuals are far above the noise (`RMS_RATIO_LIMIT`) or strongly co
 from __future__ import annotations
 
 import dataclasses
+import functools
+import json
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
@@ -221,8 +223,40 @@ def _check_params(params: Sequence[str], model: PlantModel) -> tuple[str, ...]:
     return params
 
 
+def _program(model: PlantModel, names: tuple[str, ...], dt: float, dtype: Any) -> Callable:
+    """The jitted residuals and Jacobians of every fit (N) and segment (S): (theta (N, P),
+    x0 (N, S, 6), tau, q, f, sigma (N, 4)) -> ((J_theta, J_x0), r)."""
+    positive = np.array([PARAMETERS[n].positive for n in names])
+    fixed = {k: v for k, v in model.nominal.items() if k not in names}
+
+    def one(theta, x0, tau, q_m, f_m, sig):
+        vals = jnp.where(positive, jnp.exp(jnp.where(positive, theta, 0.0)), theta)
+        values = {**{k: jnp.asarray(v, dtype) for k, v in fixed.items()},
+                  **{n: vals[i] for i, n in enumerate(names)}}  # fmt: skip
+
+        def body(c, tau_j):
+            q, qd, f = model.step(values, c[0], c[1], tau_j, jnp.asarray(dt, dtype))
+            return (q, qd), (q, f)
+
+        q_p, f_p = jax.lax.scan(body, (x0[:3], x0[3:]), tau)[1]
+        q_p = jnp.concatenate([x0[None, :3], q_p])
+        r = jnp.concatenate([((q_p - q_m) / sig[:3]).reshape(-1), (f_p - f_m) / sig[3]])
+        return r, r
+
+    jac = jax.jacfwd(one, argnums=(0, 1), has_aux=True)
+    per_seg = jax.vmap(jac, in_axes=(None, 0, 0, 0, 0, None))
+    return jax.jit(jax.vmap(per_seg))
+
+
+@functools.lru_cache(maxsize=16)
+def _paper_program(arm: str, surface: str, integrator: str, names: tuple[str, ...], dt: float,
+                   x64: bool) -> Callable:  # fmt: skip
+    meta = {"arm": json.loads(arm), "surface": json.loads(surface)}
+    return _program(paper_plant(meta, integrator), names, dt, jnp.float64 if x64 else jnp.float32)
+
+
 def build_problem(groups: Sequence[Sequence[Log]], params: Sequence[str], *,
-                  segment_steps: int = 50, smooth_steps: int = 10,
+                  segment_steps: int = 100, smooth_steps: int = 10,
                   integrator: str = "semi_implicit_euler", initial: dict[str, float] | None = None,
                   bounds: dict[str, tuple[float, float]] | None = None,
                   model: PlantModel | None = None) -> Problem:  # fmt: skip
@@ -230,7 +264,8 @@ def build_problem(groups: Sequence[Sequence[Log]], params: Sequence[str], *,
     the same number of segments; the logs of a group share the sampling period and nominal
     plant)."""
     first = groups[0][0]
-    model = paper_plant(first.meta, integrator) if model is None else model
+    paper = model is None
+    model = paper_plant(first.meta, integrator) if paper else model
     names = _check_params(params, model)
     dt = first.dt
     for g in groups:
@@ -270,26 +305,13 @@ def build_problem(groups: Sequence[Sequence[Log]], params: Sequence[str], *,
     hi = _to_theta(names, np.array([box[n][1] for n in names]))
     theta0 = np.tile(_to_theta(names, np.array([start[n] for n in names])), (len(groups), 1))
     x0 = np.concatenate([seg.q0, seg.qd0], axis=-1)
-    fixed = {k: v for k, v in model.nominal.items() if k not in names}
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-
-    def one(theta, x0, tau, q_m, f_m, sig):
-        vals = jnp.where(positive, jnp.exp(jnp.where(positive, theta, 0.0)), theta)
-        values = {**{k: jnp.asarray(v, dtype) for k, v in fixed.items()},
-                  **{n: vals[i] for i, n in enumerate(names)}}  # fmt: skip
-
-        def body(c, tau_j):
-            q, qd, f = model.step(values, c[0], c[1], tau_j, jnp.asarray(dt, dtype))
-            return (q, qd), (q, f)
-
-        q_p, f_p = jax.lax.scan(body, (x0[:3], x0[3:]), tau)[1]
-        q_p = jnp.concatenate([x0[None, :3], q_p])
-        r = jnp.concatenate([((q_p - q_m) / sig[:3]).reshape(-1), (f_p - f_m) / sig[3]])
-        return r, r
-
-    jac = jax.jacfwd(one, argnums=(0, 1), has_aux=True)
-    per_seg = jax.vmap(jac, in_axes=(None, 0, 0, 0, 0, None))
-    batched = jax.jit(jax.vmap(per_seg))
+    if paper:  # one compiled program per nominal plant, parameter set and shape
+        batched = _paper_program(json.dumps(first.meta["arm"], sort_keys=True),
+                                 json.dumps(first.meta["surface"], sort_keys=True), integrator,
+                                 names, dt, jax.config.jax_enable_x64)  # fmt: skip
+    else:
+        batched = _program(model, names, dt, dtype)
     data = tuple(jnp.asarray(a, dtype) for a in (seg.tau, seg.q, seg.f))
     sig_j = jnp.asarray(sigma, dtype)
 
@@ -364,7 +386,7 @@ def normal_equations(r: np.ndarray, jt: np.ndarray, jx: np.ndarray, w: np.ndarra
 
 
 def levenberg_marquardt(problem: Problem, loss: str = "l2", max_iterations: int = 30,
-                        tol: float = 1e-7) -> dict[str, Any]:  # fmt: skip
+                        tol: float = 1e-6) -> dict[str, Any]:  # fmt: skip
     """Minimise each of the problem's N fits from `problem.theta0` and the segments' first
     guesses (module docstring). Returns theta (N, P), x0 (N, S, 6), r (N, S, R_s), jt, jx,
     weights, iterations and wall time."""
@@ -511,7 +533,7 @@ def _check_options(segment_steps: int, smooth_steps: int, loss: str, max_iterati
 
 
 def identify(logs: Log | Sequence[Log], params: Sequence[str] = DEFAULT_PARAMS, *,
-             segment_steps: int = 50, smooth_steps: int = 10, loss: str = "l2",
+             segment_steps: int = 100, smooth_steps: int = 10, loss: str = "l2",
              max_iterations: int = 30, integrator: str = "semi_implicit_euler",
              initial: dict[str, float] | None = None,
              bounds: dict[str, tuple[float, float]] | None = None,
@@ -536,7 +558,7 @@ def identify(logs: Log | Sequence[Log], params: Sequence[str] = DEFAULT_PARAMS, 
 
 
 def identify_each(logs: Sequence[Log], params: Sequence[str] = DEFAULT_PARAMS, *,
-                  segment_steps: int = 50, smooth_steps: int = 10, loss: str = "l2",
+                  segment_steps: int = 100, smooth_steps: int = 10, loss: str = "l2",
                   max_iterations: int = 30, integrator: str = "semi_implicit_euler",
                   initial: dict[str, float] | None = None,
                   bounds: dict[str, tuple[float, float]] | None = None,

@@ -250,13 +250,13 @@ def check_log(cols: dict[str, np.ndarray], meta: Any, name: str = "log",
     dt = float(meta["sampling_period"])
     median = float(np.median(steps))
     if abs(median - dt) > PERIOD_TOLERANCE * dt:
-        raise ValueError(f"{name}: column 't' steps by {median:g} s (median) but the sidecar's "
+        raise ValueError(f"{name}: column 't' steps by {median:.4g} s (median) but the sidecar's "
                          f"sampling_period is {dt:g} s: allowed within {PERIOD_TOLERANCE:.0%}")
     gap = np.flatnonzero(np.abs(steps - dt) > PERIOD_TOLERANCE * dt)
     if gap.size:
         r = gap[0] + 1
         raise ValueError(f"{name}: column 't' row {r} = {t[r]:g} s follows row {r - 1} = "
-                         f"{t[r - 1]:g} s, a step of {steps[r - 1]:g} s (a gap?): allowed "
+                         f"{t[r - 1]:g} s, a step of {steps[r - 1]:.4g} s (a gap?): allowed "
                          f"{dt:g} s +- {PERIOD_TOLERANCE:.0%}")  # fmt: skip
     if segment_steps is not None and n < segment_steps + 1:
         raise ValueError(f"{name}: {n} rows is too short for segments of {segment_steps} steps: "
@@ -286,9 +286,11 @@ def truth_of(sc: Any) -> dict[str, float]:
 
 
 def log_from_trajectory(traj: Any, sc: Any, dt: float, nominal_arm: Any = None,
-                        nominal_surface: Any = None, name: str = "synthetic") -> Log:  # fmt: skip
+                        nominal_surface: Any = None, name: str = "synthetic",
+                        member: int | None = None) -> Log:  # fmt: skip
     """The `Log` of a recorded run (`simulate(..., record=True)`) of the unbatched scenario
-    `sc` at time step `dt`: the measured tip position's joint angles (elbow up), the torques
+    `sc` at time step `dt` (or of member `member` of a `simulate_batch` run of a stack whose
+    members are all `sc`, each with its own noise key): the measured tip position's joint angles (elbow up), the torques
     the plant received and the force sensor's reading; the sidecar names the nominal arm and
     surface (default: the scenario's own, i.e. the truth), the Gaussian noise levels and the
     truth (`truth_of`)."""
@@ -296,15 +298,16 @@ def log_from_trajectory(traj: Any, sc: Any, dt: float, nominal_arm: Any = None,
 
     if traj.x_meas is None:
         raise ValueError("log_from_trajectory needs a recorded run: simulate(..., record=True)")
-    x_meas = np.asarray(traj.x_meas, np.float64)
+    pick = (lambda a: np.asarray(a, np.float64)) if member is None else \
+        (lambda a: np.asarray(a, np.float64)[member])  # fmt: skip
+    x_meas = pick(traj.x_meas)
     arm = sc.arm if nominal_arm is None else nominal_arm
     q = np.asarray(inverse_kinematics(sc.arm, x_meas.T)).T.astype(np.float64)
     noise = {"q": float(sc.noise * sc.angle_noise_scale), "f_e": float(sc.noise * sc.force)}
     meta = make_meta(dt, arm, sc.surface if nominal_surface is None else nominal_surface,
                      noise=noise, truth=truth_of(sc))  # fmt: skip
-    return Log(t=np.asarray(traj.t, np.float64), q=q, tau=np.asarray(traj.tau, np.float64),
-               f_e=np.asarray(traj.f_meas, np.float64), meta=meta,
-               x=np.asarray(traj.x_meas, np.float64), name=name)  # fmt: skip
+    return Log(t=np.arange(len(x_meas)) * float(dt), q=q, tau=pick(traj.tau), f_e=pick(traj.f_meas),
+               meta=meta, x=x_meas, name=name)  # fmt: skip
 
 
 def synthetic_log(sc: Any, controller: str = "anfc", gains: Any = None, dt: float = 1e-3,

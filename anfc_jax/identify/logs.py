@@ -290,10 +290,10 @@ def log_from_trajectory(traj: Any, sc: Any, dt: float, nominal_arm: Any = None,
                         member: int | None = None) -> Log:  # fmt: skip
     """The `Log` of a recorded run (`simulate(..., record=True)`) of the unbatched scenario
     `sc` at time step `dt` (or of member `member` of a `simulate_batch` run of a stack whose
-    members are all `sc`, each with its own noise key): the measured tip position's joint angles (elbow up), the torques
-    the plant received and the force sensor's reading; the sidecar names the nominal arm and
-    surface (default: the scenario's own, i.e. the truth), the Gaussian noise levels and the
-    truth (`truth_of`)."""
+    members are all `sc`, each with its own noise key): the measured tip position's joint
+    angles (elbow up), the torques the plant received and the force sensor's reading; the
+    sidecar names the nominal arm and surface (default: the scenario's own, i.e. the truth),
+    the Gaussian noise levels and the truth (`truth_of`)."""
     from anfc_jax.arm import inverse_kinematics
 
     if traj.x_meas is None:

@@ -7,6 +7,7 @@ every test its data; one single-log fit and one vmapped fit of all the logs are 
 from __future__ import annotations
 
 import json
+import re
 
 import jax
 import numpy as np
@@ -109,6 +110,23 @@ def test_a_model_that_cannot_fit_says_so(logs):
     assert any(w.startswith("f_e: residual RMS") for w in res["warnings"]), res["warnings"]
 
 
+STRIBECK = ("g0", "g1", "g2", "b1", "b2")
+
+
+def test_what_the_data_cannot_see_is_named(logs):
+    # one second of sliding near one speed does not tell eq. (9)'s five terms apart: the
+    # smallest direction is named, and its leading parameter's interval is wide
+    res = idfit.identify(logs[0], STRIBECK, segment_steps=SEG)
+    assert res["unseen"], res["singular_values_relative"]
+    combo = res["unseen"][-1]["combination"]
+    lead = re.search(r"log\((\w+)\)", combo).group(1)  # the largest component comes first
+    assert lead in STRIBECK, combo
+    p = res["parameters"][lead]
+    assert p["high95"] / p["low95"] > 3.0, (combo, p)
+    assert any(w.startswith("the data hardly see ") for w in res["warnings"])
+    assert res["trustworthy"]  # a direction unseen is no misfit: the intervals say it
+
+
 def test_huber_loss_resists_outliers(logs, single):
     log = logs[0]
     f = log.f_e.copy()
@@ -208,6 +226,10 @@ def test_cli_identify_writes_report_and_refuses_bad_input(logs, tmp_path, capsys
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1, err
     assert "column 'q1' row 3 = 200 is out of range: allowed [-6.28319, 6.28319] rad" in err
+    assert main(["identify", str(tmp_path / "none.toml"), "--out", str(tmp_path / "o4")]) == 2
+    err = capsys.readouterr().err
+    assert err == f"anfc identify: error: identify config {str(tmp_path / 'none.toml')!r} " \
+        "does not exist\n"
     rc = main(["identify", str(cfg), "--out", str(tmp_path / "o3"), "--set", "params=['mass']"])
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("anfc identify: error: params: 'mass' is unknown: allowed "

@@ -86,6 +86,11 @@ def test_jacobian_against_central_differences(logs, single):
         assert np.linalg.norm(fd[0, 1:]) == 0.0
         err = np.linalg.norm(fd[0, 0] - jx[0, 0, :, 5]) / np.linalg.norm(jx[0, 0, :, 5])
         assert err < 1e-5, err
+        # the finite-difference Jacobian the benchmark compares against: the same columns
+        central = idfit.build_problem([[short]], PARAMS, segment_steps=SEG, jacobian="central")
+        _, jt_c, jx_c = central.rj(theta, x0)
+        np.testing.assert_allclose(jt_c, jt, rtol=1e-4, atol=1e-6 * np.abs(jt).max())
+        np.testing.assert_allclose(jx_c, jx, rtol=1e-4, atol=1e-6 * np.abs(jx).max())
     finally:
         jax.config.update("jax_enable_x64", was)
 

@@ -80,6 +80,7 @@ PARAMETERS: dict[str, Parameter] = {p.name: p for p in [
 ]}  # fmt: skip
 DEFAULT_PARAMS = ("stiffness", "damping", "g0", "mass_factor", "force_bias")
 LOSSES = ("l2", "huber")
+JACOBIANS = ("forward", "central")
 CHANNELS = ("q1", "q2", "q3", "f_e")
 HUBER_K = 1.345  # robust standard deviations
 RMS_RATIO_LIMIT = 3.0  # residual RMS / noise level above which a channel is not explained
@@ -228,9 +229,12 @@ def _check_params(params: Sequence[str], model: PlantModel) -> tuple[str, ...]:
     return params
 
 
-def _program(model: PlantModel, names: tuple[str, ...], dt: float, dtype: Any) -> Callable:
+def _program(model: PlantModel, names: tuple[str, ...], dt: float, dtype: Any,
+             jacobian: str = "forward") -> Callable:  # fmt: skip
     """The jitted residuals and Jacobians of every fit (N) and segment (S): (theta (N, P),
-    x0 (N, S, 6), tau, q, f, sigma (N, 4)) -> ((J_theta, J_x0), r)."""
+    x0 (N, S, 6), tau, q, f, sigma (N, 4)) -> ((J_theta, J_x0), r); `jacobian` "forward"
+    (`jax.jacfwd`) or "central" (central differences, every perturbation of theta and of the
+    start states in one batched rollout, as a finite-difference identifier would)."""
     positive = np.array([PARAMETERS[n].positive for n in names])
     fixed = {k: v for k, v in model.nominal.items() if k not in names}
 
@@ -248,26 +252,45 @@ def _program(model: PlantModel, names: tuple[str, ...], dt: float, dtype: Any) -
         r = jnp.concatenate([((q_p - q_m) / sig[:3]).reshape(-1), (f_p - f_m) / sig[3]])
         return r, r
 
-    jac = jax.jacfwd(one, argnums=(0, 1), has_aux=True)
-    per_seg = jax.vmap(jac, in_axes=(None, 0, 0, 0, 0, None))
+    if jacobian == "forward":
+        jac = jax.jacfwd(one, argnums=(0, 1), has_aux=True)
+        per_seg = jax.vmap(jac, in_axes=(None, 0, 0, 0, 0, None))
+        return jax.jit(jax.vmap(per_seg))
+    n_p = len(names)
+    eye = jnp.eye(n_p + 6, dtype=dtype)
+    h = 1e-6 if dtype == jnp.float64 else 1e-3
+
+    def central(theta, x0, tau, q_m, f_m, sig):
+        res = jax.vmap(lambda th, x: one(th, x, tau, q_m, f_m, sig)[0])
+        d = jnp.concatenate([eye, -eye]) * h  # (2 (P + 6), P + 6)
+        r_all = res(theta + d[:, :n_p], x0 + d[:, n_p:])
+        jcols = (r_all[: n_p + 6] - r_all[n_p + 6:]) / (2 * h)  # (P + 6, R_s)
+        return (jcols[:n_p].T, jcols[n_p:].T), one(theta, x0, tau, q_m, f_m, sig)[0]
+
+    per_seg = jax.vmap(central, in_axes=(None, 0, 0, 0, 0, None))
     return jax.jit(jax.vmap(per_seg))
 
 
 @functools.lru_cache(maxsize=16)
 def _paper_program(arm: str, surface: str, integrator: str, names: tuple[str, ...], dt: float,
-                   x64: bool) -> Callable:  # fmt: skip
+                   x64: bool, jacobian: str) -> Callable:  # fmt: skip
     meta = {"arm": json.loads(arm), "surface": json.loads(surface)}
-    return _program(paper_plant(meta, integrator), names, dt, jnp.float64 if x64 else jnp.float32)
+    return _program(paper_plant(meta, integrator), names, dt, jnp.float64 if x64 else jnp.float32,
+                    jacobian)
 
 
 def build_problem(groups: Sequence[Sequence[Log]], params: Sequence[str], *,
                   segment_steps: int = 100, smooth_steps: int = 10,
                   integrator: str = "semi_implicit_euler", initial: dict[str, float] | None = None,
                   bounds: dict[str, tuple[float, float]] | None = None,
-                  model: PlantModel | None = None) -> Problem:  # fmt: skip
+                  model: PlantModel | None = None, jacobian: str = "forward"
+                  ) -> Problem:  # fmt: skip
     """The `Problem` of fitting one parameter set to each group of logs (every group cut into
     the same number of segments; the logs of a group share the sampling period and nominal
-    plant)."""
+    plant); `jacobian`: "forward" (autodiff) or "central" (finite differences)."""
+    from anfc_jax.experiment import check_choice
+
+    check_choice("jacobian", jacobian, JACOBIANS)
     first = groups[0][0]
     paper = model is None
     model = paper_plant(first.meta, integrator) if paper else model
@@ -314,9 +337,9 @@ def build_problem(groups: Sequence[Sequence[Log]], params: Sequence[str], *,
     if paper:  # one compiled program per nominal plant, parameter set and shape
         batched = _paper_program(json.dumps(first.meta["arm"], sort_keys=True),
                                  json.dumps(first.meta["surface"], sort_keys=True), integrator,
-                                 names, dt, jax.config.jax_enable_x64)  # fmt: skip
+                                 names, dt, jax.config.jax_enable_x64, jacobian)  # fmt: skip
     else:
-        batched = _program(model, names, dt, dtype)
+        batched = _program(model, names, dt, dtype, jacobian)
     data = tuple(jnp.asarray(a, dtype) for a in (seg.tau, seg.q, seg.f))
     sig_j = jnp.asarray(sigma, dtype)
 
@@ -542,18 +565,21 @@ def identify(logs: Log | Sequence[Log], params: Sequence[str] = DEFAULT_PARAMS, 
              max_iterations: int = 30, integrator: str = "semi_implicit_euler",
              initial: dict[str, float] | None = None,
              bounds: dict[str, tuple[float, float]] | None = None,
-             model: PlantModel | None = None) -> dict[str, Any]:  # fmt: skip
+             model: PlantModel | None = None, jacobian: str = "forward"
+             ) -> dict[str, Any]:  # fmt: skip
     """Fit `params` (`PARAMETERS` names) to all `logs` at once (one parameter set); returns
     the `uncertainty` result dict plus the options. `initial`: start values (default the
     sidecar's nominal plant, bias 0); `bounds`: boxes replacing `PARAMETERS`' own; `model`: a
-    `PlantModel` (default `paper_plant` of the first log's sidecar)."""
+    `PlantModel` (default `paper_plant` of the first log's sidecar); `jacobian`: "forward"
+    (`jax.jacfwd`) or "central" (finite differences, for comparison)."""
     logs = _as_logs(logs)
     _check_options(segment_steps, smooth_steps, loss, max_iterations)
     for log in logs:
         if len(log.t) < segment_steps + 1:
             segments_of(log, segment_steps, smooth_steps)  # its ValueError
     prob = build_problem([logs], params, segment_steps=segment_steps, smooth_steps=smooth_steps,
-                         integrator=integrator, initial=initial, bounds=bounds, model=model)
+                         integrator=integrator, initial=initial, bounds=bounds, model=model,
+                         jacobian=jacobian)  # fmt: skip
     fit = levenberg_marquardt(prob, loss, max_iterations)
     out = uncertainty(prob, fit, 0)
     out.update(logs=[log.name for log in logs], segment_steps=segment_steps,
@@ -567,14 +593,15 @@ def identify_each(logs: Sequence[Log], params: Sequence[str] = DEFAULT_PARAMS, *
                   max_iterations: int = 30, integrator: str = "semi_implicit_euler",
                   initial: dict[str, float] | None = None,
                   bounds: dict[str, tuple[float, float]] | None = None,
-                  model: PlantModel | None = None) -> list[dict[str, Any]]:  # fmt: skip
+                  model: PlantModel | None = None, jacobian: str = "forward"
+                  ) -> list[dict[str, Any]]:  # fmt: skip
     """Fit `params` to each log on its own, all fits in one vmapped problem (logs of equal
     length); returns one `uncertainty` result per log."""
     logs = _as_logs(logs)
     _check_options(segment_steps, smooth_steps, loss, max_iterations)
     prob = build_problem([[log] for log in logs], params, segment_steps=segment_steps,
                          smooth_steps=smooth_steps, integrator=integrator, initial=initial,
-                         bounds=bounds, model=model)  # fmt: skip
+                         bounds=bounds, model=model, jacobian=jacobian)  # fmt: skip
     fit = levenberg_marquardt(prob, loss, max_iterations)
     return [uncertainty(prob, fit, i) for i in range(len(logs))]
 

@@ -208,8 +208,10 @@ class Problem:
     n_logs: int
 
     def values(self, theta: np.ndarray) -> np.ndarray:
-        """Parameter values of theta (elementwise exp of the positive ones)."""
-        return np.where(self.positive, np.exp(np.where(self.positive, theta, 0.0)), theta)
+        """Parameter values of theta (elementwise exp of the positive ones; inf beyond float64:
+        the bound of an interval the data do not close)."""
+        with np.errstate(over="ignore"):
+            return np.where(self.positive, np.exp(np.where(self.positive, theta, 0.0)), theta)
 
 
 def _to_theta(names: Sequence[str], v: np.ndarray) -> np.ndarray:
@@ -369,12 +371,13 @@ def _weights(r: np.ndarray, loss: str, s: np.ndarray) -> np.ndarray:
 
 def _cost(r: np.ndarray, loss: str, s: np.ndarray) -> np.ndarray:
     flat = r.reshape(r.shape[0], -1)
-    if loss == "l2":
-        out = 0.5 * np.sum(flat**2, axis=-1)
-    else:
-        c = HUBER_K * s[:, None]
-        a = np.abs(flat)
-        out = np.sum(np.where(a <= c, 0.5 * flat**2, c * a - 0.5 * c**2), axis=-1)
+    with np.errstate(over="ignore", invalid="ignore"):  # a diverged trial: inf, rejected
+        if loss == "l2":
+            out = 0.5 * np.sum(flat**2, axis=-1)
+        else:
+            c = HUBER_K * s[:, None]
+            a = np.abs(flat)
+            out = np.sum(np.where(a <= c, 0.5 * flat**2, c * a - 0.5 * c**2), axis=-1)
     return np.where(np.all(np.isfinite(flat), axis=-1), out, np.inf)
 
 

@@ -105,6 +105,37 @@ def test_coverage_of_the_95_intervals(logs, each):
     assert min(hits.values()) >= 0.6 * N_LOGS, hits
 
 
+def test_draws_follow_the_fitted_distribution(single):
+    _, _, res = single
+    d = idfit.draw(res, 4000, seed=1)
+    assert set(d) == set(PARAMS) and all(v.shape == (4000,) for v in d.values())
+    assert np.all(d["stiffness"] > 0)  # drawn as a logarithm
+    z = np.stack([np.log(d[n]) if res["parameters"][n]["parametrisation"] == "log" else d[n]
+                  for n in res["names"]], axis=1)  # fmt: skip
+    cov = np.array(res["covariance_parametrised"])
+    sd = np.sqrt(np.diag(cov))
+    np.testing.assert_allclose(z.std(axis=0), sd, rtol=0.06)
+    inside = np.mean([(res["parameters"][n]["low95"] <= d[n])
+                      & (d[n] <= res["parameters"][n]["high95"]) for n in res["names"]], axis=1)
+    np.testing.assert_allclose(inside, 0.95, atol=0.02)
+    with pytest.raises(ValueError, match=r"^n = 0 is out of range: allowed an integer >= 1"):
+        idfit.draw(res, 0)
+
+
+def test_a_waist_angle_wrapped_at_pi_fits_as_the_unwrapped_one(logs, single):
+    # the flat surface and gravity do not see the waist's angle: turned by 3.04 rad and wrapped
+    # at +-pi (q1 crosses pi within the log), the log gives the same fit
+    log = logs[0]
+    q = log.q.copy()
+    q[:, 0] = np.angle(np.exp(1j * (q[:, 0] + np.pi - 0.1)))
+    assert np.abs(np.diff(q[:, 0])).max() > 6.0  # it does wrap
+    turned = idfit.Log(t=log.t, q=q, tau=log.tau, f_e=log.f_e, meta=log.meta, name="turned")
+    res = idfit.identify(turned, PARAMS, segment_steps=SEG, initial=START)
+    for n, p in single[2]["parameters"].items():
+        half = 0.5 * (p["high95"] - p["low95"])
+        assert abs(res["parameters"][n]["value"] - p["value"]) < 0.05 * half, n
+
+
 def test_a_model_that_cannot_fit_says_so(logs):
     bad = logs[1]
     t = bad.t

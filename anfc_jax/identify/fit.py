@@ -164,11 +164,12 @@ def segments_of(log: Log, segment_steps: int, smooth_steps: int) -> Segments:
                          f"{segment_steps} steps: allowed at least segment_steps + 1 = "
                          f"{segment_steps + 1} rows")  # fmt: skip
     starts = np.arange(n_seg) * segment_steps
-    q0, qd0 = zip(*(_local_fit(log.t, log.q, int(k), smooth_steps) for k in starts), strict=True)
+    q = np.unwrap(log.q, axis=0)  # an angle wrapped at +-pi (a waist that turns) is continuous
+    q0, qd0 = zip(*(_local_fit(log.t, q, int(k), smooth_steps) for k in starts), strict=True)
     qd0 = np.stack(qd0) if log.qd is None else log.qd[starts]
     idx = starts[:, None] + np.arange(segment_steps)[None, :]
     return Segments(q0=np.stack(q0), qd0=np.asarray(qd0), tau=log.tau[idx],
-                    q=log.q[np.concatenate([idx[:, :1], idx + 1], axis=1)],
+                    q=q[np.concatenate([idx[:, :1], idx + 1], axis=1)],
                     f=log.f_e[idx])  # fmt: skip
 
 
@@ -607,6 +608,25 @@ def identify_each(logs: Sequence[Log], params: Sequence[str] = DEFAULT_PARAMS, *
                          bounds=bounds, model=model, jacobian=jacobian)  # fmt: skip
     fit = levenberg_marquardt(prob, loss, max_iterations)
     return [uncertainty(prob, fit, i) for i in range(len(logs))]
+
+
+def draw(result: dict[str, Any], n: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """n plants drawn from an `identify` result's fitted distribution: theta ~ N(theta_hat,
+    covariance) in the fit's own parametrisation (log for positive parameters), mapped back;
+    a dict of (n,) arrays by parameter name, for a sweep over the plants the data allow."""
+    from anfc_jax.experiment import check_int
+
+    check_int("n", n, 1)
+    names = result["names"]
+    pos = np.array([result["parameters"][k]["parametrisation"] == "log" for k in names])
+    vals = np.array([result["parameters"][k]["value"] for k in names])
+    theta = np.where(pos, np.log(np.where(pos, vals, 1.0)), vals)
+    cov = np.asarray(result["covariance_parametrised"], np.float64)
+    rng = np.random.default_rng(seed)
+    z = rng.multivariate_normal(theta, cov, size=n, method="eigh")
+    with np.errstate(over="ignore"):
+        out = np.where(pos, np.exp(np.where(pos, z, 0.0)), z)
+    return {k: out[:, i] for i, k in enumerate(names)}
 
 
 def report_markdown(result: dict[str, Any]) -> str:

@@ -7,7 +7,8 @@ constant sampling period, with the columns
 column                  unit   meaning
 ======================  =====  ==============================================================
 ``t``                   s      time, strictly increasing, steps of the sampling period
-``q1``, ``q2``, ``q3``  rad    measured joint angles (waist, shoulder, elbow)
+``q1``, ``q2``, ``q3``  rad    measured joint angles (waist, shoulder, elbow), in [-2 pi, 2 pi]
+                               (wrapped at +-pi or not: the fit unwraps them)
 ``tau1`` .. ``tau3``    N m    the joint torques applied over the step that starts at ``t``
 ``f_e``                 N      the force sensor's reading of the normal force
 ``qd1`` .. ``qd3``      rad/s  optional: measured joint rates (else a local fit of q)

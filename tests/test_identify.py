@@ -266,6 +266,10 @@ def test_cli_identify_writes_report_and_refuses_bad_input(logs, tmp_path, capsys
     err = capsys.readouterr().err
     assert err == f"anfc identify: error: identify config {str(tmp_path / 'none.toml')!r} " \
         "does not exist\n"
+    assert main(["identify", str(cfg), "--out", str(tmp_path / "o5"), "--set", "seg=3"]) == 2
+    assert capsys.readouterr().err == ("anfc identify: error: seg is unknown: allowed logs, "
+                                       "params, segment_steps, smooth_steps, loss, "
+                                       "max_iterations, integrator, jacobian, initial, bounds\n")
     rc = main(["identify", str(cfg), "--out", str(tmp_path / "o3"), "--set", "params=['mass']"])
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("anfc identify: error: params: 'mass' is unknown: allowed "

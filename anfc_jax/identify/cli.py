@@ -9,6 +9,7 @@ The config (TOML) names the logs and the fit::
     loss = "l2"                # or "huber"
     max_iterations = 30
     integrator = "semi_implicit_euler"
+    jacobian = "forward"       # jax.jacfwd; "central": finite differences (for comparison)
     [initial]                  # optional start values (default: the sidecar's nominal plant)
     stiffness = 8000.0
     [bounds]                   # optional boxes [lo, hi] replacing the built-in ones
@@ -27,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 KEYS = ("logs", "params", "segment_steps", "smooth_steps", "loss", "max_iterations",
-        "integrator", "initial", "bounds")  # fmt: skip
+        "integrator", "jacobian", "initial", "bounds")  # fmt: skip
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -58,7 +59,7 @@ def load_config(source: str | Path | Mapping[str, Any], overrides: list[str] = (
         check_int,
         read_source,
     )
-    from anfc_jax.identify.fit import DEFAULT_PARAMS, LOSSES, PARAMETERS
+    from anfc_jax.identify.fit import DEFAULT_PARAMS, JACOBIANS, LOSSES, PARAMETERS
     from anfc_jax.plant import INTEGRATORS
 
     raw, root, _ = read_source(source, "identify")
@@ -90,6 +91,7 @@ def load_config(source: str | Path | Mapping[str, Any], overrides: list[str] = (
         "max_iterations": check_int("max_iterations", raw.get("max_iterations", 30), 1, 1000),
         "integrator": check_choice("integrator", raw.get("integrator", "semi_implicit_euler"),
                                    INTEGRATORS),  # fmt: skip
+        "jacobian": check_choice("jacobian", raw.get("jacobian", "forward"), JACOBIANS),
     }
     for table in ("initial", "bounds"):
         t = raw.get(table, {})
@@ -133,7 +135,8 @@ def run_identify(source: str | Path | Mapping[str, Any], out: Path, overrides: l
     result = identify(logs, cfg["params"], segment_steps=cfg["segment_steps"],
                       smooth_steps=cfg["smooth_steps"], loss=cfg["loss"],
                       max_iterations=cfg["max_iterations"], integrator=cfg["integrator"],
-                      initial=cfg["initial"], bounds=cfg["bounds"])  # fmt: skip
+                      initial=cfg["initial"], bounds=cfg["bounds"],
+                      jacobian=cfg["jacobian"])  # fmt: skip
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     dump_json(out / "result.json", {"config": cfg, **result})

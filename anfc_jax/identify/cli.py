@@ -53,6 +53,8 @@ def load_config(source: str | Path | Mapping[str, Any], overrides: list[str] = (
                 ) -> dict[str, Any]:  # fmt: skip
     """The checked config: every key validated, the log paths resolved against the config's
     directory; a ValueError names the first bad key and what it allows."""
+    # the tool is imported when its subcommand runs: `anfc --help` and the other subcommands
+    # do not load it
     from anfc_jax.experiment import (
         apply_overrides,
         check_choice,
@@ -125,6 +127,7 @@ def run_identify(source: str | Path | Mapping[str, Any], out: Path, overrides: l
                  overwrite: bool = False) -> dict[str, Any]:  # fmt: skip
     """Load the config, read and check the logs, fit, and write DIR/result.json and
     DIR/report.md; returns the result."""
+    # loaded when the subcommand runs, as above
     from anfc_jax.identify.fit import identify, report_markdown
     from anfc_jax.identify.logs import read_log
     from anfc_jax.jsonio import dump_json

@@ -48,7 +48,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from anfc_jax.arm import ArmParams
+from anfc_jax.experiment import check_choice, check_int
 from anfc_jax.identify.logs import Log
+from anfc_jax.plant import PlantState, contact, integrate
+from anfc_jax.surface import SurfaceParams
 
 Array = jax.Array
 
@@ -104,10 +108,6 @@ class PlantModel(NamedTuple):
 def paper_plant(meta: dict[str, Any], integrator: str = "semi_implicit_euler") -> PlantModel:
     """The paper's arm on its surface (`anfc_jax.plant.contact`, `anfc_jax.plant.integrate`)
     with the sidecar's nominal arm and surface; every `PARAMETERS` name is known."""
-    from anfc_jax.arm import ArmParams
-    from anfc_jax.plant import PlantState, contact, integrate
-    from anfc_jax.surface import SurfaceParams
-
     arm0, surf0 = ArmParams(**meta["arm"]), SurfaceParams(**meta["surface"])
     nominal = {k: float(getattr(surf0, k)) for k in ("stiffness", "damping", "g0", "g1", "g2",
                                                      "b1", "b2")}  # fmt: skip
@@ -291,8 +291,6 @@ def build_problem(groups: Sequence[Sequence[Log]], params: Sequence[str], *,
     """The `Problem` of fitting one parameter set to each group of logs (every group cut into
     the same number of segments; the logs of a group share the sampling period and nominal
     plant); `jacobian`: "forward" (autodiff) or "central" (finite differences)."""
-    from anfc_jax.experiment import check_choice
-
     check_choice("jacobian", jacobian, JACOBIANS)
     first = groups[0][0]
     paper = model is None
@@ -556,8 +554,6 @@ def _as_logs(logs: Log | Sequence[Log]) -> list[Log]:
 
 
 def _check_options(segment_steps: int, smooth_steps: int, loss: str, max_iterations: int) -> None:
-    from anfc_jax.experiment import check_choice, check_int
-
     check_int("segment_steps", segment_steps, 2, 100000)
     check_int("smooth_steps", smooth_steps, 2, 10000)
     check_choice("loss", loss, LOSSES)
@@ -614,8 +610,6 @@ def draw(result: dict[str, Any], n: int, seed: int = 0) -> dict[str, np.ndarray]
     """n plants drawn from an `identify` result's fitted distribution: theta ~ N(theta_hat,
     covariance) in the fit's own parametrisation (log for positive parameters), mapped back;
     a dict of (n,) arrays by parameter name, for a sweep over the plants the data allow."""
-    from anfc_jax.experiment import check_int
-
     check_int("n", n, 1)
     names = result["names"]
     pos = np.array([result["parameters"][k]["parametrisation"] == "log" for k in names])

@@ -40,6 +40,10 @@ from typing import Any
 
 import numpy as np
 
+from anfc_jax.arm import ArmParams, inverse_kinematics
+from anfc_jax.sim import simulate
+from anfc_jax.surface import SurfaceParams
+
 REQUIRED = ("t", "q1", "q2", "q3", "tau1", "tau2", "tau3", "f_e")
 OPTIONAL = ("qd1", "qd2", "qd3", "x1", "x2", "x3")
 UNITS = {"t": "s", "q": "rad", "tau": "N m", "f_e": "N", "qd": "rad/s", "x": "m"}
@@ -193,9 +197,6 @@ def _check_meta(meta: Any, name: str) -> dict[str, Any]:
     dt = meta["sampling_period"]
     if not isinstance(dt, int | float) or not (0 < dt <= 0.1):
         raise ValueError(f"{side} sampling_period = {dt!r}: allowed (0, 0.1] s")
-    from anfc_jax.arm import ArmParams
-    from anfc_jax.surface import SurfaceParams
-
     for key, cls in (("arm", ArmParams), ("surface", SurfaceParams)):
         try:
             cls(**meta[key])
@@ -295,8 +296,6 @@ def log_from_trajectory(traj: Any, sc: Any, dt: float, nominal_arm: Any = None,
     angles (elbow up), the torques the plant received and the force sensor's reading; the
     sidecar names the nominal arm and surface (default: the scenario's own, i.e. the truth),
     the Gaussian noise levels and the truth (`truth_of`)."""
-    from anfc_jax.arm import inverse_kinematics
-
     if traj.x_meas is None:
         raise ValueError("log_from_trajectory needs a recorded run: simulate(..., record=True)")
     pick = (lambda a: np.asarray(a, np.float64)) if member is None else \
@@ -316,8 +315,6 @@ def synthetic_log(sc: Any, controller: str = "anfc", gains: Any = None, dt: floa
                   **kwargs: Any) -> Log:  # fmt: skip
     """Simulate `sc` in closed loop (`anfc_jax.sim.simulate`, ``record=True``; `kwargs` go to
     it) and return its `Log` (`log_from_trajectory`), written to `path` too if given."""
-    from anfc_jax.sim import simulate
-
     traj = simulate(sc, controller, gains, dt=dt, duration=duration, key=key, record=True,
                     **kwargs)  # fmt: skip
     log = log_from_trajectory(traj, sc, dt, name=str(path) if path else "synthetic")

@@ -49,7 +49,7 @@ def each(logs):
 def test_recovers_the_truth_within_its_intervals(logs, single):
     _, _, res = single
     truth = logs[0].meta["truth"]
-    assert res["trustworthy"], res["warnings"]
+    assert res["trustworthy"] and res["converged"] and not res["warnings"], res["warnings"]
     for name, p in res["parameters"].items():
         assert p["low95"] <= truth[name] <= p["high95"], (name, p, truth[name])
         assert p["low95"] < p["value"] < p["high95"]

@@ -419,7 +419,8 @@ def levenberg_marquardt(problem: Problem, loss: str = "l2", max_iterations: int 
                         tol: float = 1e-6) -> dict[str, Any]:  # fmt: skip
     """Minimise each of the problem's N fits from `problem.theta0` and the segments' first
     guesses (module docstring). Returns theta (N, P), x0 (N, S, 6), r (N, S, R_s), jt, jx,
-    weights, iterations and wall time."""
+    weights, iterations, converged (N,: the cost settled, or no step decreases it) and wall
+    time."""
     t0 = time.perf_counter()
     theta = problem.theta0.astype(np.float64).copy()
     x0 = problem.x0.astype(np.float64).copy()
@@ -453,7 +454,8 @@ def levenberg_marquardt(problem: Problem, loss: str = "l2", max_iterations: int 
             break
     s = _scale(r)
     return {"theta": theta, "x0": x0, "r": r, "jt": jt, "jx": jx,
-            "weights": _weights(r, loss, s), "iterations": iters, "first_call_seconds": t_first,
+            "weights": _weights(r, loss, s), "iterations": iters, "converged": done,
+            "first_call_seconds": t_first,
             "seconds": time.perf_counter() - t0}  # fmt: skip
 
 
@@ -522,6 +524,9 @@ def uncertainty(problem: Problem, fit: dict[str, Any], i: int = 0) -> dict[str, 
         if abs(lag1) > WHITENESS_LIMIT:
             warnings.append(f"{c}: residual lag-1 autocorrelation {lag1:.2f}: not white "
                             "(unmodelled dynamics or wrong noise levels)")  # fmt: skip
+    if not fit["converged"][i]:
+        warnings.append(f"the fit stopped at max_iterations = {fit['iterations']} before the "
+                        "cost settled (relative decrease >= 1e-6): raise max_iterations")
     for k in np.flatnonzero(at_bound):
         warnings.append(f"{names[k]} stopped at its bound: its interval is not to be trusted")
     for d in unseen:
@@ -539,7 +544,7 @@ def uncertainty(problem: Problem, fit: dict[str, Any], i: int = 0) -> dict[str, 
             "singular_values_relative": rel.tolist(), "unseen": unseen, "channels": channels,
             "residual_variance": s2, "n_residuals": int(n_r), "iterations": fit["iterations"],
             "seconds": fit["seconds"], "first_call_seconds": fit["first_call_seconds"],
-            "trustworthy": not (bad_fit or at_bound.any()),
+            "converged": bool(fit["converged"][i]), "trustworthy": not (bad_fit or at_bound.any()),
             "warnings": warnings}  # fmt: skip
 
 

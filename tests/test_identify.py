@@ -136,6 +136,20 @@ def test_a_waist_angle_wrapped_at_pi_fits_as_the_unwrapped_one(logs, single):
         assert abs(res["parameters"][n]["value"] - p["value"]) < 0.05 * half, n
 
 
+def test_a_parametric_bootstrap_agrees_with_the_covariance(logs):
+    # where the problem is nearly linear (a relative sd under 10%) the bootstrap's spread
+    # matches the Gauss-Newton one; 1 s of sliding hardly sees the damping (a relative sd near
+    # 40%), and some refits run to its bound: there the bootstrap is the wider
+    res = idfit.bootstrap(logs[3], PARAMS, n=N_LOGS, seed=2, segment_steps=SEG)
+    for n in PARAMS:
+        sd = res["parameters"][n]["sd_parametrised"]
+        ratio = res["bootstrap"][n]["sd_parametrised"] / sd
+        if n == "damping":
+            assert sd > 0.2 and ratio > 1.0, (n, sd, ratio)
+        else:
+            assert sd < 0.1 and 0.6 < ratio < 1.5, (n, sd, ratio)
+
+
 def test_a_model_that_cannot_fit_says_so(logs):
     bad = logs[1]
     t = bad.t

@@ -203,10 +203,19 @@ class Problem:
     hi: np.ndarray
     theta0: np.ndarray
     x0: np.ndarray
-    rj: Callable[..., tuple[np.ndarray, np.ndarray, np.ndarray]]
+    program: Callable[..., Any]
     sigma: np.ndarray  # (N, 4)
     segments: Segments  # leading axis N
     n_logs: int
+
+    def rj(self, theta: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(r (N, S, R_s), J_theta (N, S, R_s, P), J_x0 (N, S, R_s, 6)) at theta, x0."""
+        dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+        seg = self.segments
+        data = tuple(jnp.asarray(a, dtype) for a in (seg.tau, seg.q, seg.f))
+        (jt, jx), r = self.program(jnp.asarray(theta, dtype), jnp.asarray(x0, dtype), *data,
+                                   jnp.asarray(self.sigma, dtype))  # fmt: skip
+        return tuple(np.asarray(a, np.float64) for a in (r, jt, jx))
 
     def values(self, theta: np.ndarray) -> np.ndarray:
         """Parameter values of theta (elementwise exp of the positive ones; inf beyond float64:
@@ -341,15 +350,8 @@ def build_problem(groups: Sequence[Sequence[Log]], params: Sequence[str], *,
                                  names, dt, jax.config.jax_enable_x64, jacobian)  # fmt: skip
     else:
         batched = _program(model, names, dt, dtype, jacobian)
-    data = tuple(jnp.asarray(a, dtype) for a in (seg.tau, seg.q, seg.f))
-    sig_j = jnp.asarray(sigma, dtype)
-
-    def rj(theta: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        (jt, jx), r = batched(jnp.asarray(theta, dtype), jnp.asarray(x0, dtype), *data, sig_j)
-        return tuple(np.asarray(a, np.float64) for a in (r, jt, jx))
-
-    return Problem(names=names, positive=positive, lo=lo, hi=hi, theta0=theta0, x0=x0, rj=rj,
-                   sigma=sigma, segments=seg, n_logs=len(groups))  # fmt: skip
+    return Problem(names=names, positive=positive, lo=lo, hi=hi, theta0=theta0, x0=x0,
+                   program=batched, sigma=sigma, segments=seg, n_logs=len(groups))  # fmt: skip
 
 
 # ------------------------------------------------------------------------ the LM iteration
@@ -609,6 +611,46 @@ def identify_each(logs: Sequence[Log], params: Sequence[str] = DEFAULT_PARAMS, *
                          bounds=bounds, model=model, jacobian=jacobian)  # fmt: skip
     fit = levenberg_marquardt(prob, loss, max_iterations)
     return [uncertainty(prob, fit, i) for i in range(len(logs))]
+
+
+def bootstrap(logs: Log | Sequence[Log], params: Sequence[str] = DEFAULT_PARAMS, n: int = 100,
+              seed: int = 0, **options: Any) -> dict[str, Any]:  # fmt: skip
+    """A parametric bootstrap of `identify`: the fitted model's predictions on every segment plus
+    fresh Gaussian noise at the noise levels, refitted n times in one vmapped problem (from the
+    fit, start states included). Returns the fit (`identify`'s result) and, per parameter, the
+    bootstrap's 2.5% and 97.5% quantiles and its standard deviation in the parametrisation, to
+    set beside the covariance's."""
+    check_int("n", n, 1)
+    logs = _as_logs(logs)
+    loss, max_it = options.pop("loss", "l2"), options.pop("max_iterations", 30)
+    prob = build_problem([logs], params, **options)
+    fit = levenberg_marquardt(prob, loss, max_it)
+    result = uncertainty(prob, fit, 0)
+    sig = prob.sigma[0]
+    seg = Segments(*(a[0] for a in prob.segments))
+    l_n = seg.f.shape[1]
+    r = fit["r"][0]
+    pred_q = seg.q - r[:, : (l_n + 1) * 3].reshape(-1, l_n + 1, 3) * sig[:3]
+    pred_f = seg.f - r[:, (l_n + 1) * 3:] * sig[3]
+    rng = np.random.default_rng(seed)
+    new = Segments(q0=np.repeat(seg.q0[None], n, 0), qd0=np.repeat(seg.qd0[None], n, 0),
+                   tau=np.repeat(seg.tau[None], n, 0),
+                   q=pred_q[None] + sig[:3] * rng.standard_normal((n, *pred_q.shape)),
+                   f=pred_f[None] + sig[3] * rng.standard_normal((n, *pred_f.shape)))  # fmt: skip
+    boot = dataclasses.replace(prob, segments=new, sigma=np.repeat(prob.sigma, n, 0),
+                               theta0=np.repeat(fit["theta"], n, 0),
+                               x0=np.repeat(fit["x0"], n, 0), n_logs=n)  # fmt: skip
+    refit = levenberg_marquardt(boot, loss, max_it)
+    th = refit["theta"]
+    vals = boot.values(th)
+    result["bootstrap"] = {
+        name: {"low95": float(np.quantile(vals[:, k], 0.025)),
+               "high95": float(np.quantile(vals[:, k], 0.975)),
+               "sd_parametrised": float(np.std(th[:, k], ddof=1))}
+        for k, name in enumerate(prob.names)
+    }  # fmt: skip
+    result["bootstrap_n"] = n
+    return result
 
 
 def draw(result: dict[str, Any], n: int, seed: int = 0) -> dict[str, np.ndarray]:

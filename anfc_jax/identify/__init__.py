@@ -2,7 +2,8 @@
 
 `anfc_jax.identify.logs` holds the log format (a Parquet or CSV table and a JSON sidecar),
 its checks and `synthetic_log`; `anfc_jax.identify.fit` the multiple-shooting
-Levenberg-Marquardt fit (`identify`, `identify_each`), its intervals and report;
+Levenberg-Marquardt fit (`identify`, `identify_each`), its intervals and report, a parametric
+`bootstrap` and `draw` (plants from the fitted distribution);
 `anfc_jax.identify.cli` the ``anfc identify CONFIG --out DIR`` command. See docs/identify.md.
 """
 

@@ -677,7 +677,9 @@ def report_markdown(result: dict[str, Any]) -> str:
     lines = ["# System identification", "", f"Verdict: {verdict}.", "",
              f"Logs: {', '.join(result['logs'])}; {result['n_segments']} segments of "
              f"{result['segment_steps']} steps; loss {result['loss']}; "
-             f"{result['iterations']} iterations, {result['seconds']:.2f} s.", "",
+             f"{result['iterations']} iterations "
+             f"({'converged' if result['converged'] else 'stopped at max_iterations'}), "
+             f"{result['seconds']:.2f} s.", "",
              "## Parameters (95% intervals from the Gauss-Newton covariance)", "",
              "| parameter | value | 95% low | 95% high | fitted as |", "|---|---|---|---|---|"]
     for n, p in result["parameters"].items():

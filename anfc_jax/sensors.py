@@ -37,14 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax._pytree import (
-    as_array_fields,
-    check_number_fields,
-    check_range,
-    concrete,
-    pytree_dataclass,
-    static_field,
-)
+from anfc_jax._pytree import as_array_fields, concrete, pytree_dataclass, static_field
+from anfc_jax.validate import check_number_fields, check_options, check_range, check_steps
 
 Array = jax.Array
 Vec3 = tuple[Array, Array, Array]
@@ -52,33 +46,6 @@ Vec3 = tuple[Array, Array, Array]
 RATE_ESTIMATORS = ("true", "finite_difference", "alpha_beta")
 SENSOR_OPTIONS = ("encoders", "force_bias", "force_filter")
 MAX_DELAY_STEPS = 1000
-
-
-def check_range_inf(owner: str, name: str, value: Any, lo: float, *, lo_open: bool) -> None:
-    """`check_range` on (lo, inf] or [lo, inf]: +inf allowed (the "off" value), NaN refused."""
-    a = concrete(value)
-    if a is None:
-        return
-    check_range(owner, name, np.where(np.isposinf(a), lo + 1.0, a), lo, None, lo_open=lo_open)
-
-
-def check_steps(owner: str, name: str, value: Any, lo: int, hi: int) -> None:
-    """A whole number of steps (a Python int, static) in [lo, hi]."""
-    ok = isinstance(value, int | np.integer) and not isinstance(value, bool) and lo <= value <= hi
-    if not ok:
-        raise ValueError(
-            f"{owner}.{name} = {value!r} is out of range: allowed a whole number of steps "
-            f"(a Python int) in [{lo}, {hi}]"
-        )
-
-
-def check_options(owner: str, enable: Any, allowed: tuple[str, ...]) -> tuple[str, ...]:
-    """`enable` as a sorted tuple of option names, each one of `allowed`."""
-    names = (enable,) if isinstance(enable, str) else tuple(enable)
-    for n in names:
-        if n not in allowed:
-            raise ValueError(f"{owner}.enable: {n!r} is unknown: allowed {', '.join(allowed)}")
-    return tuple(sorted(set(names)))
 
 
 def is_on(value: Any, off: float) -> bool:
@@ -133,7 +100,7 @@ class SensorModel:
                 f"{own}.rate_estimator = {self.rate_estimator!r} is unknown: allowed "
                 f"{', '.join(RATE_ESTIMATORS)}"
             )
-        check_range_inf(own, "encoder_counts", self.encoder_counts, 16.0, lo_open=False)
+        check_range(own, "encoder_counts", self.encoder_counts, 16.0, off=True)
         counts = concrete(self.encoder_counts)
         fractional = None if counts is None else np.isfinite(counts) & (counts != np.round(counts))
         if fractional is not None and np.any(fractional):

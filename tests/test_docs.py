@@ -110,7 +110,7 @@ def test_reference_resolution():
     r = build_api.resolve_reference
     assert r("anfc_jax.sim.rollout", "anfc_jax.metrics") == (True, True)
     assert r("sim.RUNAWAY", "anfc_jax.metrics") == (True, True)  # sibling module
-    assert r("controllers.anfc.flat_step", "anfc_jax.sim") == (True, True)
+    assert r("controllers.anfc.step", "anfc_jax.sim") == (True, True)
     assert r("Gains.working()", "anfc_jax.sim") == (True, True)  # a name of the module
     assert r("sim.no_such_thing", "anfc_jax.metrics") == (True, False)
     assert r("anfc_jax.sim.simulate_batches", "anfc_jax.plots") == (True, False)
@@ -195,6 +195,8 @@ def test_controller_example_runs(monkeypatch):
     exec(compile(block, "docs/controllers.md", "exec"), ns)  # noqa: S102 (our own docs)
     assert registry.get("my_pd") is ns["MY_PD"]
     assert ns["traj"].tau.shape == (50, 3) and not bool(ns["traj"].metrics["diverged"])
+    z = np.asarray(ns["traj"].extras["force_integral"])  # the record, by name: ki * sum(e_f dt)
+    assert z.shape == (50,) and z[0] == 0 and np.all(np.isfinite(z)) and np.any(z != 0)
 
 
 V0 = json.loads((ROOT / "tests" / "data" / "paper_metrics_v0.json").read_text())

@@ -175,12 +175,12 @@ def test_both_routes_resolve_to_the_one_object(plugin):
     assert ENTRY_POINT in registry.plugin_names()
     assert anfc.resolve(IMPORT_STRING) is kind
     assert anfc.resolve(ENTRY_POINT) is kind
-    assert kind.fast is None and kind.fingerprint() is not None  # cacheable across processes
+    assert not kind.elementwise and kind.fingerprint() is not None  # cacheable across processes
 
 
 def test_simulate_runs_the_plain_step_and_matches_pid_force(plugin):
-    """Its default gains and law are pid_force's (rate limit off): the plain init/step path
-    must give pid_force's fast-path torques to float32 rounding."""
+    """Its default gains and law are pid_force's (rate limit off): its vmapped matrix-form step
+    must give pid_force's elementwise torques to float32 rounding."""
     _, _, kind = plugin
     sc = anfc.paper_scenario("nominal")
     r = anfc.simulate(sc, ENTRY_POINT, duration=DUR)

@@ -13,7 +13,8 @@ from tolerances import assert_metrics_close
 import anfc_jax as anfc
 from anfc_jax import sim
 from anfc_jax.arm import inverse_kinematics, jacobian_inverse_apply, kinematics, tip_velocity
-from anfc_jax.scenario import SURFACE_CASES, stack_scenarios, surface_scenario
+from anfc_jax.catalogue import SURFACE_CASES, surface_scenario
+from anfc_jax.scenario import stack_scenarios
 from anfc_jax.surface import (
     SurfaceContact,
     depth_and_normal,
@@ -245,7 +246,7 @@ def test_a_controller_without_a_surface_frame_is_refused_before_tracing():
     from anfc_jax.controllers import ANFC, ControllerKind
 
     user = ControllerKind(name="user_anfc", gains_cls=anfc.Gains, presets={"d": anfc.Gains},
-                          controller=ANFC)  # fmt: skip
+                          controller=ANFC.controller)  # fmt: skip
     with pytest.raises(ValueError, match="does not support a non-flat surface") as err:
         anfc.simulate(surface_scenario("wavy"), user, gains=anfc.Gains(), duration=0.01)
     assert "allowed" in str(err.value) and "anfc" in str(err.value)

@@ -1,4 +1,5 @@
-"""`anfc sweep CONFIG --out DIR [--resume] [--quiet] [--set KEY=VALUE ...]` and `anfc report DIR`.
+"""`anfc sweep CONFIG --out DIR [--resume | --overwrite] [--quiet] [--set KEY=VALUE ...]` and
+`anfc report DIR`.
 
 Multi-process: add ``--coordinator HOST:PORT --num-processes P --process-id p`` on each
 process (or ``--distributed`` to let `jax.distributed.initialize()` detect the cluster); see
@@ -52,12 +53,16 @@ def _run_sweep(args: argparse.Namespace) -> int:
     init_distributed(args)
     # the tool is imported when its subcommand runs: `anfc --help` and the other
     # subcommands do not load it
+    from anfc_jax import run_dir
     from anfc_jax.sweep.config import load_config
     from anfc_jax.sweep.run import run_sweep
     from anfc_jax.sweep.store import MANIFEST
 
     try:
         cfg = load_config(args.config, args.overrides)
+        if jax.process_index() == 0:  # (the others find process 0's run there)
+            # another command's directory is named as such, before "nothing to resume"
+            run_dir.check(args.out, "sweep", resume=args.resume, overwrite=args.overwrite)
         if args.resume and not (args.out / MANIFEST).is_file():
             raise ValueError(
                 f"--resume: {args.out} holds no sweep to resume (no {MANIFEST}): drop --resume "
@@ -66,7 +71,12 @@ def _run_sweep(args: argparse.Namespace) -> int:
         if cfg.dtype == "float64":
             jax.config.update("jax_enable_x64", True)
         table = run_sweep(
-            args.config, args.out, resume=args.resume, overrides=args.overrides, quiet=args.quiet
+            args.config,
+            args.out,
+            resume=args.resume,
+            overrides=args.overrides,
+            quiet=args.quiet,
+            overwrite=args.overwrite,
         )
     except (ValueError, ImportError) as e:
         print(f"anfc sweep: error: {e}", file=sys.stderr)
@@ -100,8 +110,8 @@ def _print_summary(out: Path, table: object) -> None:
 
 def _run_report(args: argparse.Namespace) -> int:
     # loaded when the subcommand runs, as above
-    from anfc_jax.experiment import check_int
     from anfc_jax.sweep.report import write_report
+    from anfc_jax.validate import check_int
 
     try:
         if args.gradient_rows is not None:

@@ -32,11 +32,11 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from anfc_jax import __version__
+from anfc_jax import __version__, run_dir
 from anfc_jax._pytree import cast_floats
 from anfc_jax.experiment import progress
-from anfc_jax.metrics import METRIC_NAMES
-from anfc_jax.sim import rollout
+from anfc_jax.metrics import METRIC_NAMES, meets_spec
+from anfc_jax.sim import LoopSpec, rollout
 from anfc_jax.sweep.config import SweepConfig, load_config
 from anfc_jax.sweep.report import write_report
 from anfc_jax.sweep.store import (
@@ -93,8 +93,8 @@ def _compile_runner(
     def local(sc, gains, keys, dt, transient):
         # natively batched, `tile` rows at a time: every tile is the same compiled loop, so a
         # row does not depend on the chunk size or the device count
-        m, _ = rollout(sc, gains, keys, dt, transient, controller=kind, n_steps=cfg.n_steps,
-                       integrator=cfg.integrator, record=False, noisy=noisy, tile=tile)  # fmt: skip
+        spec = LoopSpec(kind, cfg.n_steps, integrator=cfg.integrator, noisy=noisy, tile=tile)
+        m, _ = rollout(sc, gains, keys, dt, transient, spec)
         return m
 
     row, rep = P(AXIS), P()
@@ -142,10 +142,7 @@ def chunk_rows(
     for m in METRIC_NAMES:
         a = np.asarray(metrics[m])[:b]
         rows[m] = a.astype(bool) if m == "diverged" else a.astype(np.float64)
-    ok = ~rows["diverged"]
-    for m, bound in cfg.success.items():
-        ok &= rows[m] < bound
-    rows["success"] = ok
+    rows["success"] = meets_spec(rows, cfg.success)
     return rows
 
 
@@ -165,16 +162,21 @@ def run_sweep(
     overrides: Iterable[str] = (),
     quiet: bool = True,
     manifest_timeout_s: float = 600.0,
+    overwrite: bool = False,
 ) -> Any:
     """Run (or resume) a sweep into `out_dir` and return its results table.
 
     Args:
       config: a TOML path or a config dict (see `anfc_jax.sweep.config`).
       out_dir: the output directory (created; must be new or empty unless resuming).
-      resume: continue the sweep already in `out_dir` (refused if its config differs).
+      resume: continue the sweep already in `out_dir` (refused if its config differs); a chunk
+        file that cannot be read (torn from outside) is computed again, with a warning.
       overrides: ``KEY=VALUE`` strings applied to the config and recorded in the manifest.
       quiet: no progress bar (it is also off when stderr is not a terminal).
       manifest_timeout_s: (processes > 0) how long to wait for process 0's manifest.
+      overwrite: replace the sweep already in `out_dir` (one process only). A directory of
+        another command, or not empty without a run, is refused whatever the flags (see
+        `anfc_jax.run_dir.claim`).
 
     Returns:
       One row per (controller, scenario): index, controller, the space's values, every metric
@@ -192,12 +194,17 @@ def run_sweep(
     plan = _Plan(cfg)
     store = SweepStore(out_dir, cfg.format)
     manifest = manifest_for(cfg, __version__, jax.__version__)
+    if overwrite and plan.n_processes > 1:
+        raise ValueError("--overwrite runs in one process: empty --out first, or choose another")
     if plan.process == 0:
+        run_dir.claim(out_dir, "sweep", resume=resume, overwrite=overwrite)
         resumed = store.create(manifest, resume)
     else:
         store.wait_manifest(cfg.canonical, manifest_timeout_s, time.sleep)
         resumed = resume
     store.clean_temp(plan.process)
+    if resumed:
+        store.drop_unreadable(plan.mine)
     todo = [c for c in plan.mine if c not in store.done_chunks()]
     mine_rows = sum(_chunk_indices(cfg, c, plan.batch)[1] for c in plan.mine)
     todo_rows = sum(_chunk_indices(cfg, c, plan.batch)[1] for c in todo)

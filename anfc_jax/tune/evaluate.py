@@ -21,8 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax._pytree import cast_floats
+from anfc_jax.metrics import meets_spec
 from anfc_jax.plots import file_subplots
-from anfc_jax.sim import rollout
+from anfc_jax.sim import LoopSpec, rollout
 from anfc_jax.tune.loss import LossSpec, SimSpec, tracking_cost
 from anfc_jax.tune.plants import paper_batch, plant_batch
 
@@ -38,18 +39,8 @@ def batch_metrics(gains: Any, sc: Any, keys: Array, *, sim: SimSpec) -> dict[str
     """Exact metrics of every plant of a stacked scenario, (B, 2) keys (vmapped sim.rollout)."""
 
     def one(s: Any, k: Array) -> dict[str, Array]:
-        m, _ = rollout(
-            s,
-            gains,
-            k,
-            sim.dt,
-            sim.transient,
-            controller=sim.controller,
-            n_steps=sim.n_steps,
-            integrator=sim.integrator,
-            record=False,
-            noisy=sim.noisy,
-        )
+        spec = LoopSpec(sim.controller, sim.n_steps, integrator=sim.integrator, noisy=sim.noisy)
+        m, _ = rollout(s, gains, k, sim.dt, sim.transient, spec)
         return m
 
     return jax.vmap(one)(sc, keys)
@@ -159,6 +150,10 @@ def _paper_rows(label: str, cases: tuple[str, ...], m: dict[str, Array]) -> list
         pos = float(m["rms_position_error"][i])
         force = float(m["rms_force_error"][i])
         div = bool(m["diverged"][i])
+        met = meets_spec(
+            {"diverged": div, "rms_position_error": pos, "rms_force_error": force},
+            {"rms_position_error": pos_lim, "rms_force_error": force_lim},
+        )
         rows.append(
             {
                 "gains": label,
@@ -166,7 +161,7 @@ def _paper_rows(label: str, cases: tuple[str, ...], m: dict[str, Array]) -> list
                 "rms_position_error_m": pos,
                 "rms_force_error_N": force,
                 "diverged": div,
-                "meets_threshold": (not div) and pos < pos_lim and force < force_lim,
+                "meets_threshold": bool(met),
             }
         )
     return rows

@@ -262,8 +262,10 @@ def test_cli_identify_writes_report_and_refuses_bad_input(logs, tmp_path, capsys
     capsys.readouterr()
     assert main(["identify", str(cfg), "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert err == (f"anfc identify: error: --out {str(out)!r} is not empty: pass --overwrite "
-                   "to write into it, or name a new directory\n")
+    assert err == (f"anfc identify: error: {out} already holds an identification "
+                   "(anfc-run.json, written by anfc identify): pass --overwrite to replace it, "
+                   "or choose another --out\n")
+    assert main(["identify", str(cfg), "--out", str(out), "--quiet", "--overwrite"]) == 0
     bad = _cols(logs[0])
     bad["q1"][3] = 200.0
     import pyarrow as pa

@@ -16,7 +16,9 @@ The config (TOML) names the logs and the fit::
     stiffness = [1e3, 1e6]
 
 Every log is fitted at once with one parameter set (`anfc_jax.identify.fit.identify`); DIR
-receives ``result.json`` and ``report.md``. A non-empty DIR is refused unless ``--overwrite``.
+receives ``result.json`` and ``report.md``. DIR is claimed as an "identify" run
+(`anfc_jax.run_dir.claim`, the kind registered here): another command's directory is refused,
+and a previous identification unless ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -27,6 +29,10 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from anfc_jax import run_dir
+
+run_dir.add_kind(run_dir.Kind("identify", "an identification", "anfc identify",
+                              ("result.json:trustworthy",), "report.md", resumable=False))
 KEYS = ("logs", "params", "segment_steps", "smooth_steps", "loss", "max_iterations",
         "integrator", "jacobian", "initial", "bounds")  # fmt: skip
 
@@ -41,7 +47,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("config", type=Path, help="identify config (TOML), see docs/identify.md")
     p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.add_argument("--overwrite", action="store_true", help="write into a non-empty --out")
+    run_dir.add_overwrite_argument(p)
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value (dotted key, TOML value), e.g. "
@@ -55,14 +61,10 @@ def load_config(source: str | Path | Mapping[str, Any], overrides: list[str] = (
     directory; a ValueError names the first bad key and what it allows."""
     # the tool is imported when its subcommand runs: `anfc --help` and the other subcommands
     # do not load it
-    from anfc_jax.experiment import (
-        apply_overrides,
-        check_choice,
-        check_int,
-        read_source,
-    )
+    from anfc_jax.experiment import apply_overrides, read_source
     from anfc_jax.identify.fit import DEFAULT_PARAMS, JACOBIANS, LOSSES, PARAMETERS
     from anfc_jax.plant import INTEGRATORS
+    from anfc_jax.validate import check_choice, check_int
 
     raw, root, _ = read_source(source, "identify")
     raw = apply_overrides(raw, overrides)
@@ -114,15 +116,6 @@ def load_config(source: str | Path | Mapping[str, Any], overrides: list[str] = (
     return cfg
 
 
-def check_out(out: Path, overwrite: bool) -> None:
-    """Refuse an --out that is a file, or a non-empty directory without --overwrite."""
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {str(out)!r} is a file: allowed a directory")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise ValueError(f"--out {str(out)!r} is not empty: pass --overwrite to write into it, "
-                         "or name a new directory")  # fmt: skip
-
-
 def run_identify(source: str | Path | Mapping[str, Any], out: Path, overrides: list[str] = (),
                  overwrite: bool = False) -> dict[str, Any]:  # fmt: skip
     """Load the config, read and check the logs, fit, and write DIR/result.json and
@@ -133,7 +126,7 @@ def run_identify(source: str | Path | Mapping[str, Any], out: Path, overrides: l
     from anfc_jax.jsonio import dump_json
 
     cfg = load_config(source, list(overrides))
-    check_out(Path(out), overwrite)
+    run_dir.check(out, "identify", overwrite=overwrite)  # refused before the fit, if taken
     logs = [read_log(p, segment_steps=cfg["segment_steps"]) for p in cfg["logs"]]
     result = identify(logs, cfg["params"], segment_steps=cfg["segment_steps"],
                       smooth_steps=cfg["smooth_steps"], loss=cfg["loss"],
@@ -141,7 +134,7 @@ def run_identify(source: str | Path | Mapping[str, Any], out: Path, overrides: l
                       initial=cfg["initial"], bounds=cfg["bounds"],
                       jacobian=cfg["jacobian"])  # fmt: skip
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    run_dir.claim(out, "identify", overwrite=overwrite)
     dump_json(out / "result.json", {"config": cfg, **result})
     (out / "report.md").write_text(report_markdown(result))
     return result

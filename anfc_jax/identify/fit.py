@@ -49,10 +49,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax.arm import ArmParams
-from anfc_jax.experiment import check_choice, check_int
 from anfc_jax.identify.logs import Log
 from anfc_jax.plant import PlantState, contact, integrate
 from anfc_jax.surface import SurfaceParams
+from anfc_jax.validate import check_choice, check_int
 
 Array = jax.Array
 

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import anfc_jax as anfc
+from anfc_jax import run_dir
 from anfc_jax.cli import main
 from anfc_jax.identify import fit as idfit
 from anfc_jax.identify.logs import check_log, log_from_trajectory, read_log, write_log
@@ -266,6 +267,13 @@ def test_cli_identify_writes_report_and_refuses_bad_input(logs, tmp_path, capsys
                    "(anfc-run.json, written by anfc identify): pass --overwrite to replace it, "
                    "or choose another --out\n")
     assert main(["identify", str(cfg), "--out", str(out), "--quiet", "--overwrite"]) == 0
+    swept = tmp_path / "swept"
+    run_dir.claim(swept, "sweep")
+    (swept / "chunks").mkdir()  # a run, not just a marker
+    assert main(["identify", str(cfg), "--out", str(swept), "--overwrite"]) == 2
+    assert capsys.readouterr().err == (
+        f"anfc identify: error: {swept} holds a sweep (anfc-run.json, written by anfc sweep); "
+        "anfc identify writes its own directory: choose another --out\n")
     bad = _cols(logs[0])
     bad["q1"][3] = 200.0
     import pyarrow as pa

@@ -16,7 +16,7 @@ The config (TOML) names the logs and the fit::
     stiffness = [1e3, 1e6]
 
 Every log is fitted at once with one parameter set (`anfc_jax.identify.fit.identify`); DIR
-receives ``result.json`` and ``report.md``. DIR is claimed as an "identify" run
+receives ``result.json`` and ``report.md``. DIR is claimed as an "identification" run
 (`anfc_jax.run_dir.claim`, the kind registered here): another command's directory is refused,
 and a previous identification unless ``--overwrite``.
 """
@@ -31,7 +31,7 @@ from typing import Any
 
 from anfc_jax import run_dir
 
-run_dir.add_kind(run_dir.Kind("identify", "an identification", "anfc identify",
+run_dir.add_kind(run_dir.Kind("identification", "an identification", "anfc identify",
                               ("result.json:trustworthy",), "report.md", resumable=False))
 KEYS = ("logs", "params", "segment_steps", "smooth_steps", "loss", "max_iterations",
         "integrator", "jacobian", "initial", "bounds")  # fmt: skip
@@ -126,7 +126,7 @@ def run_identify(source: str | Path | Mapping[str, Any], out: Path, overrides: l
     from anfc_jax.jsonio import dump_json
 
     cfg = load_config(source, list(overrides))
-    run_dir.check(out, "identify", overwrite=overwrite)  # refused before the fit, if taken
+    run_dir.check(out, "identification", overwrite=overwrite)  # refused before the fit, if taken
     logs = [read_log(p, segment_steps=cfg["segment_steps"]) for p in cfg["logs"]]
     result = identify(logs, cfg["params"], segment_steps=cfg["segment_steps"],
                       smooth_steps=cfg["smooth_steps"], loss=cfg["loss"],
@@ -134,7 +134,7 @@ def run_identify(source: str | Path | Mapping[str, Any], out: Path, overrides: l
                       initial=cfg["initial"], bounds=cfg["bounds"],
                       jacobian=cfg["jacobian"])  # fmt: skip
     out = Path(out)
-    run_dir.claim(out, "identify", overwrite=overwrite)
+    run_dir.claim(out, "identification", overwrite=overwrite)
     dump_json(out / "result.json", {"config": cfg, **result})
     (out / "report.md").write_text(report_markdown(result))
     return result

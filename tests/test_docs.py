@@ -195,8 +195,11 @@ def test_controller_example_runs(monkeypatch):
     exec(compile(block, "docs/controllers.md", "exec"), ns)  # noqa: S102 (our own docs)
     assert registry.get("my_pd") is ns["MY_PD"]
     assert ns["traj"].tau.shape == (50, 3) and not bool(ns["traj"].metrics["diverged"])
-    z = np.asarray(ns["traj"].extras["force_integral"])  # the record, by name: ki * sum(e_f dt)
-    assert z.shape == (50,) and z[0] == 0 and np.all(np.isfinite(z)) and np.any(z != 0)
+    traj = ns["traj"]
+    z = np.asarray(traj.extras["force_integral"], np.float64)  # the record, by name
+    e_f = np.asarray(traj.f_des, np.float64) - np.asarray(traj.f_meas, np.float64)
+    # the integral the step keeps, ki * sum(e_f dt) with ki = 30 / s and dt = 1 ms; float32 sums
+    np.testing.assert_allclose(z, np.cumsum(30.0 * e_f * 1e-3), rtol=1e-4, atol=1e-6)
 
 
 V0 = json.loads((ROOT / "tests" / "data" / "paper_metrics_v0.json").read_text())

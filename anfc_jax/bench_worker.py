@@ -168,7 +168,7 @@ def numpy_rows(spec: dict[str, Any]) -> list[dict[str, Any]]:
         dt = np.dtype(row["dtype"])
         cases = [anfc.paper_scenario(CASES[i % len(CASES)]) for i in range(row["batch"])]
         p = npr.scenario_arrays(cases, dt)
-        g = (npr.anfc_gains_arrays(anfc.Gains.working(), dt) if row["controller"] == "anfc"
+        g = (npr.anfc_gains_arrays(anfc.AnfcGains.working(), dt) if row["controller"] == "anfc"
              else npr.ctm_gains_arrays(anfc.CtmGains(), dt))  # fmt: skip
         steps = row["steps"]
 

@@ -233,7 +233,7 @@ def simulate(
       sc: the scenario (unbatched). controller: a `ControllerKind`, or what
         `controllers.resolve` accepts: a name ("anfc", "ctm", ...), "package.module:attribute"
         or an installed entry point's name.
-      gains: that controller's gains (None: its default preset, `Gains.working()` for "anfc").
+      gains: that controller's gains (None: its default preset, `AnfcGains.working()` for "anfc").
       dt: time step (s). duration: simulated time (s). key: PRNG key for sensor noise.
       integrator: "semi_implicit_euler" or "rk4". dtype: "float32" (default, fast) or "float64".
       transient: start of the metrics window (s); None: `default_transient(duration)`, the

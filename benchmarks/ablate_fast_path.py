@@ -74,7 +74,7 @@ def _patch(removed: str) -> bool:
 
         found = False
         for name in ("anfc_jax.fastmath", "anfc_jax.sim", "anfc_jax.surface",
-                     "anfc_jax.controllers.anfc", "anfc_jax.fuzzy"):  # fmt: skip
+                     "anfc_jax.controllers.anfc", "anfc_jax.controllers.fuzzy"):  # fmt: skip
             mod = importlib.import_module(name)
             if hasattr(mod, "select"):
                 mod.select = jnp.where
@@ -108,7 +108,7 @@ def worker(spec: dict) -> dict:
     st = anfc.stack_scenarios([anfc.paper_scenario(c) for c in cases])
     idx = np.arange(b) % len(cases)
     sc = cast_floats(jax.tree_util.tree_map(lambda x: x[idx], st), jnp.float32)
-    gains = anfc.Gains.working() if ctrl == "anfc" else anfc.CtmGains()
+    gains = anfc.AnfcGains.working() if ctrl == "anfc" else anfc.CtmGains()
     gains = cast_floats(gains, jnp.float32)
     args = (sc, gains, jax.random.PRNGKey(0), jnp.float32(1e-3), jnp.float32(0.5))
 

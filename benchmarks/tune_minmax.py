@@ -1,11 +1,11 @@
 """Min-max tuning against mean and CVaR tuning, checked independently.
 
-From the same start (`Gains.working()`) and the same budget of gradient steps on the
+From the same start (`AnfcGains.working()`) and the same budget of gradient steps on the
 robustness_100k box (`sweeps/tune_minmax.toml`: 3 s horizon, 32 random plants, 30 Adam steps),
 tune with four objectives: the batch mean, the CVaR 0.8, and two worst-case variants (a pool of
 adversarial plants refreshed by a worst-case search every 3 steps, trained on with the batch:
 the CVaR 0.8 over the union, `worst_case_cvar`, and the mean over the union, `worst_case`, the
-committed config, which gave `Gains.robust()`). Then check each result, and the working and
+committed config, which gave `AnfcGains.robust()`). Then check each result, and the working and
 paper presets, with
 
 1. a *fresh* worst-case search (`anfc_jax.falsify.find_worst`, hybrid and Sobol', budget 300,
@@ -35,7 +35,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from anfc_jax.controllers import Gains
+from anfc_jax.controllers import AnfcGains
 from anfc_jax.falsify import find_worst
 from anfc_jax.gains_io import gains_to_dict, save_gains
 from anfc_jax.scenario import PAPER_CASES, paper_scenario, stack_scenarios
@@ -50,7 +50,7 @@ OBJECTIVES = {
     "cvar": ["loss.objective='cvar'", "loss.cvar_alpha=0.8"],
     # worst case, the CVaR 0.8 over the union: the pool is the worst 8 of 40 rows
     "worst_case_cvar": ["loss.cvar_alpha=0.8"],
-    # worst case, the mean over the union (the config as committed: Gains.robust())
+    # worst case, the mean over the union (the config as committed: AnfcGains.robust())
     "worst_case": [],
 }
 CHANGE_CASES = ("nominal", "stiffness", "mass", "joint_friction", "surface_friction")
@@ -177,7 +177,7 @@ def main() -> None:
         }
         print(name, res["tuning"][name]["wall_s"], st.stages, flush=True)
     for label, f in files.items():
-        g = Gains.working() if f == "working" else Gains.paper() if f == "paper" else None
+        g = AnfcGains.working() if f == "working" else AnfcGains.paper() if f == "paper" else None
         if g is None:
             from anfc_jax.gains_io import load_gains
 

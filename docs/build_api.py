@@ -15,7 +15,7 @@ Exit status 1, with one line per problem, on any of:
 2. a name in the ``__all__`` of a documented module that does not resolve, or has no entry
    (HTML anchor) on that module's page;
 3. a docstring reference to an `anfc_jax` object that does not resolve: a dotted name in
-   backticks (``anfc_jax.sim.rollout``, ``sim.RUNAWAY``, ``Gains.working()``) whose first part
+   backticks (``anfc_jax.sim.rollout``, ``sim.RUNAWAY``, ``AnfcGains.working()``) whose first part
    is the package, one of its modules, or a name of the referring module that comes from
    `anfc_jax`;
 4. in docs/ARCHITECTURE.md: a backticked ``anfc_jax.x.y`` that does not resolve, or a

@@ -21,8 +21,8 @@
 #
 # This notebook runs the six cases with three controllers:
 #
-# * `anfc`: the ANFC with the **working preset** `anfc.Gains.working()` (the default);
-# * `anfc_paper`: the ANFC with the gains **printed in the paper**, `anfc.Gains.paper()`, read
+# * `anfc`: the ANFC with the **working preset** `anfc.AnfcGains.working()` (the default);
+# * `anfc_paper`: the ANFC with the gains **printed in the paper**, `anfc.AnfcGains.paper()`, read
 #   literally (they do not work: see docs/model.md and docs/DEVIATIONS.md);
 # * `ctm`: computed torque on the nominal model, `anfc.CtmGains()`.
 #
@@ -92,8 +92,8 @@ pd.DataFrame(
 
 # %%
 controllers = {
-    "anfc": ("anfc", anfc.Gains.working()),
-    "anfc_paper": ("anfc", anfc.Gains.paper()),
+    "anfc": ("anfc", anfc.AnfcGains.working()),
+    "anfc_paper": ("anfc", anfc.AnfcGains.paper()),
     "ctm": ("ctm", anfc.CtmGains()),
 }
 key = jax.random.PRNGKey(SEED)
@@ -184,7 +184,7 @@ plt.show()
 # %% [markdown]
 # ### The printed gains
 #
-# With `Gains.paper()` the force channel barely acts (its error is in metres against a
+# With `AnfcGains.paper()` the force channel barely acts (its error is in metres against a
 # 10 kN/m surface), the friction adaptation runs away, and some cases diverge: their curves
 # stop where the rollout was flagged and frozen. This is a finding of the reproduction, not a
 # bug to hide; docs/DEVIATIONS.md lists every change the working preset makes.
@@ -198,7 +198,7 @@ paper_rows[["RMS pos (mm)", "RMS force (N)", "diverged", "diverged at (s)"]]
 #
 # `anfc.simulate` is jit-compiled and cached on its *static* arguments: the controller, the
 # number of steps (`duration / dt`), the integrator, `record`, and whether the scenario has
-# noise at all. Every number inside the `Scenario` and the `Gains` is a traced value, so any
+# noise at all. Every number inside the `Scenario` and the `AnfcGains` is a traced value, so any
 # new value reuses the compiled code. Edit `changes` below and re-run the cell: only the first
 # run compiles; later runs take about a second on a laptop CPU at the full 10 s.
 # (Changing `duration`, `dt`, the controller or turning noise on or off compiles once more.)
@@ -207,7 +207,7 @@ paper_rows[["RMS pos (mm)", "RMS force (N)", "diverged", "diverged at (s)"]]
 base = dataclasses.replace(anfc.paper_scenario(DETAIL_CASE), change_time=CHANGE_TIME)
 
 
-def run(sc: anfc.Scenario, gains: anfc.Gains | None = None) -> tuple[anfc.Trajectory, float]:
+def run(sc: anfc.Scenario, gains: anfc.AnfcGains | None = None) -> tuple[anfc.Trajectory, float]:
     """One rollout of the working ANFC (or `gains`); returns it and its wall time (s)."""
     t0 = time.perf_counter()
     traj = anfc.simulate(sc, gains=gains, dt=DT, duration=DURATION, transient=TRANSIENT)

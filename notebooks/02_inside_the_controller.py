@@ -49,9 +49,10 @@ import numpy as np
 import pandas as pd
 
 import anfc_jax as anfc
-from anfc_jax import fuzzy, plots
+from anfc_jax import plots
+from anfc_jax.controllers import fuzzy
 
-gains = anfc.Gains.working()
+gains = anfc.AnfcGains.working()
 mf = gains.memberships
 CHANNELS = ("x1", "x2", "delta (force)")
 S_SETS, NORM_SETS = ("N", "Z", "P"), ("P", "PM", "PB")

@@ -261,7 +261,7 @@ loaded = load_gains(OUT / "tuned_gains.json")
 case = dataclasses.replace(anfc.paper_scenario("mass"), change_time=1.0 if SMALL else 5.0)
 duration, window = (2.0, 0.5) if SMALL else (10.0, 2.0)
 rows = {}
-for label, gains in {"working": anfc.Gains.working(), "tuned": loaded}.items():
+for label, gains in {"working": anfc.AnfcGains.working(), "tuned": loaded}.items():
     r = anfc.simulate(case, gains=gains, duration=duration, transient=window)
     rows[label] = {
         "RMS pos (mm)": 1e3 * float(r.metrics["rms_position_error"]),

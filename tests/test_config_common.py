@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from anfc_jax import cli
-from anfc_jax.controllers import CtmGains, Gains
+from anfc_jax.controllers import AnfcGains, CtmGains
 from anfc_jax.experiment import apply_overrides, parse_override, resolve_gains, set_fields
 from anfc_jax.falsify.config import load_config as load_falsify
 from anfc_jax.gains_io import gains_to_dict, save_gains
@@ -194,12 +194,12 @@ def test_tune_manifest_holds_only_the_new_range(tmp_path, monkeypatch):
 
 def test_gains_are_a_preset_or_a_file_beside_the_config_then_in_the_cwd(tmp_path, monkeypatch):
     gains, path = resolve_gains("k", "anfc", "paper", tmp_path)
-    assert path is None and gains_to_dict(gains) == gains_to_dict(Gains.paper())
+    assert path is None and gains_to_dict(gains) == gains_to_dict(AnfcGains.paper())
     cfg_dir, cwd = tmp_path / "cfg", tmp_path / "cwd"
     cfg_dir.mkdir(), cwd.mkdir()
-    save_gains(Gains.paper(), cfg_dir / "g.json")
-    save_gains(Gains.working(), cwd / "g.json")
-    save_gains(Gains.working(), cwd / "only_here.json")
+    save_gains(AnfcGains.paper(), cfg_dir / "g.json")
+    save_gains(AnfcGains.working(), cwd / "g.json")
+    save_gains(AnfcGains.working(), cwd / "only_here.json")
     monkeypatch.chdir(cwd)
     assert resolve_gains("k", "anfc", "g.json", cfg_dir)[1] == str((cfg_dir / "g.json").resolve())
     assert resolve_gains("k", "anfc", "only_here.json", cfg_dir)[1] == str(cwd / "only_here.json")

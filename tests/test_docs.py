@@ -111,10 +111,10 @@ def test_reference_resolution():
     assert r("anfc_jax.sim.rollout", "anfc_jax.metrics") == (True, True)
     assert r("sim.RUNAWAY", "anfc_jax.metrics") == (True, True)  # sibling module
     assert r("controllers.anfc.step", "anfc_jax.sim") == (True, True)
-    assert r("Gains.working()", "anfc_jax.sim") == (True, True)  # a name of the module
+    assert r("AnfcGains.working()", "anfc_jax.sim") == (True, True)  # a name of the module
     assert r("sim.no_such_thing", "anfc_jax.metrics") == (True, False)
     assert r("anfc_jax.sim.simulate_batches", "anfc_jax.plots") == (True, False)
-    assert r("Gains.workin()", "anfc_jax.sim") == (True, False)
+    assert r("AnfcGains.workin()", "anfc_jax.sim") == (True, False)
     assert r("lax.scan", "anfc_jax.sim") == (False, True)  # not ours: not checked
 
 

@@ -45,7 +45,7 @@ from anfc_jax import xla_flags
 sc = anfc.paper_scenario("mass")
 sc = dataclasses.replace(sc, change_time=0.03)
 def loss(k1):
-    g = dataclasses.replace(anfc.Gains.working(), K=jnp.stack([k1, 100.0, 200.0]))
+    g = dataclasses.replace(anfc.AnfcGains.working(), K=jnp.stack([k1, 100.0, 200.0]))
     r = anfc.simulate(sc, gains=g, duration=0.06, dtype="float64", record=False)
     return r.metrics["rms_force_error"]
 k = jnp.float64(100.0)

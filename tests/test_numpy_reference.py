@@ -54,7 +54,8 @@ draw = jax.jit(jax.vmap(lambda i: jnp.stack(anfc.noise.sensor_noise(key, i, jnp.
 out["noise"] = np.asarray(draw(jnp.arange(steps)))
 # the parameters exactly as JAX used them (built under 64-bit JAX, so not rounded to float32)
 out.update({{"p/" + k: v for k, v in npr.scenario_arrays(cases).items()}})
-out.update({{"anfc_gains/" + k: v for k, v in npr.anfc_gains_arrays(anfc.Gains.working()).items()}})
+g = anfc.AnfcGains.working()
+out.update({{"anfc_gains/" + k: v for k, v in npr.anfc_gains_arrays(g).items()}})
 out.update({{"ctm_gains/" + k: v for k, v in npr.ctm_gains_arrays(anfc.CtmGains()).items()}})
 np.savez(sys.argv[1], **out)
 """
@@ -142,7 +143,7 @@ def test_time_loop_allocates_no_arrays(monkeypatch, controller, integrator):
     cases = [anfc.paper_scenario(c) for c in anfc.PAPER_CASES]
     p = {k: np.tile(v, (B // len(cases) + 1,) + (1,) * (v.ndim - 1))[:B]
          for k, v in npr.scenario_arrays(cases, dtype).items()}  # fmt: skip
-    gains = (npr.anfc_gains_arrays(anfc.Gains.working(), dtype) if controller == "anfc"
+    gains = (npr.anfc_gains_arrays(anfc.AnfcGains.working(), dtype) if controller == "anfc"
              else npr.ctm_gains_arrays(anfc.CtmGains(), dtype))  # fmt: skip
     noise = np.random.default_rng(0).standard_normal((n_steps, 4))
     calls, seen = [0], {}

@@ -245,10 +245,10 @@ def test_bad_surface_fields_raise_value_error_naming_the_field(make, field):
 def test_a_controller_without_a_surface_frame_is_refused_before_tracing():
     from anfc_jax.controllers import ANFC, ControllerKind
 
-    user = ControllerKind(name="user_anfc", gains_cls=anfc.Gains, presets={"d": anfc.Gains},
+    user = ControllerKind(name="user_anfc", gains_cls=anfc.AnfcGains, presets={"d": anfc.AnfcGains},
                           controller=ANFC.controller)  # fmt: skip
     with pytest.raises(ValueError, match="does not support a non-flat surface") as err:
-        anfc.simulate(surface_scenario("wavy"), user, gains=anfc.Gains(), duration=0.01)
+        anfc.simulate(surface_scenario("wavy"), user, gains=anfc.AnfcGains(), duration=0.01)
     assert "allowed" in str(err.value) and "anfc" in str(err.value)
 
 

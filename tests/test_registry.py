@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from anfc_jax.controllers import CtmGains, Gains, registry
+from anfc_jax.controllers import AnfcGains, CtmGains, registry
 from anfc_jax.gains_io import gains_from_dict, save_gains
 from anfc_jax.study import controller_labels
 
@@ -34,8 +34,8 @@ def test_unknown_names_raise_naming_the_allowed_ones():
         registry.get("ctm").preset("fast")
     with pytest.raises(ValueError, match="not the gains class"):
         registry.kind_of(object())
-    with pytest.raises(ValueError, match="must be CtmGains, got Gains"):
-        registry.check_gains("ctm", Gains.working())
+    with pytest.raises(ValueError, match="must be CtmGains, got AnfcGains"):
+        registry.check_gains("ctm", AnfcGains.working())
     with pytest.raises(ValueError, match="gains.controller = 'nope' is unknown"):
         gains_from_dict({"controller": "nope"})
 

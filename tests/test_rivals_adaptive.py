@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from anfc_jax import arm, regressor
-from anfc_jax.controllers import ImpedanceGains, SlotineLiGains, registry
+from anfc_jax import arm
+from anfc_jax.controllers import ImpedanceGains, SlotineLiGains, registry, regressor
 from anfc_jax.controllers.slotine_li import adaptive_law
 from anfc_jax.gains_io import gains_from_dict, gains_to_dict
 from anfc_jax.scenario import PAPER_CASES, paper_scenario, stack_scenarios
@@ -159,7 +159,8 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import numpy as np
-from anfc_jax import arm as A, regressor as R
+from anfc_jax import arm as A
+from anfc_jax.controllers import regressor as R
 from anfc_jax._pytree import cast_floats
 from anfc_jax.controllers import registry
 from anfc_jax.scenario import paper_scenario, stack_scenarios

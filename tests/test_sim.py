@@ -11,7 +11,7 @@ import pytest
 from tolerances import assert_metrics_close
 
 import anfc_jax as anfc
-from anfc_jax import fuzzy
+from anfc_jax.controllers import fuzzy
 
 SHORT = dict(duration=0.6, transient=0.2)
 
@@ -139,7 +139,7 @@ def test_lyapunov_terms(paper_runs):
         # M_x from float32 q recovered by inverse kinematics: 2e-3 relative, 1 uJ the floor
         np.testing.assert_allclose(float(r["V_s"][i, k]), V, rtol=2e-3, atol=1e-6, err_msg=k)
     s_all = np.asarray(r["s"], np.float64)
-    sKs = -np.sum(np.asarray(anfc.Gains.working().K, np.float64) * s_all**2, axis=-1)
+    sKs = -np.sum(np.asarray(anfc.AnfcGains.working().K, np.float64) * s_all**2, axis=-1)
     # float32 products of s ~ 1e-3 m/s: relative rounding, 1e-9 W is zero for this plant
     # the in-scan sKs and the recorded s are two float32 computations of the same s: fusion
     # off rounds them apart by up to 3e-5 relative (measured); a wrong formula is off by far more
@@ -155,7 +155,7 @@ def test_lyapunov_terms(paper_runs):
 
 def test_adaptation_follows_eq_46_with_the_exact_plant():
     """No change, no noise, no leakage: w(t+dt) - w(t) = dt Gamma s eta, rule by rule."""
-    g = dataclasses.replace(anfc.Gains.working(), leak_w=jnp.zeros(3), leak_theta=jnp.zeros(2))
+    g = dataclasses.replace(anfc.AnfcGains.working(), leak_w=jnp.zeros(3), leak_theta=jnp.zeros(2))
     r = anfc.simulate(anfc.paper_scenario("nominal"), gains=g, **SHORT)
     dt = 1e-3
     dw = np.asarray(r.extras["w"][1:] - r.extras["w"][:-1])
@@ -187,27 +187,28 @@ def test_gradient_with_respect_to_gains():
         return m["rms_position_error"] ** 2 + 1e-4 * m["rms_force_error"] ** 2
 
     vg = jax.jit(jax.value_and_grad(loss))
-    value, grads = vg(anfc.Gains.working())
+    value, grads = vg(anfc.AnfcGains.working())
     # checkpointed segments (of checkpointed steps, "nested") recompute the same forward
     # pass: same value, same gradient
     for remat in ("segment", "nested"):
         value_seg, grads_seg = jax.jit(jax.value_and_grad(lambda g, r=remat: loss(g, r)))(
-            anfc.Gains.working()
+            anfc.AnfcGains.working()
         )
         assert float(value_seg) == pytest.approx(float(value), rel=1e-6)
         leaves_seg = jax.tree_util.tree_leaves(grads_seg)
         for a, b in zip(leaves_seg, jax.tree_util.tree_leaves(grads), strict=True):
             b = np.asarray(b)  # float32 rounding: relative to each leaf's largest entry
             np.testing.assert_allclose(np.asarray(a), b, rtol=1e-3, atol=1e-4 * np.abs(b).max())
-    assert isinstance(grads, anfc.Gains)
+    assert isinstance(grads, anfc.AnfcGains)
     leaves = jax.tree_util.tree_leaves(grads)
     assert all(np.all(np.isfinite(np.asarray(v))) for v in leaves)
     assert float(jnp.abs(grads.Lambda).max()) > 0
     # and the gradient points downhill: a small step against it lowers the loss
     step = jax.tree_util.tree_map(
-        lambda p, d: p - 1e-2 * p * jnp.sign(d), anfc.Gains.working(), grads
+        lambda p, d: p - 1e-2 * p * jnp.sign(d), anfc.AnfcGains.working(), grads
     )
-    step = dataclasses.replace(step, w0=anfc.Gains.working().w0, theta0=anfc.Gains.working().theta0)
+    working = anfc.AnfcGains.working()
+    step = dataclasses.replace(step, w0=working.w0, theta0=working.theta0)
     assert float(vg(step)[0]) < float(value)
 
 
@@ -224,13 +225,13 @@ def test_gradient_with_respect_to_gains():
         (lambda: anfc.Scenario(radius=0.1), "Scenario.radius"),
         (lambda: anfc.Scenario(mass_factor=0.0), "Scenario.mass_factor"),
         (lambda: anfc.Scenario(force=float("nan")), "Scenario.force"),
-        (lambda: anfc.Gains(K=(1.0, -1.0, 1.0)), "Gains.K"),
+        (lambda: anfc.AnfcGains(K=(1.0, -1.0, 1.0)), "AnfcGains.K"),
         (lambda: anfc.paper_scenario("bogus"), "scenario name"),
         (lambda: anfc.simulate(anfc.Scenario(), controller="pid"), "controller"),
         (lambda: anfc.simulate(anfc.Scenario(), dt=0.0), "dt"),
         (lambda: anfc.simulate(anfc.Scenario(), dt=1e-3, duration=1e-4), "duration"),
         (lambda: anfc.simulate(anfc.Scenario(), integrator="euler"), "integrator"),
-        (lambda: anfc.simulate(anfc.Scenario(), controller="ctm", gains=anfc.Gains()), "gains"),
+        (lambda: anfc.simulate(anfc.Scenario(), controller="ctm", gains=anfc.AnfcGains()), "gains"),
     ],
 )
 def test_bad_input_raises_value_error_naming_the_field(make, field):
@@ -245,15 +246,15 @@ def test_a_registered_controller_runs_through_the_generic_path():
     from anfc_jax.controllers import ANFC, ControllerKind
     from anfc_jax.sim import LoopSpec, rollout
 
-    plain = ControllerKind(name="anfc_plain", gains_cls=anfc.Gains, presets={"d": anfc.Gains},
-                           controller=ANFC.controller)  # fmt: skip
+    plain = ControllerKind(name="anfc_plain", gains_cls=anfc.AnfcGains,
+                           presets={"d": anfc.AnfcGains}, controller=ANFC.controller)  # fmt: skip
     assert not plain.elementwise and ANFC.elementwise
     batch = anfc.stack_scenarios([anfc.paper_scenario(c) for c in ("nominal", "mass")])
     batch = dataclasses.replace(batch, change_time=jnp.asarray([0.1, 0.1]))
 
     def run(controller):
         m, rec = jax.jit(
-            lambda sc: rollout(sc, anfc.Gains.working(), jax.random.PRNGKey(0), 1e-3, 0.05,
+            lambda sc: rollout(sc, anfc.AnfcGains.working(), jax.random.PRNGKey(0), 1e-3, 0.05,
                                LoopSpec(controller, 250, record=True))
         )(batch)  # fmt: skip
         return m, rec

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import anfc_jax as anfc
-from anfc_jax import fuzzy
+from anfc_jax.controllers import fuzzy
 from anfc_jax.surface import stribeck_coefficient
 
 SURF = anfc.SurfaceParams()

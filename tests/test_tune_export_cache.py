@@ -31,7 +31,7 @@ import pytest
 
 from anfc_jax import batching, export_cache
 from anfc_jax._pytree import cast_floats
-from anfc_jax.controllers import Gains
+from anfc_jax.controllers import AnfcGains
 from anfc_jax.tune.config import load_config
 from anfc_jax.tune.loss import GradSpec, SimSpec, batch_value_and_grad
 from anfc_jax.tune.params import ParamSpace, ParamSpec
@@ -48,7 +48,7 @@ def problem() -> tuple[tuple, dict]:
     sim = SimSpec(cfg["controller"], cfg["dt"], 50, 0.01, cfg["integrator"], train.noisy)
     grad = GradSpec(mode="reverse", remat="nested", segment_steps=10, plant_clip=3.0)
     loss = dataclasses.replace(cfg.loss, smooth_width=0.005)
-    start = Gains.working()
+    start = AnfcGains.working()
     u = jnp.asarray(cfg.space.from_gains(start), jnp.float32)
     base = cast_floats(start, jnp.float32)
     return (u, base, train.scenarios, train.keys), dict(space=cfg.space, loss=loss, sim=sim,

@@ -26,14 +26,14 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import numpy as np
 from anfc_jax._pytree import cast_floats
-from anfc_jax.controllers import Gains
+from anfc_jax.controllers import AnfcGains
 from anfc_jax.scenario import paper_scenario, stack_scenarios
 from anfc_jax.tune.config import load_config
 from anfc_jax.tune.loss import GradSpec, SimSpec, batch_value_and_grad
 
 cfg = load_config(sys.argv[1])
 f64 = jnp.float64
-gains = cast_floats(Gains.working(), f64)
+gains = cast_floats(AnfcGains.working(), f64)
 sc = cast_floats(stack_scenarios([
     paper_scenario("nominal"), dataclasses.replace(paper_scenario("mass"), change_time=0.15),
 ]), f64)

@@ -18,7 +18,7 @@ import pytest
 from matplotlib.image import imread
 
 from anfc_jax.cli import main
-from anfc_jax.controllers import Gains
+from anfc_jax.controllers import AnfcGains
 from anfc_jax.gains_io import load_gains
 from anfc_jax.plots import file_subplots
 from anfc_jax.scenario import PAPER_CASES
@@ -70,7 +70,7 @@ def test_cli_writes_gains_tables_and_figures(cli_run, cfg):
     rc, out = cli_run
     assert rc == 0
     tuned = load_gains(out / "tuned_gains.json")
-    assert isinstance(tuned, Gains)
+    assert isinstance(tuned, AnfcGains)
     # the written gains are the best validated parameters the loop ended with
     with np.load(out / "checkpoint.npz") as z:
         best = cfg.space.to_gains(jnp.asarray(z["u"]), cfg.start_gains)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from anfc_jax._pytree import cast_floats
-from anfc_jax.controllers import Gains
+from anfc_jax.controllers import AnfcGains
 from anfc_jax.scenario import PAPER_CASES
 from anfc_jax.tune.config import load_config
 from anfc_jax.tune.evaluate import batch_metrics
@@ -56,7 +56,7 @@ def test_training_loss_is_the_simulators_cost(cfg, setup):
     """The checkpointed closed loop is sim.rollout's model: same per-plant cost."""
     batch, sim, kw = setup
     assert cfg.loss.smooth_width == 0  # so that training runs the exact model
-    u, base = _at(cfg, Gains.working())
+    u, base = _at(cfg, AnfcGains.working())
     _, _, info = batch_value_and_grad(u, base, batch.scenarios, batch.keys, **kw)
     m = batch_metrics(cfg.space.to_gains(u, base), batch.scenarios, batch.keys, sim=sim)
     np.testing.assert_allclose(info["losses"], tracking_cost(m, cfg.loss), rtol=2e-4)
@@ -67,7 +67,7 @@ def test_forward_mode_gradient_matches_finite_differences(cfg, setup):
     """float32 check of the forward mode (the float64 check of reverse mode is its own file)."""
     batch, _, kw = setup
     assert cfg.grad.mode == "forward" and cfg.grad.plant_clip == 0
-    u, base = _at(cfg, Gains.working())
+    u, base = _at(cfg, AnfcGains.working())
 
     def loss(v):
         return float(batch_value_and_grad(v, base, batch.scenarios, batch.keys, **kw)[0])
@@ -119,7 +119,7 @@ def test_diverging_plant_is_contained(cfg, setup):
 
 
 def test_smooth_twin_widens_only_the_boundary_layer():
-    g = smooth_twin(Gains.paper(), 0.005)
+    g = smooth_twin(AnfcGains.paper(), 0.005)
     np.testing.assert_allclose(g.boundary_layer, [0.005] * 3)
-    np.testing.assert_array_equal(g.K, Gains.paper().K)
-    np.testing.assert_array_equal(smooth_twin(Gains.paper(), 0.0).boundary_layer, [0.0] * 3)
+    np.testing.assert_array_equal(g.K, AnfcGains.paper().K)
+    np.testing.assert_array_equal(smooth_twin(AnfcGains.paper(), 0.0).boundary_layer, [0.0] * 3)

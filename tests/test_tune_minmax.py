@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-from anfc_jax.controllers import Gains
+from anfc_jax.controllers import AnfcGains
 from anfc_jax.falsify.evaluate import Evaluator
 from anfc_jax.falsify.objective import Spec
 from anfc_jax.gains_io import save_gains
@@ -56,7 +56,7 @@ def _config(start: str, objective: str, **minmax):
 
 @pytest.fixture(scope="module")
 def start_file(tmp_path_factory):
-    g = Gains.working()
+    g = AnfcGains.working()
     path = tmp_path_factory.mktemp("minmax") / "start.json"
     save_gains(dataclasses.replace(g, K=np.array([200.0, 200.0, 500.0], np.float32)), path)
     return str(path)
@@ -219,13 +219,14 @@ def test_the_union_loss_masks_empty_pool_slots(runs):
 
 
 def test_the_robust_preset_passes_the_paper_claims_thresholds(paper_batch, paper_runs):
-    """Gains.robust() (shipped from benchmarks/tune_minmax.py) keeps the paper cases within
+    """AnfcGains.robust() (shipped from benchmarks/tune_minmax.py) keeps the paper cases within
     tests/test_paper_claims.py's thresholds, and is a registered ANFC preset."""
     import anfc_jax as anfc
     from anfc_jax.controllers import registry
 
     assert "robust" in registry.get("anfc").presets
-    r = anfc.simulate_batch(paper_batch, "anfc", gains=Gains.robust(), key=jax.random.PRNGKey(0))
+    key = jax.random.PRNGKey(0)
+    r = anfc.simulate_batch(paper_batch, "anfc", gains=AnfcGains.robust(), key=key)
     m = {k: np.asarray(v) for k, v in r.metrics.items()}
     for i, case in enumerate(anfc.PAPER_CASES):
         assert not m["diverged"][i], case

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from anfc_jax.controllers import CtmGains, Gains
+from anfc_jax.controllers import AnfcGains, CtmGains
 from anfc_jax.tune.config import apply_overrides, build_config, load_config
 from anfc_jax.tune.loop import apply_update, make_optimizer
 from anfc_jax.tune.loss import GradSpec, LossSpec, batch_weights
@@ -27,7 +27,7 @@ TABLE = {
 
 @pytest.fixture(scope="module")
 def space() -> ParamSpace:
-    return ParamSpace.build(TABLE, Gains.paper())
+    return ParamSpace.build(TABLE, AnfcGains.paper())
 
 
 def test_transform_respects_bounds_for_any_u(space):
@@ -47,7 +47,7 @@ def test_transform_respects_bounds_for_any_u(space):
 
 
 def test_round_trip_and_zero_bound_reachable(space):
-    g0 = Gains.paper()
+    g0 = AnfcGains.paper()
     u = space.from_gains(g0)
     g = space.to_gains(u, g0)
     np.testing.assert_allclose(g.K, g0.K, rtol=1e-5)
@@ -61,7 +61,7 @@ def test_projected_step_stays_in_box(space):
     """A huge gradient step through the optimiser and projection stays inside the bounds."""
     cfg = load_config(SMOKE)
     opt = make_optimizer(cfg, cfg.stages[0])
-    u = space.from_gains(Gains.paper())
+    u = space.from_gains(AnfcGains.paper())
     state = opt.init(u)
     for sign in (1.0, -1.0):
         for _ in range(30):
@@ -74,7 +74,7 @@ def test_projected_step_stays_in_box(space):
 def test_non_finite_step_is_skipped_and_reported(space):
     cfg = load_config(SMOKE)
     opt = make_optimizer(cfg, cfg.stages[0])
-    u = space.from_gains(Gains.paper())
+    u = space.from_gains(AnfcGains.paper())
     state = opt.init(u)
     g = jnp.ones_like(u).at[3].set(jnp.nan)
     u1, state, skipped = apply_update(opt, space.project, u, state, g)
@@ -93,14 +93,14 @@ def test_non_finite_step_is_skipped_and_reported(space):
         ({"K": {"lo": 0.0, "hi": 2.0}}, "params.K.lo = 0 is out of range"),
         ({"K": {"lo": 1.0}}, "params.K.hi is missing"),
         ({"K": {"lo": 100.0, "hi": 200.0}}, "params.K: start value"),
-        ({"K": {"transform": "linear", "lo": -5.0, "hi": 100.0}}, "Gains.K"),
+        ({"K": {"transform": "linear", "lo": -5.0, "hi": 100.0}}, "AnfcGains.K"),
         ({"K": {"lo": 1.0, "hi": 100.0, "scale": 2}}, "params.K.scale is unknown"),
         ({}, "at least one"),
     ],
 )
 def test_bad_params_table_is_refused(table, match):
     with pytest.raises(ValueError, match=match):
-        ParamSpace.build(table, Gains.paper())
+        ParamSpace.build(table, AnfcGains.paper())
 
 
 def test_ctm_gains_are_tunable():

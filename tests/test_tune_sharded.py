@@ -27,7 +27,7 @@ import pytest
 
 from anfc_jax import batching
 from anfc_jax._pytree import cast_floats
-from anfc_jax.controllers import Gains
+from anfc_jax.controllers import AnfcGains
 from anfc_jax.tune import loss as tune_loss
 from anfc_jax.tune.config import load_config
 from anfc_jax.tune.loss import GradSpec, SimSpec, batch_value_and_grad
@@ -50,7 +50,7 @@ def problem():
     sim = SimSpec(cfg["controller"], cfg["dt"], 200, 0.05, cfg["integrator"], train.noisy)
     grad = GradSpec(mode="reverse", remat="segment", segment_steps=50, plant_clip=3.0)
     loss = dataclasses.replace(cfg.loss, smooth_width=0.005)
-    start = Gains.working()  # well-behaved on these plants (the paper's gains nearly diverge)
+    start = AnfcGains.working()  # well-behaved on these plants (the paper's gains nearly diverge)
     u = cfg.space.from_gains(start)
     base = cast_floats(start, jnp.float32)
     kw = dict(space=cfg.space, loss=loss, sim=sim, grad=grad)

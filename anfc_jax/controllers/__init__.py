@@ -13,7 +13,7 @@ from anfc_jax.controllers import impedance as _impedance
 from anfc_jax.controllers import pid_force as _pid_force
 from anfc_jax.controllers import registry
 from anfc_jax.controllers import slotine_li as _slotine_li
-from anfc_jax.controllers.anfc import ANFC, AnfcState, Gains, Memberships, StiffnessEstimator
+from anfc_jax.controllers.anfc import ANFC, AnfcGains, AnfcState, Memberships, StiffnessEstimator
 from anfc_jax.controllers.base import (
     Command,
     Controller,
@@ -47,7 +47,7 @@ __all__ = [
     "ControllerKind",
     "CtmGains",
     "CtmIGains",
-    "Gains",
+    "AnfcGains",
     "IMPEDANCE",
     "ImpedanceGains",
     "Measurement",

@@ -24,13 +24,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax import fuzzy
 from anfc_jax._pytree import (
     as_array_fields,
     broadcast_channels,
     pytree_dataclass,
 )
 from anfc_jax.arm import ArmParams, jacobian_transpose_apply, smooth_sign
+from anfc_jax.controllers import fuzzy
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, StepContext
 from anfc_jax.controllers.registry import ControllerKind
 from anfc_jax.surface import stiffness_estimate
@@ -104,7 +104,7 @@ def _ramp_weights() -> np.ndarray:
 
 
 @pytree_dataclass
-class Gains:
+class AnfcGains:
     """ANFC gains (all diagonal matrices stored as their diagonals).
 
     Attributes:
@@ -145,14 +145,14 @@ class Gains:
         if self.estimator is None:
             object.__setattr__(self, "estimator", StiffnessEstimator())
         as_array_fields(self)
-        broadcast_channels(self, "Gains", PER_CHANNEL)  # a number is the same on every channel
+        broadcast_channels(self, "AnfcGains", PER_CHANNEL)  # a number is the same on every channel
         for name in ("K", "Lambda", "Gamma", "Phi", "Q", "boundary_layer"):
-            check_range("Gains", name, getattr(self, name), 0.0, 1e9)
+            check_range("AnfcGains", name, getattr(self, name), 0.0, 1e9)
         for name in ("leak_w", "leak_theta"):
-            check_range("Gains", name, getattr(self, name), 0.0, 1e6)
+            check_range("AnfcGains", name, getattr(self, name), 0.0, 1e6)
 
     @classmethod
-    def paper(cls) -> Gains:
+    def paper(cls) -> AnfcGains:
         """The printed gains of sec. 6, read literally (they do not work: see the README)."""
         return cls(
             K=(30.0, 30.0, 30.0),
@@ -167,7 +167,7 @@ class Gains:
         )
 
     @classmethod
-    def working(cls) -> Gains:
+    def working(cls) -> AnfcGains:
         """The working preset: every deviation from `paper()` is listed in docs/DEVIATIONS.md."""
         return cls(
             memberships=Memberships(
@@ -178,7 +178,7 @@ class Gains:
         )
 
     @classmethod
-    def robust(cls) -> Gains:
+    def robust(cls) -> AnfcGains:
         """The min-max tuned preset: `working()` tuned against the worst case of the
         robustness_100k box by `anfc tune sweeps/tune_minmax.toml` (30 Adam steps, 3 s horizon,
         32 random plants plus a pool of 8 adversarial ones from a worst-case search every 3
@@ -222,7 +222,7 @@ class AnfcState(NamedTuple):
     k_hat: Array
 
 
-def init(model: ArmParams, gains: Gains) -> AnfcState:
+def init(model: ArmParams, gains: AnfcGains) -> AnfcState:
     """Initial ANFC state: w(0), theta(0), k_hat(0). The ANFC uses no model: only the link
     lengths of the nominal arm the loop passes each step, for the Jacobian."""
     w0, th0 = jnp.asarray(gains.w0), jnp.asarray(gains.theta0)
@@ -256,7 +256,7 @@ class Prepared(NamedTuple):
     alpha: Array  # dt / (time_constant + dt)
 
 
-def prepare(gains: Gains, dt: Array) -> Prepared:
+def prepare(gains: AnfcGains, dt: Array) -> Prepared:
     """The `Prepared` constants of `gains` at time step dt (s)."""
     mf = gains.memberships
     return Prepared(
@@ -268,7 +268,7 @@ def prepare(gains: Gains, dt: Array) -> Prepared:
 
 
 def step(
-    flat: AnfcState, meas: Measurement, ref: Reference, gains: Gains, ctx: StepContext
+    flat: AnfcState, meas: Measurement, ref: Reference, gains: AnfcGains, ctx: StepContext
 ) -> tuple[Command, AnfcState]:
     """One control period: stiffness estimate, sliding vector, fuzzy control, adaptation.
     Records "s" (m/s, hybrid coordinates), "k_hat" (N/m), "f_s_hat" (N, x1 and x2), the
@@ -372,8 +372,8 @@ def step(
 
 ANFC = ControllerKind(
     name="anfc",
-    gains_cls=Gains,
-    presets={"working": Gains.working, "paper": Gains.paper, "robust": Gains.robust},
+    gains_cls=AnfcGains,
+    presets={"working": AnfcGains.working, "paper": AnfcGains.paper, "robust": AnfcGains.robust},
     controller=Controller(init=init, step=step, prepare=prepare),
     elementwise=True,
     knows="none",

@@ -2,8 +2,8 @@
 
 Slotine & Li, "On the adaptive control of robot manipulators", IJRR 6(3), 1987; Applied
 Nonlinear Control, 1991, sec. 9.2. The arm's dynamics are linear in 12 parameters,
-M(q) u + C(q, qd) v + G(q) + D(qd) = Y(q, qd, v, u) a (`anfc_jax.regressor`); the controller
-knows Y (the structure), not a: its estimate a_hat starts from the nominal model's a.
+M(q) u + C(q, qd) v + G(q) + D(qd) = Y(q, qd, v, u) a (`anfc_jax.controllers.regressor`); the
+controller knows Y (the structure), not a: its estimate a_hat starts from the nominal model's a.
 
 Reference velocity, from the task space (x1, x2 position; x3 force, in the ANFC's hybrid units):
   e_i = x_i - x_di (i = 1, 2),   e_f = (f_meas - f_d) / k_nominal (m),   I' = e_f, |I| <= i_max,
@@ -51,7 +51,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from anfc_jax import regressor
 from anfc_jax._pytree import as_array_fields, pytree_dataclass
 from anfc_jax.arm import (
     ArmParams,
@@ -60,6 +59,7 @@ from anfc_jax.arm import (
     jacobian_inverse_apply,
     jacobian_transpose_apply,
 )
+from anfc_jax.controllers import regressor
 from anfc_jax.controllers.base import Command, Controller, Measurement, Reference, StepContext
 from anfc_jax.controllers.registry import ControllerKind
 from anfc_jax.validate import check_range
@@ -80,7 +80,7 @@ class SlotineLiGains:
         channel's proportional rate (per m of hybrid force error (f - f_d) / k_nominal).
       Lambda_i: the force channel's integral gain (1/s^2).
       K: Cartesian gains on s_x = xdot - xd_r (N s/m), per channel (K_D = J^T diag(K) J).
-      Gamma: adaptation gains, one per parameter of `anfc_jax.regressor.PARAM_NAMES`, in
+      Gamma: adaptation gains, one per parameter of `anfc_jax.controllers.regressor.PARAM_NAMES`, in
         a_j' = -Gamma_j (Y^T s_q)_j (unit: that of a_j^2 / J, since Y_j a_j . s_q is a power).
       box_lo, box_hi: projection box of a_hat, as factors of the nominal parameters.
       i_max: anti-windup bound of the force integral I (m s).

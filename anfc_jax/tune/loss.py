@@ -39,7 +39,7 @@ import jax.numpy as jnp
 
 from anfc_jax import export_cache
 from anfc_jax.batching import map_members, replicate
-from anfc_jax.controllers import ControllerKind, Gains, resolve
+from anfc_jax.controllers import AnfcGains, ControllerKind, resolve
 from anfc_jax.loop import RUNAWAY_MEASURE
 from anfc_jax.scenario import Scenario
 from anfc_jax.tune.closed_loop import LOSS_TERMS, REMATS, closed_loop_metrics
@@ -182,7 +182,7 @@ def _check(
 
 def smooth_twin(gains: Any, width: float) -> Any:
     """The gains the training model runs: the sgn(s) boundary layer widened by `width` (m/s)."""
-    if not isinstance(gains, Gains) or width == 0:
+    if not isinstance(gains, AnfcGains) or width == 0:
         return gains
     return dataclasses.replace(gains, boundary_layer=gains.boundary_layer + width)
 

@@ -19,7 +19,7 @@ import numpy as np
 
 import anfc_jax
 from anfc_jax import run_dir
-from anfc_jax.controllers import Gains
+from anfc_jax.controllers import AnfcGains
 from anfc_jax.gains_io import save_gains
 from anfc_jax.jsonio import dump_json
 from anfc_jax.tune.config import TuneConfig, load_config
@@ -87,12 +87,12 @@ def run_tuning(
     if evaluate:
         sets: dict[str, Any] = {}
         if cfg["controller"] == "anfc":
-            sets["paper"] = Gains.paper()
+            sets["paper"] = AnfcGains.paper()
         if cfg["start"] != "paper":
             sets["start"] = cfg.start_gains
         sets["tuned"] = tuned
         if cfg["controller"] == "anfc":
-            sets["working"] = Gains.working()
+            sets["working"] = AnfcGains.working()
         rows, paper = evaluate_run(cfg, sets, out, quiet=quiet)
         result["evaluation"], result["paper_cases"] = rows, paper
     return result

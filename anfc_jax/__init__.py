@@ -46,11 +46,12 @@ from anfc_jax.controllers import (
     register,
     resolve,
 )
+from anfc_jax.loop import rollout
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.paths import ForceProfile, PathSpec
 from anfc_jax.scenario import PAPER_CASES, Scenario, paper_scenario, stack_scenarios
 from anfc_jax.sensors import SensorModel
-from anfc_jax.sim import Trajectory, rollout, simulate, simulate_batch
+from anfc_jax.sim import Trajectory, simulate, simulate_batch
 from anfc_jax.surface import SurfaceParams, normal_force, stiffness_estimate, stribeck_friction
 
 __version__ = "0.1.0"

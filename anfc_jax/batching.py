@@ -1,7 +1,7 @@
 """Running a stacked batch fast: tile by tile on CPU, spread over every local device.
 
 A stacked `Scenario` (a leading batch axis on every field) runs natively batched in
-`anfc_jax.sim.rollout`; these helpers decide how much of it runs at once (`default_tile`,
+`anfc_jax.loop.rollout`; these helpers decide how much of it runs at once (`default_tile`,
 `tiled`) and on which device (`shard_batch`); `map_members` does both for any per-member
 function (the tuning gradient's per-plant value-and-grad). None changes any member's result.
 """

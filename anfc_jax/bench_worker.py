@@ -97,13 +97,13 @@ def rollout_fn(
     """The closed loop on a stacked batch as `simulate_batch` runs it: natively batched, in
     tiles (`batching.default_tile`), spread over every device."""
     # the package loads when a measurement runs, not when `anfc_jax.bench` imports this module
-    from anfc_jax import sim
+    from anfc_jax import loop
     from anfc_jax.batching import default_tile
 
-    spec = sim.LoopSpec(controller, steps, integrator=integrator, noisy=noisy,
-                        checkpoint=sim.Checkpoint(remat=remat),
-                        tile=default_tile() if tile is None else tile)  # fmt: skip
-    return functools.partial(sim.rollout_sharded, spec=spec)
+    spec = loop.LoopSpec(controller, steps, integrator=integrator, noisy=noisy,
+                         checkpoint=loop.Checkpoint(remat=remat),
+                         tile=default_tile() if tile is None else tile)  # fmt: skip
+    return functools.partial(loop.rollout_sharded, spec=spec)
 
 
 def throughput(spec: dict[str, Any]) -> list[dict[str, Any]]:

@@ -3,7 +3,7 @@
 Position error (m): distance in the x1-x2 plane between the tip and its desired point.
 Force error (N): f_e - f_d, on the true (not measured) signals. Both are accumulated over the
 window t >= transient. A rollout is *diverged* at the first step whose state is non-finite or runs
-away (see `sim.RUNAWAY`); from then on its state is frozen and its error metrics are +inf, so a
+away (see `plant.RUNAWAY`); from then on its state is frozen and its error metrics are +inf, so a
 sweep's quantiles and rankings treat it as the worst case and no NaN spreads.
 
 A rollout *meets a spec* (a sweep's or a falsify search's ``[success]`` table, `anfc tune`'s

@@ -304,7 +304,7 @@ def desired_force(profile: ForceProfile, force: Array, t: Array) -> Array:
 def reference(sc: Any, t: Array) -> Reference:
     """The desired motion and force of scenario `sc` at time t (s): see the module docstring.
 
-    Inside the closed loop a stacked scenario has its batch last (`sim.rollout`); the default
+    Inside the closed loop a stacked scenario has its batch last (`loop.rollout`); the default
     circle with a constant force is `reference.circle_reference` itself.
     """
     path = sc.path
@@ -326,7 +326,7 @@ def reference(sc: Any, t: Array) -> Reference:
 
 
 def start_point(sc: Any) -> Vec2:
-    """The path's point at t = 0 (m): where the arm starts, at rest (`sim.initial_state`)."""
+    """The path's point at t = 0 (m): where the arm starts, at rest (`plant.initial_state`)."""
     if sc.path.kind == "circle":
         return sc.radius, jnp.zeros_like(sc.radius)
     p, terms = shape_params(sc.path, lead=True)

@@ -27,26 +27,12 @@ import numpy as np
 from anfc_jax import export_cache
 from anfc_jax._pytree import cast_floats, concrete, pytree_dataclass
 from anfc_jax.batching import default_tile, shard_batch
-from anfc_jax.chain import sense
 from anfc_jax.controllers.errors import blame
 from anfc_jax.controllers.registry import ControllerKind, resolve
-from anfc_jax.frame import desired_point, surface_frame
 from anfc_jax.keys import prepare_run
-from anfc_jax.loop import LOSS_TERMS, REMATS, Checkpoint, LoopSpec, rollout, rollout_sharded
-from anfc_jax.plant import (
-    INTEGRATORS,
-    RUNAWAY,
-    Contact,
-    PlantState,
-    cartesian_energy,
-    contact,
-    initial_state,
-    integrate,
-    joint_acceleration,
-    runaway_check,
-)
+from anfc_jax.loop import LoopSpec, rollout, rollout_sharded
+from anfc_jax.plant import INTEGRATORS
 from anfc_jax.scenario import Scenario, batch_size
-from anfc_jax.surface import SurfaceContact, contact_tip_force
 
 Array = jax.Array
 
@@ -54,31 +40,10 @@ DTYPES = ("float32", "float64")
 
 __all__ = [
     "DTYPES",
-    "INTEGRATORS",
-    "LOSS_TERMS",
-    "Checkpoint",
-    "LoopSpec",
-    "REMATS",
-    "RUNAWAY",
-    "Contact",
-    "PlantState",
-    "SurfaceContact",
     "Trajectory",
-    "cartesian_energy",
-    "contact",
-    "contact_tip_force",
     "default_transient",
-    "desired_point",
-    "initial_state",
-    "integrate",
-    "joint_acceleration",
-    "rollout",
-    "rollout_sharded",
-    "runaway_check",
-    "sense",
     "simulate",
     "simulate_batch",
-    "surface_frame",
 ]
 
 

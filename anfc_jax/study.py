@@ -32,9 +32,10 @@ from anfc_jax.controllers import ControllerKind, registry
 from anfc_jax.gains_io import load_gains
 from anfc_jax.jsonio import dump_json
 from anfc_jax.metrics import METRIC_NAMES
+from anfc_jax.plant import INTEGRATORS
 from anfc_jax.plots import comparison_figure, member, scenario_figure
 from anfc_jax.scenario import PAPER_CASES, paper_scenario, stack_scenarios
-from anfc_jax.sim import INTEGRATORS, Trajectory, simulate_batch
+from anfc_jax.sim import Trajectory, simulate_batch
 
 # the paper's three, then the four rivals (each its default preset): every comparison
 # figure shows them all

@@ -178,7 +178,7 @@ def stiffness_estimate(
 
 
 class SurfaceContact(NamedTuple):
-    """The contact of a non-flat surface at the tip (`sim.contact`'s last item).
+    """The contact of a non-flat surface at the tip (`plant.contact`'s last item).
 
     f1, f2: surface friction f_s (N, eq. 9) along t1, t2 (the force on the tip is -f_s);
     t1, t2, normal: the unit tangents and outward normal at the tip; depth: the penetration

@@ -1,7 +1,7 @@
 """Ablations of the closed loop's fast path, one change at a time, each in a fresh process.
 
 ANFC (or `--controller ctm`), float32, semi-implicit Euler, batch 4096 (paper cases cycled),
-`--steps` steps (default 2000), metrics only, `sim.rollout` natively batched. Every variant runs
+`--steps` steps (default 2000), metrics only, `loop.rollout` natively batched. Every variant runs
 in its own subprocess, so that XLA's flags (multi-output fusion on or off, one or two forced
 host devices) are each its own. Prints one Markdown row per variant: M scenario-steps/s
 (median of `--repeats` timed runs after a warm-up, the variants taking turns run by run, so
@@ -96,7 +96,7 @@ def worker(spec: dict) -> dict:
 
     jax.config.update("jax_enable_compilation_cache", False)
     import anfc_jax as anfc
-    from anfc_jax import sim
+    from anfc_jax import loop
     from anfc_jax._pytree import cast_floats
 
     for removed in (spec["removed"] or "").split("+"):
@@ -113,7 +113,7 @@ def worker(spec: dict) -> dict:
     args = (sc, gains, jax.random.PRNGKey(0), jnp.float32(1e-3), jnp.float32(0.5))
 
     def fn(sc, gains, key, dt, transient):
-        return sim.rollout(sc, gains, key, dt, transient, sim.LoopSpec(ctrl, steps))[0]
+        return loop.rollout(sc, gains, key, dt, transient, loop.LoopSpec(ctrl, steps))[0]
 
     mesh = Mesh(np.array(jax.devices()[:n_dev]), ("batch",))
     shard, repl = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())

@@ -70,8 +70,9 @@ def native_per_plant_value_and_grad(u, base, sc, keys, *, space, loss, sim, grad
     import numpy as np
     from jax.sharding import Mesh, PartitionSpec
 
+    from anfc_jax.loop import LOSS_TERMS
     from anfc_jax.tune import loss as tl
-    from anfc_jax.tune.closed_loop import LOSS_TERMS, closed_loop_metrics
+    from anfc_jax.tune.closed_loop import closed_loop_metrics
 
     assert loss.divergence == "mask" and grad.mode == "reverse"
     weights = (loss.position_weight, loss.force_weight, loss.torque_weight, loss.contact_weight)

@@ -15,8 +15,8 @@ Exit status 1, with one line per problem, on any of:
 2. a name in the ``__all__`` of a documented module that does not resolve, or has no entry
    (HTML anchor) on that module's page;
 3. a docstring reference to an `anfc_jax` object that does not resolve: a dotted name in
-   backticks (``anfc_jax.sim.rollout``, ``sim.RUNAWAY``, ``AnfcGains.working()``) whose first part
-   is the package, one of its modules, or a name of the referring module that comes from
+   backticks (``anfc_jax.loop.rollout``, ``plant.RUNAWAY``, ``AnfcGains.working()``) whose first
+   part is the package, one of its modules, or a name of the referring module that comes from
    `anfc_jax`;
 4. in docs/ARCHITECTURE.md: a backticked ``anfc_jax.x.y`` that does not resolve, or a
    backticked repository path (``anfc_jax/sim.py``, ``sweeps/``) that does not exist;
@@ -147,7 +147,7 @@ def resolve_reference(ref: str, modname: str) -> tuple[bool, bool]:
     if head == PACKAGE:
         roots.append(importlib.import_module(PACKAGE))
     roots.append(getattr(module, head, _MISSING))
-    # a sibling or ancestor-level module name: `sim.RUNAWAY`, `controllers.anfc.step`
+    # a sibling or ancestor-level module name: `plant.RUNAWAY`, `controllers.anfc.step`
     parts = modname.split(".")
     for i in range(len(parts), 0, -1):
         roots.append(_lookup(".".join(parts[:i] + [head])))

@@ -23,7 +23,7 @@ from anfc_jax.controllers import (
     resolve,
 )
 from anfc_jax.controllers.base import Measurement, Reference
-from anfc_jax.sim import LoopSpec
+from anfc_jax.loop import LoopSpec
 
 DUR = 0.05
 

@@ -108,8 +108,8 @@ def test_imported_aliases_are_hidden_but_own_objects_are_not(built):
 
 def test_reference_resolution():
     r = build_api.resolve_reference
-    assert r("anfc_jax.sim.rollout", "anfc_jax.metrics") == (True, True)
-    assert r("sim.RUNAWAY", "anfc_jax.metrics") == (True, True)  # sibling module
+    assert r("anfc_jax.loop.rollout", "anfc_jax.metrics") == (True, True)
+    assert r("plant.RUNAWAY", "anfc_jax.metrics") == (True, True)  # sibling module
     assert r("controllers.anfc.step", "anfc_jax.sim") == (True, True)
     assert r("AnfcGains.working()", "anfc_jax.sim") == (True, True)  # a name of the module
     assert r("sim.no_such_thing", "anfc_jax.metrics") == (True, False)
@@ -121,7 +121,7 @@ def test_reference_resolution():
 def test_architecture_check_catches_stale_names_and_paths(tmp_path):
     page = tmp_path / "ARCHITECTURE.md"
     page.write_text(
-        "| `anfc_jax/sim.py` | `anfc_jax.sim.rollout` |\n"
+        "| `anfc_jax/sim.py` | `anfc_jax.loop.rollout` |\n"
         "| `anfc_jax/simulator.py` | `anfc_jax.sim.roll_out` | `lax.scan` | `sweeps/` |\n"
     )
     problems = build_api.check_architecture(page)

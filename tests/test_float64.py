@@ -14,7 +14,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import anfc_jax as anfc
-from anfc_jax.sim import PlantState, integrate
+from anfc_jax.plant import PlantState, integrate
 
 arm = anfc.ArmParams(joint_viscous=(0.0, 0.0, 0.0), joint_coulomb=(0.0, 0.0, 0.0))
 # a surface that exerts no force: no friction and a negligible spring

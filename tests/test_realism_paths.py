@@ -11,7 +11,7 @@ import pytest
 
 import anfc_jax as anfc
 from anfc_jax import arm as arm_mod
-from anfc_jax import paths
+from anfc_jax import paths, plant
 from anfc_jax.catalogue import PATH_CASES, path_scenario
 from anfc_jax.paths import ForceProfile, PathSpec
 from anfc_jax.reference import circle_reference
@@ -96,7 +96,7 @@ def test_default_path_is_the_circle_reference_and_starts_at_r_0():
 def test_every_named_scenario_starts_at_rest_on_its_path():
     for name in PATH_CASES:
         sc = path_scenario(name)
-        state = anfc.sim.initial_state(sc)
+        state = plant.initial_state(sc)
         x = np.asarray(arm_mod.forward_kinematics(sc.arm, jnp.stack(state.q)))
         x0 = np.asarray(paths.reference(sc, jnp.float32(0.0)).x_d)
         np.testing.assert_allclose(x[:2], x0, atol=2e-6, err_msg=name)

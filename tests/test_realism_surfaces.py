@@ -11,12 +11,13 @@ import pytest
 from tolerances import assert_metrics_close
 
 import anfc_jax as anfc
-from anfc_jax import sim
+from anfc_jax import plant
 from anfc_jax.arm import inverse_kinematics, jacobian_inverse_apply, kinematics, tip_velocity
 from anfc_jax.catalogue import SURFACE_CASES, surface_scenario
 from anfc_jax.scenario import stack_scenarios
 from anfc_jax.surface import (
     SurfaceContact,
+    contact_tip_force,
     depth_and_normal,
     stribeck_coefficient,
     surface_height,
@@ -87,7 +88,7 @@ def test_static_press_gives_k_depth_along_the_true_normal(kind):
     surface, p, n = _shape(kind)
     d = 1.0e-3
     q, qd = _tip_state(p - d * n, np.zeros(3))
-    c = sim.contact(ARM, surface, q, qd)
+    c = plant.contact(ARM, surface, q, qd)
     x, f_e, con = c.x, c.f_e, c.local
     assert isinstance(con, SurfaceContact)
     np.testing.assert_allclose(np.asarray(x), p - d * n, atol=2e-6)
@@ -97,11 +98,11 @@ def test_static_press_gives_k_depth_along_the_true_normal(kind):
     tol = 2e-4 if kind == "wavy" else 1e-5
     np.testing.assert_allclose(np.asarray(con.normal), n, atol=tol)
     np.testing.assert_allclose(float(f_e), float(surface.stiffness) * d, rtol=3e-3)
-    force = np.asarray(sim.contact_tip_force(f_e, con))
+    force = np.asarray(contact_tip_force(f_e, con))
     np.testing.assert_allclose(force, float(f_e) * n, atol=10 * tol)
     # off the surface: no force
     q_out, _ = _tip_state(p + 2e-3 * n, np.zeros(3))
-    assert float(sim.contact(ARM, surface, q_out, qd).f_e) == 0.0
+    assert float(plant.contact(ARM, surface, q_out, qd).f_e) == 0.0
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -113,10 +114,10 @@ def test_friction_lies_in_the_tangent_plane_against_the_sliding_velocity(kind):
     w = np.cross(n, [0.3, -1.0, 0.2])
     v = 0.2 * w / np.linalg.norm(w)  # tangential
     q, qd = _tip_state(p - d * n, v)
-    c = sim.contact(ARM, surface, q, qd)
+    c = plant.contact(ARM, surface, q, qd)
     v_tip, f_e, con = c.v, c.f_e, c.local
     np.testing.assert_allclose(np.asarray(v_tip), v, atol=1e-5)
-    friction = np.asarray(sim.contact_tip_force(f_e, con)) - float(f_e) * np.asarray(con.normal)
+    friction = np.asarray(contact_tip_force(f_e, con)) - float(f_e) * np.asarray(con.normal)
     assert abs(friction @ n) < 1e-4 * np.linalg.norm(friction)  # in the tangent plane
     cos = friction @ v / (np.linalg.norm(friction) * np.linalg.norm(v))
     assert cos < -0.9999  # opposite the sliding velocity
@@ -131,9 +132,9 @@ def test_friction_lies_in_the_tangent_plane_against_the_sliding_velocity(kind):
 def test_the_initial_state_is_pressed_onto_the_true_surface_along_its_normal():
     for name in ("tilted_5deg", "sphere_concave", "cylinder_convex", "wavy"):
         sc = surface_scenario(name)
-        st = sim.initial_state(sc)
+        st = plant.initial_state(sc)
         kin = kinematics(sc.arm, *st.q)
-        c = sim.contact(sc.arm, sc.surface, st.q, st.qd)
+        c = plant.contact(sc.arm, sc.surface, st.q, st.qd)
         x, f_e = c.x, c.f_e
         np.testing.assert_allclose(float(f_e), float(sc.force), rtol=5e-3, err_msg=name)
         np.testing.assert_allclose([float(x[0]), float(x[1])], [1.0, 0.0], atol=2e-4)

@@ -176,7 +176,7 @@ def test_adaptation_follows_eq_46_with_the_exact_plant():
 
 
 def test_gradient_with_respect_to_gains():
-    from anfc_jax.sim import Checkpoint, LoopSpec, rollout
+    from anfc_jax.loop import Checkpoint, LoopSpec, rollout
 
     sc = anfc.paper_scenario("mass")
 
@@ -244,7 +244,7 @@ def test_a_registered_controller_runs_through_the_generic_path():
     """A kind whose step is not marked elementwise (here the ANFC's own) runs one member at a
     time through `vmap`; it agrees with the natively batched run of the built-in."""
     from anfc_jax.controllers import ANFC, ControllerKind
-    from anfc_jax.sim import LoopSpec, rollout
+    from anfc_jax.loop import LoopSpec, rollout
 
     plain = ControllerKind(name="anfc_plain", gains_cls=anfc.AnfcGains,
                            presets={"d": anfc.AnfcGains}, controller=ANFC.controller)  # fmt: skip

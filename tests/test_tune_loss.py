@@ -53,7 +53,7 @@ def _at(cfg, gains):
 
 
 def test_training_loss_is_the_simulators_cost(cfg, setup):
-    """The checkpointed closed loop is sim.rollout's model: same per-plant cost."""
+    """The checkpointed closed loop is loop.rollout's model: same per-plant cost."""
     batch, sim, kw = setup
     assert cfg.loss.smooth_width == 0  # so that training runs the exact model
     u, base = _at(cfg, AnfcGains.working())

@@ -91,8 +91,8 @@ from anfc_jax.falsify.methods import DEFAULT_METHODS
 from anfc_jax.falsify.objective import OBJECTIVES, Spec
 from anfc_jax.falsify.search import SearchSettings
 from anfc_jax.gains_io import gains_to_dict
+from anfc_jax.loop import REMATS
 from anfc_jax.scenario import Scenario
-from anfc_jax.sim import REMATS
 from anfc_jax.sweep.config import SweepConfig
 from anfc_jax.sweep.config import load_config as load_sweep_config
 from anfc_jax.validate import check_choice, check_float, check_int, check_table

@@ -29,9 +29,9 @@ from anfc_jax._pytree import cast_floats
 from anfc_jax.experiment import set_fields
 from anfc_jax.falsify.box import Box
 from anfc_jax.falsify.objective import Spec, spec_margin
+from anfc_jax.loop import Checkpoint, LoopSpec, rollout
 from anfc_jax.metrics import METRIC_NAMES
 from anfc_jax.scenario import Scenario
-from anfc_jax.sim import Checkpoint, LoopSpec, rollout
 
 AXIS = "batch"
 _PROGRAMS: dict[Any, Any] = {}
@@ -123,7 +123,7 @@ class Evaluator:
         objective. kind: "anfc" or "ctm". gains: its gains. noise_key: (2,) uint32, shared by
         every row. dt, transient (s), n_steps, integrator, noisy: the rollout's settings.
       dtype: jnp.float32 or jnp.float64. tile: rows per vectorised call. remat: what reverse
-        mode stores (see `anfc_jax.sim.rollout`). grad_mode: "forward" (`jax.jacfwd`, one
+        mode stores (see `anfc_jax.loop.rollout`). grad_mode: "forward" (`jax.jacfwd`, one
         tangent per coordinate: cheaper for the few coordinates of a box) or "reverse".
     """
 

@@ -11,7 +11,7 @@ it; the robustness value of the falsification literature):
 
 with n_k clipped to [1 / cap, cap] (``cap`` in ``[falsify]``, default 1000) so that the value is
 finite, and d = log(tau_runaway / peak torque) the *divergence proximity*: positive while the
-peak torque stays below the runaway limit `anfc_jax.sim.RUNAWAY` (1e5 N m), falling smoothly to
+peak torque stays below the runaway limit `anfc_jax.plant.RUNAWAY` (1e5 N m), falling smoothly to
 0 as the torque grows towards it, so a gradient points towards divergence before it happens.
 
 A diverged plant is the worst violation: rho = -(V + 1 + (1 - t_div / T)) with V the value of
@@ -20,7 +20,7 @@ diverge, and lower the earlier it diverges (t_div the divergence time, T the hor
 gradient is zero (the state is frozen from the divergence on).
 
 Gradients: rms_position_error and rms_force_error are taken as sqrt of the differentiable loss
-terms of `anfc_jax.sim.rollout` (``loss_terms=True``), peak_torque directly; max_*_error and
+terms of `anfc_jax.loop.rollout` (``loss_terms=True``), peak_torque directly; max_*_error and
 contact_loss_fraction carry no gradient (stopped or indicator functions), so a spec on them is
 searched black-box only. Which scenario fields are searched by gradient: see
 `anfc_jax.falsify.box.BLACK_BOX_FIELDS`.
@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from anfc_jax.sim import RUNAWAY
+from anfc_jax.plant import RUNAWAY
 
 OBJECTIVES = ("log_margin", "margin")
 # Spec metrics whose normalised value carries a gradient w.r.t. the plant.
@@ -77,7 +77,7 @@ def spec_margin(metrics: dict[str, Any], spec: Spec, *, differentiable: bool = F
     """rho of a batch (or one plant) of metrics (see module docstring).
 
     Args:
-      metrics: `anfc_jax.sim.rollout`'s metrics (numpy arrays, or JAX arrays inside a traced
+      metrics: `anfc_jax.loop.rollout`'s metrics (numpy arrays, or JAX arrays inside a traced
         function); with ``differentiable=True`` also its loss terms, from which the RMS errors
         are taken so that gradients flow.
       spec: the spec.

@@ -24,7 +24,7 @@ import numpy as np
 from anfc_jax._pytree import cast_floats
 from anfc_jax.experiment import set_fields
 from anfc_jax.jsonio import nan_for_null
-from anfc_jax.sim import Checkpoint, LoopSpec, rollout
+from anfc_jax.loop import Checkpoint, LoopSpec, rollout
 from anfc_jax.sweep.config import config_from_manifest
 from anfc_jax.sweep.store import write_json
 from anfc_jax.sweep.table import load_results
@@ -105,7 +105,7 @@ def metric_gradients(
     """Gradients of log10 RMS error metrics w.r.t. the factors, rows of a sweep, via jax.vjp.
 
     Re-runs scenarios `indices` of the sweep `cfg` (a `anfc_jax.sweep.config.SweepConfig`) with
-    controller `label` (default: the first) through `anfc_jax.sim.rollout` with its smooth loss
+    controller `label` (default: the first) through `anfc_jax.loop.rollout` with its smooth loss
     terms, batched, in one compiled program (cached per layout); log10 RMS = 0.5 log10 of the
     mean square, whose gradient is exact (the RMS's sqrt is not differentiable at 0).
 

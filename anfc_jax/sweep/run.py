@@ -35,8 +35,8 @@ from jax.sharding import PartitionSpec as P
 from anfc_jax import __version__, run_dir
 from anfc_jax._pytree import cast_floats
 from anfc_jax.experiment import progress
+from anfc_jax.loop import LoopSpec, rollout
 from anfc_jax.metrics import METRIC_NAMES, meets_spec
-from anfc_jax.sim import LoopSpec, rollout
 from anfc_jax.sweep.config import SweepConfig, load_config
 from anfc_jax.sweep.report import write_report
 from anfc_jax.sweep.store import (

@@ -70,10 +70,10 @@ import numpy as np
 from anfc_jax.catalogue import named_scenario
 from anfc_jax.experiment import set_fields
 from anfc_jax.scenario import Scenario, paper_scenario
-from anfc_jax.sweep.design import DESIGNS, Design, parse_design
-from anfc_jax.sweep.dists import DISTRIBUTIONS, Dist, parse_spec, transform, unit_uniforms
+from anfc_jax.sweep.design import Design, parse_design
+from anfc_jax.sweep.dists import Dist, parse_spec, transform, unit_uniforms
 
-__all__ = ["DESIGNS", "DISTRIBUTIONS", "Design", "Dist", "ParameterSpace", "allowed_names"]
+__all__ = ["ParameterSpace", "allowed_names"]
 
 # the nested parameter groups (arm, surface, sensors, actuators, ...): their array fields are
 # addressed as "group.field"; their static fields (kinds, step counts) are not sampled

@@ -3,7 +3,7 @@
 "Worst" ranks by the config's `worst_by` metric, largest first (a diverged row's +inf ranks
 first; ties by scenario index). Each is re-simulated from (seed, index) with ``record=True``
 and saved to ``worst/<controller>.npz``: ``index`` (k,), ``t`` (T,) s, every recorded series
-(k, T, ...) as named in `anfc_jax.sim.rollout` (x, x_des, f_e, tau, ...; NaN after a
+(k, T, ...) as named in `anfc_jax.loop.rollout` (x, x_des, f_e, tau, ...; NaN after a
 divergence), and the sweep's metrics of those rows as ``sweep_<metric>``.
 """
 
@@ -19,8 +19,8 @@ import numpy as np
 
 from anfc_jax._pytree import cast_floats
 from anfc_jax.atomic import atomic_file
+from anfc_jax.loop import LoopSpec, rollout
 from anfc_jax.metrics import METRIC_NAMES
-from anfc_jax.sim import LoopSpec, rollout
 from anfc_jax.sweep.config import SweepConfig
 
 

@@ -1,7 +1,7 @@
-"""The closed loop of `anfc_jax.sim.rollout` with the loss terms and gradient controls tuning needs.
+"""The closed loop (`anfc_jax.loop.rollout`) with the loss terms and gradient controls tuning needs.
 
-`closed_loop_metrics` runs the simulator's own loop (`sim.rollout` with a `sim.LoopSpec` whose
-`sim.Checkpoint` is built from these names) and chooses what reverse mode stores:
+`closed_loop_metrics` runs the simulator's own loop (`loop.rollout` with a `loop.LoopSpec` whose
+`loop.Checkpoint` is built from the remat names `loop.REMATS`) and chooses what reverse mode stores:
 - ``remat="none"``: every step's residuals, O(T) memory;
 - ``remat="step"``: `jax.checkpoint` on the step, so only the per-step carry is stored;
 - ``remat="segment"``: `jax.checkpoint` on each segment of S steps, so only the carry at
@@ -13,12 +13,12 @@
 - ``truncate=True``: the plant and controller state are cut from the gradient at segment
   boundaries (truncated backpropagation through time); the metric sums still carry it.
 
-It also accumulates the loss terms (`LOSS_TERMS`), the only outputs that carry a gradient: the
+It also accumulates the loss terms (`loop.LOSS_TERMS`), the only outputs that carry a gradient: the
 mean squared position (m^2) and force (N^2) errors, summed as squares (the metrics' sqrt has an
 infinite derivative at zero error), the mean squared joint torque (N^2 m^2) and the mean squared
 contact gap (k_e max(0, x3))^2 (N^2), a smooth stand-in for contact loss (the normal force is
 exactly 0 off the surface, so it has no gradient there; the gap does). The metrics equal
-`sim.rollout`'s whatever the remat (tested): the same model, the same code.
+`loop.rollout`'s whatever the remat (tested): the same model, the same code.
 """
 
 from __future__ import annotations
@@ -27,12 +27,12 @@ from typing import Any
 
 import jax
 
+from anfc_jax.loop import Checkpoint, LoopSpec, rollout
 from anfc_jax.scenario import Scenario
-from anfc_jax.sim import LOSS_TERMS, REMATS, Checkpoint, LoopSpec, rollout
 
 Array = jax.Array
 
-__all__ = ["LOSS_TERMS", "REMATS", "closed_loop_metrics"]
+__all__ = ["closed_loop_metrics"]
 
 
 def closed_loop_metrics(
@@ -52,7 +52,7 @@ def closed_loop_metrics(
 ) -> dict[str, Array]:
     """Metrics of one closed-loop run (unbatched; vmap it), differentiable w.r.t. the gains.
 
-    Returns `sim.rollout`'s metrics dict plus ``mean_square_position_error`` (m^2),
+    Returns `loop.rollout`'s metrics dict plus ``mean_square_position_error`` (m^2),
     ``mean_square_force_error`` (N^2), ``mean_square_torque`` (N^2 m^2) and
     ``mean_square_contact_gap`` (N^2), each a mean over the steps with t >= transient before any
     divergence (finite even when the run diverged: check ``diverged``).

@@ -27,7 +27,8 @@ from pathlib import Path
 from typing import Any
 
 from anfc_jax.experiment import apply_overrides, read_source, resolve_controller, resolve_gains
-from anfc_jax.sim import DTYPES, INTEGRATORS
+from anfc_jax.plant import INTEGRATORS
+from anfc_jax.sim import DTYPES
 from anfc_jax.sweep.space import ParameterSpace
 from anfc_jax.tune.loss import GradSpec, LossSpec
 from anfc_jax.tune.minmax import MINMAX_DEFAULTS, MinmaxSpec, minmax_spec

@@ -1,6 +1,6 @@
 """Held-out evaluation of tuned gains with the exact model, and the figures of a tuning run.
 
-Every number here comes from `anfc_jax.sim.rollout` (record=False): the exact sign at a
+Every number here comes from `anfc_jax.loop.rollout` (record=False): the exact sign at a
 boundary layer of 0, no smooth twins. `evaluate_run` compares gains sets (paper, start, tuned,
 and any others) on the held-out plants (their own seed) and on the six paper cases, and writes
 `evaluation.csv` / `evaluation.md` (mean, p95 and worst RMS position and force error, divergence
@@ -21,9 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax._pytree import cast_floats
+from anfc_jax.loop import LoopSpec, rollout
 from anfc_jax.metrics import meets_spec
 from anfc_jax.plots import file_subplots
-from anfc_jax.sim import LoopSpec, rollout
 from anfc_jax.tune.loss import LossSpec, SimSpec, tracking_cost
 from anfc_jax.tune.plants import paper_batch, plant_batch
 
@@ -36,7 +36,7 @@ DEFAULT_THRESHOLD = (0.005, 0.5)
 
 @functools.partial(jax.jit, static_argnames=("sim",))
 def batch_metrics(gains: Any, sc: Any, keys: Array, *, sim: SimSpec) -> dict[str, Array]:
-    """Exact metrics of every plant of a stacked scenario, (B, 2) keys (vmapped sim.rollout)."""
+    """Exact metrics of every plant of a stacked scenario, (B, 2) keys (vmapped loop.rollout)."""
 
     def one(s: Any, k: Array) -> dict[str, Array]:
         spec = LoopSpec(sim.controller, sim.n_steps, integrator=sim.integrator, noisy=sim.noisy)

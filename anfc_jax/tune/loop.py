@@ -11,7 +11,7 @@ overflows (beyond 1.8e19 in float32, common where a plant runs away) is clipped 
 were all skipped, end the run with a `SkippedStepsError` error (a ValueError) that says so, after
 the checkpoint is written. After every
 step the parameters are projected back into their box (`ParamSpace.project`). Every
-``validate_every`` steps the validation plants are run with the exact model (`sim.rollout`); a
+``validate_every`` steps the validation plants are run with the exact model (`loop.rollout`); a
 stage ends early after ``patience`` validations without improvement and hands its best
 parameters to the next stage. The tuner state is checkpointed every ``checkpoint_every`` steps
 (and at the end of each stage) by an atomic write, so ``resume=True`` continues a killed run

@@ -18,7 +18,7 @@ Smooth twins: training runs the ANFC's robust term Q sgn(s) (eq. 58) with a boun
 even from the paper's exact sign (boundary layer 0) and the gradient w.r.t. the boundary layer
 is not zero at 0. The contact max(0, .) of eq. 8 stays exact; the contact-gap term gives it a
 gradient off the surface. Evaluation (`tracking_cost`, `anfc_jax.tune.evaluate`) uses the exact
-model through `anfc_jax.sim.rollout`.
+model through `anfc_jax.loop.rollout`.
 
 Gradients are computed per plant (reverse: value-and-grad; forward: `jacfwd` over the few gain
 parameters), spread over every local device and tiled (`per_plant_value_and_grad`), and
@@ -40,9 +40,9 @@ import jax.numpy as jnp
 from anfc_jax import export_cache
 from anfc_jax.batching import map_members, replicate
 from anfc_jax.controllers import AnfcGains, ControllerKind, resolve
-from anfc_jax.loop import RUNAWAY_MEASURE
+from anfc_jax.loop import LOSS_TERMS, REMATS, RUNAWAY_MEASURE
 from anfc_jax.scenario import Scenario
-from anfc_jax.tune.closed_loop import LOSS_TERMS, REMATS, closed_loop_metrics
+from anfc_jax.tune.closed_loop import closed_loop_metrics
 from anfc_jax.tune.params import ParamSpace
 
 Array = jax.Array

@@ -249,7 +249,7 @@ surface_after = dataclasses.replace(
     g1=after.surface.g1 * after.surface_friction_factor,
     g2=after.surface.g2 * after.surface_friction_factor,
 )
-true_mu, _ = anfc.stribeck_friction(surface_after, v, np.zeros_like(v), 1.0)
+true_mu, _ = anfc.surface.stribeck_friction(surface_after, v, np.zeros_like(v), 1.0)
 axes[2].plot(v, np.asarray(true_mu), "k", label="true f_s / f_e (after change)")
 axes[2].plot(v, xi @ gains.theta0[0], ":", label="theta(0)")
 for i in range(2):

@@ -121,13 +121,13 @@ def my_step(z: jax.Array, meas: Measurement, ref: Reference, gains: MyGains,
             ctx: StepContext) -> tuple[Command, jax.Array]:  # fmt: skip
     model, dt, q = ctx.model, ctx.dt, jnp.stack(meas.q)
     x, v = ctx.tip.x, ctx.tip.xdot  # tip position (m) and velocity (m/s)
-    jac = anfc.jacobian(model, q)
+    jac = anfc.arm.jacobian(model, q)
     f1 = gains.kp * (ref.x_d[0] - x[0]) + gains.kd * (ref.xd_d[0] - v[0])
     f2 = gains.kp * (ref.x_d[1] - x[1]) + gains.kd * (ref.xd_d[1] - v[1])
     e_f = ref.f_d - meas.f_e  # force error (N)
     z = jnp.clip(z + gains.ki * e_f * dt, -gains.integral_limit, gains.integral_limit)
     f3 = -(ref.f_d + gains.kf * e_f + z) - gains.kd_normal * v[2]
-    tau = jac.T @ jnp.stack([f1, f2, f3]) + anfc.gravity(model, q)
+    tau = jac.T @ jnp.stack([f1, f2, f3]) + anfc.arm.gravity(model, q)
     return Command(tau=(tau[0], tau[1], tau[2]), record={"force_integral": z}), z
 
 

@@ -59,10 +59,10 @@ def test_dynamics_match_autodiff_lagrangian():
     api = jax.jit(
         jax.vmap(
             lambda p, q, qd: (
-                anfc.mass_matrix(p, q),
-                anfc.gravity(p, q),
-                anfc.bias_forces(p, q, qd),
-                anfc.coriolis_matrix(p, q, qd) @ qd,
+                arm_mod.mass_matrix(p, q),
+                arm_mod.gravity(p, q),
+                arm_mod.bias_forces(p, q, qd),
+                arm_mod.coriolis_matrix(p, q, qd) @ qd,
             ),
             in_axes=(None, 0, 0),
         )
@@ -78,7 +78,7 @@ def test_dynamics_match_autodiff_lagrangian():
 
 def test_mass_matrix_symmetric_positive_definite():
     for q in QS:
-        M = np.asarray(anfc.mass_matrix(ARM, q), np.float64)
+        M = np.asarray(arm_mod.mass_matrix(ARM, q), np.float64)
         np.testing.assert_allclose(M, M.T, atol=1e-7)
         assert np.linalg.eigvalsh(M).min() > 0
 
@@ -86,9 +86,9 @@ def test_mass_matrix_symmetric_positive_definite():
 def test_mdot_minus_2c_is_skew():
     for q, qd in zip(QS[:10], QDS[:10], strict=True):
         _, Mdot = jax.jvp(
-            lambda qq: anfc.mass_matrix(ARM, qq), (jnp.asarray(q),), (jnp.asarray(qd),)
+            lambda qq: arm_mod.mass_matrix(ARM, qq), (jnp.asarray(q),), (jnp.asarray(qd),)
         )
-        S = np.asarray(Mdot - 2.0 * anfc.coriolis_matrix(ARM, q, qd))
+        S = np.asarray(Mdot - 2.0 * arm_mod.coriolis_matrix(ARM, q, qd))
         np.testing.assert_allclose(S, -S.T, atol=1e-5)
         assert np.abs(S).max() > 1e-3  # not trivially zero
 
@@ -97,22 +97,22 @@ def test_forward_kinematics_and_jacobian_consistent_with_autodiff():
     for q, qd in zip(QS[:10], QDS[:10], strict=True):
         q = jnp.asarray(q)
         np.testing.assert_allclose(
-            anfc.forward_kinematics(ARM, q), _joint_points(ARM, q)[1], atol=1e-6
+            arm_mod.forward_kinematics(ARM, q), _joint_points(ARM, q)[1], atol=1e-6
         )
         np.testing.assert_allclose(
-            anfc.jacobian(ARM, q),
-            jax.jacfwd(lambda qq: anfc.forward_kinematics(ARM, qq))(q),
+            arm_mod.jacobian(ARM, q),
+            jax.jacfwd(lambda qq: arm_mod.forward_kinematics(ARM, qq))(q),
             atol=1e-5,
         )
         # Jdot qd: the tip acceleration at zero joint acceleration
         k = arm_mod.kinematics(ARM, *q)
         jdqd = jnp.stack(arm_mod.jacobian_dot_qd(ARM, k, *jnp.asarray(qd)))
         qd_j = jnp.asarray(qd)
-        _, jd = jax.jvp(lambda qq, v=qd_j: anfc.jacobian(ARM, qq) @ v, (q,), (qd_j,))
+        _, jd = jax.jvp(lambda qq, v=qd_j: arm_mod.jacobian(ARM, qq) @ v, (q,), (qd_j,))
         np.testing.assert_allclose(jdqd, jd, atol=1e-5)
         # closed-form J^{-1} v and J^T f agree with the matrix
         v = jnp.asarray(qd)
-        Jm = anfc.jacobian(ARM, q)
+        Jm = arm_mod.jacobian(ARM, q)
         np.testing.assert_allclose(
             jnp.stack(arm_mod.jacobian_inverse_apply(ARM, k, *v)),
             jnp.linalg.solve(Jm, v),
@@ -128,7 +128,9 @@ def test_gravity_is_gradient_of_potential_energy():
     for q in QS[:10]:
         q = jnp.asarray(q)
         np.testing.assert_allclose(
-            anfc.gravity(ARM, q), jax.grad(lambda qq: anfc.potential_energy(ARM, qq))(q), atol=1e-5
+            arm_mod.gravity(ARM, q),
+            jax.grad(lambda qq: arm_mod.potential_energy(ARM, qq))(q),
+            atol=1e-5,
         )
 
 
@@ -140,7 +142,7 @@ def test_paper_printed_entries_match_and_m11_misprint_is_corrected():
     worst_misprint = 0.0
     for q in QS:
         c2, c3, c23 = np.cos(q[1]), np.cos(q[2]), np.cos(q[1] + q[2])
-        M = np.asarray(anfc.mass_matrix(p, q))
+        M = np.asarray(arm_mod.mass_matrix(p, q))
         m22 = m3 * l3 * l2 * c3 + m3 * l3**2 / 3 + m3 * l2**2 + m2 * l2**2 / 3
         m23 = 0.5 * m3 * l3 * l2 * c3 + m3 * l3**2 / 3
         m33 = m3 * l3**2 / 3
@@ -151,7 +153,7 @@ def test_paper_printed_entries_match_and_m11_misprint_is_corrected():
         g = 9.81 * np.array(
             [0.0, m3 * (l3 * c23 / 2 + l2 * c2) + m2 * l2 * c2 / 2, m3 * l3 * c23 / 2]
         )
-        np.testing.assert_allclose(anfc.gravity(p, q), g, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(arm_mod.gravity(p, q), g, rtol=1e-5, atol=1e-5)
         printed_m11 = (
             m3 * l3 * l2 * c2 * c3
             + m3 * l2**2 * c2**2
@@ -172,8 +174,8 @@ def test_paper_printed_entries_match_and_m11_misprint_is_corrected():
 
 def test_inverse_kinematics_round_trip():
     x = jnp.array([0.7, -0.5, -0.001])
-    q = anfc.inverse_kinematics(anfc.ArmParams(), x)
-    np.testing.assert_allclose(anfc.forward_kinematics(anfc.ArmParams(), q), x, atol=1e-6)
+    q = arm_mod.inverse_kinematics(anfc.ArmParams(), x)
+    np.testing.assert_allclose(arm_mod.forward_kinematics(anfc.ArmParams(), q), x, atol=1e-6)
     assert q[2] < 0  # elbow up
 
 
@@ -181,11 +183,13 @@ def test_cartesian_quantities_consistent_with_joint_space():
     """f = M_x xdd + bias_x maps to tau = J^T f = M qdd + C qd + G + D (eq. 6)."""
     q, qd = jnp.asarray(QS[3]), jnp.asarray(QDS[3])
     qdd = jnp.array([0.3, -0.2, 0.5])
-    J = anfc.jacobian(ARM, q)
+    J = arm_mod.jacobian(ARM, q)
     k = arm_mod.kinematics(ARM, *q)
     xdd = J @ qdd + jnp.stack(arm_mod.jacobian_dot_qd(ARM, k, *qd))
-    f = anfc.cartesian_mass_matrix(ARM, q) @ xdd + anfc.cartesian_bias(ARM, q, qd)
+    f = arm_mod.cartesian_mass_matrix(ARM, q) @ xdd + arm_mod.cartesian_bias(ARM, q, qd)
     tau = (
-        anfc.mass_matrix(ARM, q) @ qdd + anfc.bias_forces(ARM, q, qd) + anfc.joint_friction(ARM, qd)
+        arm_mod.mass_matrix(ARM, q) @ qdd
+        + arm_mod.bias_forces(ARM, q, qd)
+        + arm_mod.joint_friction(ARM, qd)
     )
     np.testing.assert_allclose(J.T @ f, tau, rtol=1e-3, atol=1e-3)

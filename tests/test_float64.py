@@ -23,7 +23,7 @@ zero = (jnp.zeros(()),) * 3
 
 def energy(s):
     q, qd = jnp.stack(s.q), jnp.stack(s.qd)
-    return anfc.kinetic_energy(arm, q, qd) + anfc.potential_energy(arm, q)
+    return anfc.arm.kinetic_energy(arm, q, qd) + anfc.arm.potential_energy(arm, q)
 
 def drift(integrator, dt, T=2.0):
     s0 = PlantState(q=tuple(jnp.array(v) for v in (0.3, 0.5, -0.8)),

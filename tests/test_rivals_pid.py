@@ -193,8 +193,8 @@ def test_pid_force_integral_removes_the_gravity_offset(pid_runs):
 
     @jax.jit  # one program, not one per eager op
     def jacobian_and_gravity(x):  # x (T, 3) -> J (T, 3, 3), G (T, 3)
-        q = anfc.inverse_kinematics(arm, x.T).T
-        return anfc.jacobian(arm, q), anfc.gravity(arm, q)
+        q = anfc.arm.inverse_kinematics(arm, x.T).T
+        return anfc.arm.jacobian(arm, q), anfc.arm.gravity(arm, q)
 
     J, g = map(np.asarray, jacobian_and_gravity(np.asarray(pid_runs["p_only"].x)[i][late]))
     tip = np.linalg.solve(J.transpose(0, 2, 1), g[..., None])[..., 0]  # J^-T G_nominal (N)
@@ -223,12 +223,12 @@ def test_laws_against_the_matrix_forms():
 
     @jax.jit  # one program, not one per eager op
     def steps_and_matrices(x):
-        q = anfc.inverse_kinematics(arm, x)
+        q = anfc.arm.inverse_kinematics(arm, x)
         meas = Measurement(q=tuple(q), qd=qd, f_e=12.0)
         pid = step_once(PID_FORCE.controller, pid_force.init(arm, g), meas, ref, g, DT, arm)
         cti = step_once(CTM_I.controller, ctm_i.init(arm, gi), meas, ref, gi, DT, arm)
-        mats = (anfc.jacobian(arm, q), anfc.gravity(arm, q), anfc.mass_matrix(arm, q),
-                anfc.joint_friction(arm, qd))  # fmt: skip
+        mats = (anfc.arm.jacobian(arm, q), anfc.arm.gravity(arm, q), anfc.arm.mass_matrix(arm, q),
+                anfc.arm.joint_friction(arm, qd))  # fmt: skip
         return pid, cti, mats
 
     (cmd, st), (cmd_i, st_i), mats = steps_and_matrices(np.array([1.0, 0.0, -1e-3]))

@@ -133,9 +133,9 @@ def test_lyapunov_terms(paper_runs):
     sc = dataclasses.replace(anfc.paper_scenario("mass"))
     for k in (3000, 7000):  # t = 3 s and 7 s, either side of the mass change at 5 s
         arm_t, _ = sc.plant_at(jnp.array(k * 1e-3))
-        q = anfc.inverse_kinematics(arm_t, jnp.asarray(x[i, k]))
+        q = anfc.arm.inverse_kinematics(arm_t, jnp.asarray(x[i, k]))
         s = np.asarray(r["s"][i, k]) * np.array([1.0, 1.0, -1.0])  # hybrid -> Cartesian
-        V = 0.5 * s @ np.asarray(anfc.cartesian_mass_matrix(arm_t, q)) @ s
+        V = 0.5 * s @ np.asarray(anfc.arm.cartesian_mass_matrix(arm_t, q)) @ s
         # M_x from float32 q recovered by inverse kinematics: 2e-3 relative, 1 uJ the floor
         np.testing.assert_allclose(float(r["V_s"][i, k]), V, rtol=2e-3, atol=1e-6, err_msg=k)
     s_all = np.asarray(r["s"], np.float64)

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import anfc_jax as anfc
+from anfc_jax import surface
 from anfc_jax.controllers import fuzzy
 from anfc_jax.surface import stribeck_coefficient
 
@@ -16,16 +17,16 @@ SURF = anfc.SurfaceParams()
 def test_no_normal_force_out_of_contact():
     x3 = jnp.array([1e-6, 1e-3, 0.5, 0.0])
     for v3 in (-1.0, 0.0, 1.0):
-        np.testing.assert_array_equal(anfc.normal_force(SURF, x3, jnp.full_like(x3, v3)), 0.0)
+        np.testing.assert_array_equal(surface.normal_force(SURF, x3, jnp.full_like(x3, v3)), 0.0)
 
 
 def test_normal_force_in_contact_is_spring_plus_damping_and_never_pulls():
-    f = anfc.normal_force(SURF, jnp.array(-1e-3), jnp.array(0.0))
+    f = surface.normal_force(SURF, jnp.array(-1e-3), jnp.array(0.0))
     np.testing.assert_allclose(f, 10.0, rtol=1e-5)
-    f = anfc.normal_force(SURF, jnp.array(-1e-3), jnp.array(-0.1))  # moving in: more force
+    f = surface.normal_force(SURF, jnp.array(-1e-3), jnp.array(-0.1))  # moving in: more force
     np.testing.assert_allclose(f, 10.0 + 20.0 * 0.1, rtol=1e-5)
     # leaving fast: damping would pull, the unilateral contact gives zero instead
-    assert float(anfc.normal_force(SURF, jnp.array(-1e-3), jnp.array(5.0))) == 0.0
+    assert float(surface.normal_force(SURF, jnp.array(-1e-3), jnp.array(5.0))) == 0.0
 
 
 def test_stribeck_stiction_above_dynamic_with_negative_slope_at_low_speed():
@@ -41,24 +42,24 @@ def test_stribeck_stiction_above_dynamic_with_negative_slope_at_low_speed():
 
 def test_friction_opposes_motion_and_scales_with_normal_force():
     v1, v2 = jnp.array(0.3), jnp.array(-0.4)
-    fs1, fs2 = anfc.stribeck_friction(SURF, v1, v2, jnp.array(10.0))
+    fs1, fs2 = surface.stribeck_friction(SURF, v1, v2, jnp.array(10.0))
     assert float(fs1 * v1 + fs2 * v2) > 0  # f_s along v, so the force on the tip (-f_s) opposes
     mag = float(jnp.hypot(fs1, fs2))
     np.testing.assert_allclose(
         mag, float(stribeck_coefficient(SURF, jnp.array(0.5))) * 10.0, rtol=1e-3
     )
-    g1, g2 = anfc.stribeck_friction(SURF, v1, v2, jnp.array(20.0))
+    g1, g2 = surface.stribeck_friction(SURF, v1, v2, jnp.array(20.0))
     np.testing.assert_allclose([g1, g2], [2 * fs1, 2 * fs2], rtol=1e-5)
 
 
 def test_stiffness_estimate_guarded():
     kw = dict(min_penetration=2e-4, min_force=1.0, k_min=100.0, k_max=1e7)
-    est = anfc.stiffness_estimate(jnp.array(5e3), jnp.array(10.0), jnp.array(1e-3), **kw)
+    est = surface.stiffness_estimate(jnp.array(5e3), jnp.array(10.0), jnp.array(1e-3), **kw)
     np.testing.assert_allclose(est, 1e4, rtol=1e-5)
     for f, pen in ((10.0, 0.0), (0.0, 1e-3), (0.0, 0.0), (10.0, -1e-3)):
-        held = anfc.stiffness_estimate(jnp.array(5e3), jnp.array(f), jnp.array(pen), **kw)
+        held = surface.stiffness_estimate(jnp.array(5e3), jnp.array(f), jnp.array(pen), **kw)
         assert float(held) == 5e3
-    grad = jax.grad(lambda p: anfc.stiffness_estimate(jnp.array(5e3), jnp.array(10.0), p, **kw))(
+    grad = jax.grad(lambda p: surface.stiffness_estimate(jnp.array(5e3), jnp.array(10.0), p, **kw))(
         0.0
     )
     assert np.isfinite(grad)

@@ -29,7 +29,7 @@ from anfc_jax.controllers.ctm_i import CTM_I, CtmIGains
 from anfc_jax.controllers.errors import ControllerError
 from anfc_jax.controllers.impedance import IMPEDANCE, ImpedanceGains
 from anfc_jax.controllers.pid_force import PID_FORCE, PidForceGains
-from anfc_jax.controllers.registry import ControllerKind, register, resolve
+from anfc_jax.controllers.registry import ControllerKind, available, get, names, register, resolve
 from anfc_jax.controllers.slotine_li import SLOTINE_LI, SlotineLiGains
 
 for _module in (_anfc, _ctm, _pid_force, _ctm_i, _impedance, _slotine_li):
@@ -40,6 +40,7 @@ __all__ = [
     "ANFC",
     "CTM",
     "CTM_I",
+    "AnfcGains",
     "AnfcState",
     "Command",
     "Controller",
@@ -47,7 +48,6 @@ __all__ = [
     "ControllerKind",
     "CtmGains",
     "CtmIGains",
-    "AnfcGains",
     "IMPEDANCE",
     "ImpedanceGains",
     "Measurement",
@@ -61,6 +61,9 @@ __all__ = [
     "StiffnessEstimator",
     "SurfaceFrame",
     "TipKinematics",
+    "available",
+    "get",
+    "names",
     "pytree_dataclass",
     "register",
     "resolve",

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import anfc_jax as anfc
+from anfc_jax import arm
 from anfc_jax.controllers import (
     Command,
     Controller,
@@ -70,7 +71,7 @@ def step(z: Array, meas: Measurement, ref: Reference, gains: PdForceGains, ctx: 
     e_f = ref.f_d - meas.f_e
     z_new = jnp.clip(z + gains.ki * e_f * ctx.dt, -gains.integral_limit, gains.integral_limit)
     f3 = -(ref.f_d + gains.kf * e_f + z_new) - gains.kd_normal * v[2]
-    tau = anfc.jacobian(ctx.model, q).T @ jnp.stack([f1, f2, f3]) + anfc.gravity(ctx.model, q)
+    tau = arm.jacobian(ctx.model, q).T @ jnp.stack([f1, f2, f3]) + arm.gravity(ctx.model, q)
     return Command(tau=tuple(tau), record={"force_integral": z}), z_new
 
 

@@ -97,13 +97,13 @@ def rollout_fn(
     """The closed loop on a stacked batch as `simulate_batch` runs it: natively batched, in
     tiles (`batching.default_tile`), spread over every device."""
     # the package loads when a measurement runs, not when `anfc_jax.bench` imports this module
-    from anfc_jax import sim
+    from anfc_jax import loop
     from anfc_jax.batching import default_tile
 
-    spec = sim.LoopSpec(controller, steps, integrator=integrator, noisy=noisy,
-                        checkpoint=sim.Checkpoint(remat=remat),
-                        tile=default_tile() if tile is None else tile)  # fmt: skip
-    return functools.partial(sim.rollout_sharded, spec=spec)
+    spec = loop.LoopSpec(controller, steps, integrator=integrator, noisy=noisy,
+                         checkpoint=loop.Checkpoint(remat=remat),
+                         tile=default_tile() if tile is None else tile)  # fmt: skip
+    return functools.partial(loop.rollout_sharded, spec=spec)
 
 
 def throughput(spec: dict[str, Any]) -> list[dict[str, Any]]:
@@ -168,7 +168,7 @@ def numpy_rows(spec: dict[str, Any]) -> list[dict[str, Any]]:
         dt = np.dtype(row["dtype"])
         cases = [anfc.paper_scenario(CASES[i % len(CASES)]) for i in range(row["batch"])]
         p = npr.scenario_arrays(cases, dt)
-        g = (npr.anfc_gains_arrays(anfc.Gains.working(), dt) if row["controller"] == "anfc"
+        g = (npr.anfc_gains_arrays(anfc.AnfcGains.working(), dt) if row["controller"] == "anfc"
              else npr.ctm_gains_arrays(anfc.CtmGains(), dt))  # fmt: skip
         steps = row["steps"]
 

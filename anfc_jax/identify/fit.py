@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from anfc_jax.arm import ArmParams
-from anfc_jax.identify.logs import Log
+from anfc_jax.identify.logs import SURFACE_PARAMETERS, Log, parameter_values
 from anfc_jax.plant import PlantState, contact, integrate
 from anfc_jax.surface import SurfaceParams
 from anfc_jax.validate import check_choice, check_int
@@ -109,17 +109,10 @@ def paper_plant(meta: dict[str, Any], integrator: str = "semi_implicit_euler") -
     """The paper's arm on its surface (`anfc_jax.plant.contact`, `anfc_jax.plant.integrate`)
     with the sidecar's nominal arm and surface; every `PARAMETERS` name is known."""
     arm0, surf0 = ArmParams(**meta["arm"]), SurfaceParams(**meta["surface"])
-    nominal = {k: float(getattr(surf0, k)) for k in ("stiffness", "damping", "g0", "g1", "g2",
-                                                     "b1", "b2")}  # fmt: skip
-    nominal["mass_factor"] = 1.0
-    for j in range(3):
-        nominal[f"viscous{j + 1}"] = float(np.broadcast_to(arm0.joint_viscous, (3,))[j])
-        nominal[f"coulomb{j + 1}"] = float(np.broadcast_to(arm0.joint_coulomb, (3,))[j])
-    nominal["force_bias"] = 0.0
+    nominal = parameter_values(arm0, surf0)
 
     def step(values, q, qd, tau, dt):
-        surf = dataclasses.replace(surf0, **{k: values[k] for k in ("stiffness", "damping",
-                                   "g0", "g1", "g2", "b1", "b2")})  # fmt: skip
+        surf = dataclasses.replace(surf0, **{k: values[k] for k in SURFACE_PARAMETERS})
         visc = jnp.stack([values[f"viscous{j}"] for j in (1, 2, 3)])
         coul = jnp.stack([values[f"coulomb{j}"] for j in (1, 2, 3)])
         m = values["mass_factor"]

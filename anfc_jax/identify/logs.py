@@ -273,18 +273,26 @@ def check_log(cols: dict[str, np.ndarray], meta: Any, name: str = "log",
                qd=stack("qd"), x=stack("x"), name=name)  # fmt: skip
 
 
-def truth_of(sc: Any) -> dict[str, float]:
-    """The true values, by `anfc_jax.identify.fit.PARAMETERS` name, of scenario `sc`'s plant
-    (at t = 0) and force sensor, with the sidecar's arm as the nominal (mass_factor 1)."""
-    arm, surf = sc.arm, sc.surface
-    out = {k: float(getattr(surf, k)) for k in ("stiffness", "damping", "g0", "g1", "g2",
-                                                "b1", "b2")}  # fmt: skip
+SURFACE_PARAMETERS = ("stiffness", "damping", "g0", "g1", "g2", "b1", "b2")
+
+
+def parameter_values(arm: Any, surface: Any, force_bias: float = 0.0) -> dict[str, float]:
+    """The values, by `anfc_jax.identify.fit.PARAMETERS` name, of an arm (joint friction; its
+    masses are the reference, mass_factor 1), a surface (stiffness N/m, damping N s/m, the
+    Stribeck coefficients of eq. (9)) and a force sensor's bias (N)."""
+    out = {k: float(getattr(surface, k)) for k in SURFACE_PARAMETERS}
     out["mass_factor"] = 1.0
     for j in range(3):
         out[f"viscous{j + 1}"] = float(np.broadcast_to(arm.joint_viscous, (3,))[j])
         out[f"coulomb{j + 1}"] = float(np.broadcast_to(arm.joint_coulomb, (3,))[j])
-    out["force_bias"] = float(sc.sensors.force_bias)
+    out["force_bias"] = float(force_bias)
     return out
+
+
+def truth_of(sc: Any) -> dict[str, float]:
+    """The true values, by `anfc_jax.identify.fit.PARAMETERS` name, of scenario `sc`'s plant
+    (at t = 0) and force sensor, with the sidecar's arm as the nominal (mass_factor 1)."""
+    return parameter_values(sc.arm, sc.surface, sc.sensors.force_bias)
 
 
 def log_from_trajectory(traj: Any, sc: Any, dt: float, nominal_arm: Any = None,

@@ -248,3 +248,23 @@ def test_discard_deletes_a_run_and_refuses_other_files(tmp_path):
     with pytest.raises(ValueError, match=rf"^{mine} is not empty and holds no anfc run"):
         run_dir.discard(mine)
     assert (mine / "notes.txt").read_text() == "keep me"
+
+
+@pytest.mark.parametrize(
+    ("manifest", "says"),
+    [('{"n_chunks": 1}', "no config, controllers, varied, config_hash, package_version, "
+                         "jax_version"),
+     ('{"n_chunks": 1, "config": {}, "controllers": [], "varied": [], "config_hash": "x", '
+      '"package_version": "0", "jax_version": "0"}', "no config.format"),
+     ("{not json", "is not JSON")],
+    ids=["keys", "format", "json"],
+)  # fmt: skip
+def test_report_on_a_manifest_that_is_no_sweeps_is_one_line(tmp_path, capsys, manifest, says):
+    """A directory that looks like a sweep (its manifest.json) but whose manifest a report cannot
+    read: one line naming the file and what is missing, never a KeyError."""
+    d = tmp_path / "odd"
+    d.mkdir()
+    (d / "manifest.json").write_text(manifest)
+    rc, err = run(capsys, ["report", str(d)])
+    assert rc == 2  # `run` checks: one line, no traceback
+    assert err.startswith(f"anfc report: error: {d / 'manifest.json'} ") and says in err, err

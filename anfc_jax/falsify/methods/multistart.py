@@ -5,32 +5,22 @@ chains from its best points, repeated."""
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 
 import numpy as np
 import optax
 
+from anfc_jax.falsify.methods.gradient import GradientSettings
 from anfc_jax.falsify.methods.vertex import ScreenSequence
 from anfc_jax.falsify.registry import Method, register, setting
 from anfc_jax.falsify.search import Trials, forward_round, room, split
 
 
 @dataclasses.dataclass(frozen=True)
-class MultistartSettings:
-    """``screen``, ``starts``, ``learning_rate``: as for ``gradient``. ``restart_steps``: Adam
-    steps per chain before a fresh screen."""
+class MultistartSettings(GradientSettings):
+    """``screen``, ``starts``, ``learning_rate`` and their check: as for ``gradient``.
+    ``restart_steps``: Adam steps per chain before a fresh screen."""
 
-    screen: int = setting(shared="screen")
-    starts: int = setting(shared="starts")
-    learning_rate: float = setting(shared="learning_rate")
     restart_steps: int = setting(shared="restart_steps")
-
-    def check(self, key: Callable[[str], str]) -> None:
-        if self.starts > self.screen:
-            raise ValueError(
-                f"{key('starts')} = {self.starts} must not exceed {key('screen')} = "
-                f"{self.screen} (the chains start from the best screen points)"
-            )
 
 
 def run(t: Trials, s: MultistartSettings) -> None:
